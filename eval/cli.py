@@ -1,0 +1,5 @@
+"""Command-line verbs of `eval` (a typer sub-app composed by `goinav_cli`)."""
+
+import typer
+
+app = typer.Typer(no_args_is_help=True)

@@ -1,0 +1,27 @@
+"""The `goinav` command: a thin root over the four packages' own typer sub-apps (ARCHITECTURE.md).
+
+Each package owns its verbs in ``<package>/cli.py`` and keeps heavy imports (sapien, torch) inside
+the command functions, so ``goinav --help`` and ``goinav score`` stay fast and light.
+"""
+
+import typer
+
+from eval.cli import app as eval_app
+from geomamba.cli import app as model_app
+from goinav_data.cli import app as data_app
+from goinav_sim.cli import app as sim_app
+
+app = typer.Typer(
+    name="goinav",
+    help="GOI-NAV benchmark and GeoMamba-WM: simulate, generate datasets, train, evaluate, score.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+app.add_typer(sim_app, name="sim", help="Look at the simulator: condition sheets and scenes.")
+# Data, model and evaluation verbs sit at the top level: `goinav generate`, `goinav train`, `goinav score`.
+for sub in (data_app, model_app, eval_app):
+    app.add_typer(sub)
+
+if __name__ == "__main__":
+    app()
