@@ -76,11 +76,6 @@ def suite_assignment(recipe: Recipe) -> list[tuple[int, Condition]]:
     return pairs
 
 
-def job_id(layout_id: int, condition: Condition) -> str:
-    """Stable, human-readable job id, e.g. ``L090-aligned-canonical``, ``L094-shuffled_map_barrier+gaussian``."""
-    return f"L{layout_id:03d}-{condition.name}"
-
-
 def _box(b: dict[str, Any]) -> dict[str, Any]:
     return {
         "kind": str(b["kind"]),
@@ -124,7 +119,7 @@ def build_suite(recipe: Recipe) -> pl.DataFrame:
     rows = []
     for layout_id, cond in suite_assignment(recipe):
         job = make_job(layout_id, cond)
-        row = job_row(job, cond, job_id(layout_id, cond), spec.max_blocks, spec.success_radius)
+        row = job_row(job, cond, job["job_id"], spec.max_blocks, spec.success_radius)
         validate_job({**job, **row})
         rows.append(row)
     df = pl.DataFrame(rows, schema=SUITE_SCHEMA, orient="row")

@@ -113,3 +113,16 @@ def test_missing_and_invalid_files(tmp_path):
     bad.write_text("schema = [")
     with pytest.raises(RecipeError, match="invalid TOML"):
         load_recipe(bad)
+
+
+def test_views_reuse_only_identical_physical_scenes():
+    """A view reuses a physical trajectory (A.1.5) only if its condition's physical job is the source's."""
+    jobs = pytest.importorskip("goinav_sim.jobs")
+    r = load_recipe(V1)
+    base = {(s.geometry, s.deformable): s.job for s in r.sources}
+    for layout_id in (0, 41, 85, 119):
+        for c in all_conditions():
+            mine = jobs.make_job(layout_id, c)
+            src = jobs.make_job(layout_id, base[physical_kind(c)])
+            for key in ("physical_boxes", "start_x", "start_z", "goal_x", "goal_z"):
+                assert mine[key] == src[key], (layout_id, c.name, key)
