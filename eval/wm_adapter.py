@@ -1,0 +1,159 @@
+"""Adapters from world models to the planner's :class:`eval.cem.PlanningModel` protocol.
+
+- :class:`PredictorPlanningModel` wraps any action-conditioned causal predictor with the interface
+  ``forward(z_seq (B, T, D), a_seq (B, T, 2)) -> (B, T, D)`` (output t predicts z_{t+1}) and the
+  incremental one ``init_cache(B)`` / ``step(z_t (B, D), a_t (B, 2), cache) -> z_{t+1} (B, D)``.
+  Observations and goals are latents (D,) already encoded; the fast rollout steps the KV cache, the
+  naive one re-runs ``forward`` on the whole (windowed) sequence at every horizon step.
+- :class:`StandInPredictor` is a predictor of the paper's shape (A.2.3: 384 -> 256, four causal
+  blocks, four heads, expansion four, AdaLN action conditioning, 256 -> 384) with that interface. It
+  exists so the planner can be tested and benchmarked without ``geomamba``; evaluation of a trained
+  model uses ``geomamba``'s predictor through the same adapter.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from goinav_sim.constants import MAX_ACTION
+
+
+class _AdaLNBlock(nn.Module):
+    """Pre-norm causal self-attention + feed-forward block, both modulated by the action (AdaLN)."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: int, dropout: float) -> None:
+        super().__init__()
+        self.heads = heads
+        self.norm1 = nn.LayerNorm(dim, elementwise_affine=False)
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+        self.norm2 = nn.LayerNorm(dim, elementwise_affine=False)
+        self.fc1 = nn.Linear(dim, dim * mlp_ratio)
+        self.fc2 = nn.Linear(dim * mlp_ratio, dim)
+        self.ada = nn.Linear(dim, 6 * dim)
+        self.drop = nn.Dropout(dropout)
+
+    def _split(self, x: torch.Tensor) -> torch.Tensor:
+        b, t, d = x.shape
+        return x.view(b, t, self.heads, d // self.heads).transpose(1, 2)
+
+    def _attend(self, x, c, k_prev=None, v_prev=None, mask=None, window=None):
+        s1, c1, g1, s2, c2, g2 = self.ada(F.silu(c)).chunk(6, dim=-1)
+        h = self.norm1(x) * (1 + c1) + s1
+        q, k, v = (self._split(u) for u in self.qkv(h).chunk(3, dim=-1))
+        if k_prev is not None:
+            k = torch.cat([k_prev, k], dim=2)[:, :, -window:]
+            v = torch.cat([v_prev, v], dim=2)[:, :, -window:]
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        b, _, t, dh = a.shape
+        x = x + g1 * self.drop(self.proj(a.transpose(1, 2).reshape(b, t, self.heads * dh)))
+        h = self.norm2(x) * (1 + c2) + s2
+        x = x + g2 * self.drop(self.fc2(self.drop(F.gelu(self.fc1(h)))))
+        return x, k, v
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        return self._attend(x, c, mask=mask)[0]
+
+    def step(self, x: torch.Tensor, c: torch.Tensor, cache: dict, window: int) -> torch.Tensor:
+        x, cache["k"], cache["v"] = self._attend(x, c, cache.get("k"), cache.get("v"), window=window)
+        return x
+
+
+class StandInPredictor(nn.Module):
+    """Action-conditioned causal transformer of the paper's predictor shape (A.2.3), random init.
+
+    No absolute position embedding: order comes from the causal mask alone. ``window`` frames of
+    context: ``forward`` uses a banded causal mask (frame t attends to frames t - window + 1 .. t) and
+    ``step`` keeps the last ``window`` keys and values, so both compute the same function (a learned
+    absolute embedding would shift every cached key when the window slides). Note that this is
+    sliding-window attention, not DINO-WM's re-run on the truncated last ``window`` frames: in a
+    multi-layer model only the former can be cached exactly.
+    """
+
+    def __init__(
+        self,
+        latent_dim: int = 384,
+        dim: int = 256,
+        layers: int = 4,
+        heads: int = 4,
+        mlp_ratio: int = 4,
+        dropout: float = 0.1,
+        window: int = 8,
+    ) -> None:
+        super().__init__()
+        self.window = window
+        self.inp = nn.Linear(latent_dim, dim)
+        self.act = nn.Sequential(nn.Linear(2, dim), nn.SiLU(), nn.Linear(dim, dim))
+        self.blocks = nn.ModuleList(_AdaLNBlock(dim, heads, mlp_ratio, dropout) for _ in range(layers))
+        self.norm = nn.LayerNorm(dim)
+        self.out = nn.Linear(dim, latent_dim)
+
+    def forward(self, z_seq: torch.Tensor, a_seq: torch.Tensor) -> torch.Tensor:
+        """(B, T, D), (B, T, 2) -> (B, T, D); output t predicts z_{t+1}; causal within the sequence."""
+        t = z_seq.shape[1]
+        x = self.inp(z_seq)
+        c = self.act(a_seq / MAX_ACTION)
+        # Banded causal mask: each frame sees itself and the window - 1 before it, as the KV cache does.
+        mask = torch.ones(t, t, dtype=torch.bool, device=z_seq.device).tril().triu(-(self.window - 1))
+        for blk in self.blocks:
+            x = blk(x, c, mask)
+        return self.out(self.norm(x))
+
+    def init_cache(self, batch: int) -> list[dict]:
+        return [{} for _ in self.blocks]
+
+    def step(self, z_t: torch.Tensor, a_t: torch.Tensor, cache: list[dict]) -> torch.Tensor:
+        """One incremental step: (B, D), (B, 2) -> prediction of z_{t+1} (B, D); extends ``cache``."""
+        x = self.inp(z_t[:, None])
+        c = self.act(a_t[:, None] / MAX_ACTION)
+        for blk, blk_cache in zip(self.blocks, cache, strict=True):
+            x = blk.step(x, c, blk_cache, self.window)
+        return self.out(self.norm(x))[:, 0]
+
+
+class PredictorPlanningModel:
+    """:class:`eval.cem.PlanningModel` over a predictor; observations and goals are latents (D,).
+
+    The naive rollout re-runs ``forward`` on the whole sequence so far at every horizon step; any
+    context window is the predictor's business (its ``forward`` mask and its cache must agree).
+    """
+
+    def __init__(self, predictor: nn.Module) -> None:
+        self.predictor = predictor.eval()
+        p = next(predictor.parameters())
+        self.device = p.device
+        self.action_dtype = p.dtype
+
+    def _stack(self, items: Sequence[Any]) -> torch.Tensor:
+        return torch.stack([torch.as_tensor(z, device=self.device, dtype=self.action_dtype) for z in items])
+
+    def encode(self, obs: Sequence[Any]) -> torch.Tensor:
+        return self._stack(obs)
+
+    def encode_goal(self, goals: Sequence[Any]) -> torch.Tensor:
+        return self._stack(goals)
+
+    @torch.no_grad()
+    def rollout(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        e, n, h, _ = actions.shape
+        z = state[:, None, :].expand(e, n, -1).reshape(e * n, -1)
+        a = actions.reshape(e * n, h, -1)
+        cache = self.predictor.init_cache(e * n)
+        for t in range(h):
+            z = self.predictor.step(z, a[:, t], cache)
+        return z.view(e, n, -1)
+
+    @torch.no_grad()
+    def rollout_naive(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        e, n, h, _ = actions.shape
+        zs = [state[:, None, :].expand(e, n, -1).reshape(e * n, -1)]
+        a = actions.reshape(e * n, h, -1)
+        for t in range(h):
+            out = self.predictor(torch.stack(zs, dim=1), a[:, : t + 1])
+            zs.append(out[:, -1])
+        return zs[-1].view(e, n, -1)
