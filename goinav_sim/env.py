@@ -1,0 +1,259 @@
+"""``GoinavEnv``: the GOI-NAV benchmark as a Gymnasium environment (paper 4, A.1.1-A.1.4; CONTRACTS.md).
+
+Task card
+    Point-to-point navigation in an 8 m x 8 m room with a central barrier: reach the goal marker on
+    the far side of the barrier (z > 0) from the start (z < 0) within ``max_blocks`` = 60 action
+    blocks. What changes between jobs is the job dict (``goinav_sim.jobs``): the layout (A.1.1), the
+    physical scene (rigid, deformable or dynamic boxes, A.1.2-A.1.3), the map the prior is built from,
+    and the visual corruption (A.1.4). What is randomised: nothing inside the environment; the
+    corruption's parameters are drawn from (episode seed, layout id) by
+    ``goinav_sim.corruptions.sample_corruption`` and fixed for the rollout. Success: the agent's base
+    is within ``success_radius`` = 0.35 m of the goal after a block (``terminated``); ``truncated``
+    when ``max_blocks`` blocks have been executed.
+
+Reset
+    ``reset(seed=s, options={"job": job})`` validates the job and builds its scene (a fresh SAPIEN
+    scene per reset; the process's one renderer, its textures, and the prior's per-map query are
+    reused). Without a job it plays ``goinav_sim.jobs.default_job(s)`` (the canonical aligned
+    condition on layout ``s``). Without a seed the episode seed is drawn from the env's generator, so
+    ``reset(seed=s)`` followed by seedless resets is a reproducible sequence.
+
+Observations (a dict)
+    * ``rgb`` uint8 (256, 256, 3): the egocentric camera (``goinav_sim.camera``) after the block, with
+      the job's corruption applied, ``frame_index`` = the block index (0 at reset).
+    * ``prior`` float32 (1024, 5): the local static-prior query at the agent (``goinav_sim.prior``),
+      built from the job's ``map_boxes``; columns x, y, z (agent-centred), walkable, deformable.
+    * ``goal_rgb`` uint8 (256, 256, 3): the clean (never corrupted) egocentric view from the goal
+      position, rendered once at reset with the agent hidden, the curtain hanging and any dynamic
+      obstacle at its block-0 position. It is the goal image a goal-conditioned model plans towards.
+
+``info``: ``position`` (x, z) and ``goal`` (x, z) as float tuples, ``block`` (blocks executed),
+``collided`` (the agent touched any body but the floor during the block; False at reset), ``clipped``
+(the action was projected onto the 0.4 m disk), ``distance`` (to the goal). Reward: 1.0 on the
+block that reaches the goal, else 0.0 (the benchmark scores SR and SoftSPL, not returns).
+
+Determinism: the same job, seed and actions give bit-identical observations, also in another process
+(tests/test_env.py). Privileged, read-only state for oracle policies and tests: ``env.job``,
+``env.position``, ``env.goal``, ``env.block``, ``env.curtain_angles``, ``env.dynamic_positions``.
+``render()`` (``render_mode="rgb_array"``) returns the orthographic overhead view with the agent.
+``env.timings`` accumulates seconds spent in physics, rendering, the prior query and corruption
+(bench/sim.py reads it).
+
+Registered as ``GoinavNav-v1``: ``gymnasium.make("GoinavNav-v1", render_config="quality")``.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from goinav_sim import constants as C
+from goinav_sim.agent import Agent, ControllerConfig, run_block
+from goinav_sim.camera import CameraModel, EgoCamera, OverheadCamera
+from goinav_sim.scene import GoinavScene, RenderConfig, get_materials
+
+ENV_ID = "GoinavNav-v1"
+
+_PRIOR_SLACK = 1e-3  # float32 rounding room on the query's |xyz| <= 1 m
+
+
+class GoinavEnv(gym.Env):
+    """GOI-NAV in SAPIEN (see the module docstring for the task card and the API)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": round(1.0 / C.BLOCK_SECONDS, 3)}
+
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        render_config: RenderConfig | str = "default",
+        controller: ControllerConfig | None = None,
+    ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        self.render_config = (
+            RenderConfig.preset(render_config) if isinstance(render_config, str) else render_config
+        )
+        self.controller = controller or ControllerConfig()
+        self.camera_model = CameraModel()
+        s = C.IMAGE_SIZE
+        lo = np.tile(
+            np.array([-1 - _PRIOR_SLACK, -_PRIOR_SLACK, -1 - _PRIOR_SLACK, 0, 0], np.float32),
+            (C.PRIOR_QUERY_POINTS, 1),
+        )
+        hi = np.tile(
+            np.array([1 + _PRIOR_SLACK, 1 + _PRIOR_SLACK, 1 + _PRIOR_SLACK, 1, 1], np.float32),
+            (C.PRIOR_QUERY_POINTS, 1),
+        )
+        self.observation_space = spaces.Dict(
+            {
+                "rgb": spaces.Box(0, 255, (s, s, 3), np.uint8),
+                "prior": spaces.Box(lo, hi, dtype=np.float32),
+                "goal_rgb": spaces.Box(0, 255, (s, s, 3), np.uint8),
+            }
+        )
+        self.action_space = spaces.Box(-C.MAX_ACTION, C.MAX_ACTION, (2,), np.float32)
+        self._job: dict | None = None
+        self._gscene: GoinavScene | None = None
+        self.timings = {"physics": 0.0, "render": 0.0, "prior": 0.0, "corruption": 0.0, "step": 0.0}
+        self.steps_timed = 0
+
+    # ---- privileged, read-only state
+
+    @property
+    def job(self) -> dict:
+        """A copy of the current (validated) job."""
+        self._need_reset()
+        return copy.deepcopy(self._job)
+
+    @property
+    def position(self) -> tuple[float, float]:
+        self._need_reset()
+        return self._agent.position
+
+    @property
+    def goal(self) -> tuple[float, float]:
+        self._need_reset()
+        return (float(self._job["goal_x"]), float(self._job["goal_z"]))
+
+    @property
+    def block(self) -> int:
+        self._need_reset()
+        return self._block
+
+    @property
+    def episode_seed(self) -> int:
+        self._need_reset()
+        return self._seed
+
+    @property
+    def curtain_angles(self) -> np.ndarray:
+        """Hinge angles (rad) of every curtain's slats, concatenated (empty without a curtain)."""
+        self._need_reset()
+        return np.concatenate([c.angles() for c in self._gscene.curtains] or [np.zeros(0)])
+
+    @property
+    def dynamic_positions(self) -> list[tuple[float, float]]:
+        self._need_reset()
+        return self._gscene.dynamic_positions()
+
+    @property
+    def sim(self) -> GoinavScene:
+        """The SAPIEN scene wrapper (for tests and tools; do not mutate during an episode)."""
+        self._need_reset()
+        return self._gscene
+
+    def _need_reset(self) -> None:
+        if self._gscene is None:
+            raise RuntimeError("call reset() before using the environment")
+
+    # ---- Gymnasium API
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        from goinav_sim.corruptions import sample_corruption
+        from goinav_sim.jobs import default_job, validate_job
+        from goinav_sim.prior import PriorQuery
+
+        super().reset(seed=seed)
+        if seed is None:
+            seed = int(self.np_random.integers(0, 2**31 - 1))
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        options = dict(options or {})
+        unknown = set(options) - {"job"}
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}; the only option is 'job'")
+        job = options.get("job")
+        job = default_job(int(seed)) if job is None else validate_job(dict(job))
+        self.close()
+        self._seed = int(seed)
+        self._job = job
+        self._gscene = GoinavScene(job, self.render_config)
+        mats = get_materials()
+        self._agent = Agent(self._gscene.scene, job["start_x"], job["start_z"], mats.agent, self.controller)
+        self._camera = EgoCamera(self._gscene.scene, self.render_config.shader_dir, self.camera_model)
+        self._overhead: OverheadCamera | None = None
+        self._prior = PriorQuery.from_boxes(job["map_boxes"])
+        self._corruption = sample_corruption(job["noise"], self._seed, job["layout_id"])
+        self._block = 0
+        self._goal_rgb = self._render_ego((job["goal_x"], job["goal_z"]))
+        self._goal_rgb.setflags(write=False)
+        obs = self._observe()
+        return obs, self._info(collided=False, clipped=False)
+
+    def step(self, action):
+        self._need_reset()
+        t0 = time.perf_counter()
+        phys: list[float] = []
+        result = run_block(self._gscene, self._agent, action, self._block, step_times=phys)
+        self.timings["physics"] += sum(phys)
+        self._block += 1
+        obs = self._observe()
+        info = self._info(collided=result.collided, clipped=result.clipped)
+        terminated = bool(info["distance"] <= self._job["success_radius"])
+        truncated = bool(self._block >= self._job["max_blocks"])
+        self.timings["step"] += time.perf_counter() - t0
+        self.steps_timed += 1
+        return obs, 1.0 if terminated else 0.0, terminated, truncated, info
+
+    def render(self):
+        """The overhead view (uint8 (S, S, 3), S = render_config.overhead_size), agent visible."""
+        self._need_reset()
+        if self._overhead is None:
+            self._overhead = OverheadCamera(
+                self._gscene.scene, self.render_config.shader_dir, self.render_config.overhead_size
+            )
+        self._agent.set_visible(True)
+        return self._overhead.rgb()
+
+    def close(self) -> None:
+        # Drop the scene (the renderer stays alive process-wide: goinav_sim.scene.get_renderer).
+        self._gscene = None
+        self._agent = self._camera = self._overhead = None
+
+    # ---- internals
+
+    def _render_ego(self, xz) -> np.ndarray:
+        t0 = time.perf_counter()
+        self._agent.set_visible(False)
+        self._camera.place(xz)
+        img = self._camera.rgb()
+        self.timings["render"] += time.perf_counter() - t0
+        return img
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        from goinav_sim.corruptions import apply_corruption
+
+        x, z = self._agent.position
+        rgb = self._render_ego((x, z))
+        t0 = time.perf_counter()
+        if self._corruption is not None:
+            rgb = apply_corruption(rgb, self._corruption, self._block)
+        t1 = time.perf_counter()
+        prior = self._prior.query(x, z)
+        t2 = time.perf_counter()
+        self.timings["corruption"] += t1 - t0
+        self.timings["prior"] += t2 - t1
+        return {"rgb": rgb, "prior": prior, "goal_rgb": self._goal_rgb.copy()}
+
+    def _info(self, collided: bool, clipped: bool) -> dict[str, Any]:
+        x, z = self._agent.position
+        gx, gz = self.goal
+        return {
+            "position": (x, z),
+            "goal": (gx, gz),
+            "block": int(self._block),
+            "collided": bool(collided),
+            "clipped": bool(clipped),
+            "distance": float(math.hypot(x - gx, z - gz)),
+        }
+
+
+if ENV_ID not in gym.registry:
+    gym.register(id=ENV_ID, entry_point="goinav_sim.env:GoinavEnv")

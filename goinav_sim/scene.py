@@ -1,0 +1,414 @@
+"""The SAPIEN scene of one GOI-NAV job: room, walls, floor, barriers, obstacles, goal marker (paper A.1.1-A.1.3).
+
+Frames (CONTRACTS.md "Coordinates and units")
+    Everything that enters or leaves this package is in the contract frame: metres, y up, motion in
+    the x-z plane, the room interior x, z in [-4, 4]. SAPIEN is z-up. The one conversion is
+    :func:`to_sapien` / :func:`from_sapien`, the swap ``(x, y, z) <-> (x, z, y)``. The swap is a
+    reflection, on purpose: the paper's simulator (TDW, i.e. Unity) is left-handed, so an agent
+    looking along +z sees +x on its right. With the swap, SAPIEN's right-handed renderer draws exactly
+    that (tests/test_camera.py checks it pixel by pixel). Physics does not care about handedness,
+    and every shape here is built directly in SAPIEN's axes, so no mesh is ever mirrored.
+
+What is built (:class:`GoinavScene`)
+    * floor: a visual-only tiled slab (grey tiles, 0.5 m pitch). There is no floor collider: the agent
+      is held in the plane by its prismatic joints (``goinav_sim.agent``) and floats 5 mm above the
+      floor, so it never rubs on it and "touched a non-floor body" is simply "touched a body".
+    * walls: four static boxes, 0.2 m thick and 2.5 m high, outside the interior (which stays exactly
+      [-4, 4]^2), painted a light blue-grey plaster colour.
+    * ``physical_boxes`` of the job: ``rigid`` -> static box with a brick texture; ``deformable`` ->
+      the hanging slat curtain of ``goinav_sim.curtain`` with the same brick look; ``dynamic`` ->
+      kinematic box (orange), moved by :meth:`GoinavScene.set_block_time`.
+    * goal marker: visual only (no collider): a green disc of the success radius (0.35 m) on the floor
+      and a green post (radius 0.04 m, 1.0 m) with a sphere on top.
+    * lights: ambient plus two directional lights; shadows only when :class:`RenderConfig` asks.
+
+The brick texture (:func:`brick_texture`) is generated in numpy from a fixed seed: no assets are
+downloaded or read. Box meshes carry UVs in metres (one texture tile = 0.5 m x 0.5 m), so bricks keep
+their real size on barriers of any width and continue across the curtain's slats.
+
+One :class:`sapien.render.SapienRenderer` lives for the whole process (:func:`get_renderer`): deleting
+the last scene would otherwise tear the Vulkan engine down and the next scene pays the 4-8 s start
+again (FACTS.md).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from goinav_sim import constants as C
+
+# ---- frames ---------------------------------------------------------------------------------------
+
+
+def to_sapien(p) -> np.ndarray:
+    """Contract (x, y_up, z) -> SAPIEN (x, y, z_up). Works on (3,) or (..., 3) arrays."""
+    a = np.asarray(p, dtype=np.float64)
+    return a[..., [0, 2, 1]]
+
+
+def from_sapien(p) -> np.ndarray:
+    """SAPIEN (x, y, z_up) -> contract (x, y_up, z). The swap is its own inverse."""
+    a = np.asarray(p, dtype=np.float64)
+    return a[..., [0, 2, 1]]
+
+
+# ---- render settings ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """How the cameras render. ``default`` is what GoinavEnv uses unless told otherwise.
+
+    Presets (:meth:`preset`): ``default`` = SAPIEN's ``minimal`` forward shader without shadows (the
+    fastest setting, about 8 ms per 256 x 256 frame on lavapipe); ``quality`` = SAPIEN's ``default``
+    deferred shader with directional shadows (about 25 ms; for sheets and README pictures). The
+    observations of one job are deterministic under either, but differ between them.
+    """
+
+    shader: str = "minimal"
+    """SAPIEN shader directory name: "minimal" (forward, cheap) or "default" (deferred)."""
+    shadows: bool = False
+    """Directional-light shadows (costly on CPU: about +10 ms per frame)."""
+    overhead_size: int = 384
+    """Side in pixels of the square overhead view returned by ``render()``."""
+
+    def __post_init__(self) -> None:
+        if self.shader not in ("minimal", "default"):
+            raise ValueError(f"shader must be 'minimal' or 'default', got {self.shader!r}")
+        if not (16 <= int(self.overhead_size) <= 2048):
+            raise ValueError(f"overhead_size must be in [16, 2048], got {self.overhead_size}")
+
+    @classmethod
+    def preset(cls, name: str) -> RenderConfig:
+        presets = {"default": cls(), "quality": cls(shader="default", shadows=True)}
+        if name not in presets:
+            raise ValueError(f"unknown render preset {name!r}; choose one of {sorted(presets)}")
+        return presets[name]
+
+    @property
+    def shader_dir(self) -> str:
+        import sapien
+
+        return os.path.join(os.path.dirname(sapien.__file__), "vulkan_shader", self.shader)
+
+
+@functools.lru_cache(maxsize=1)
+def get_renderer():
+    """The process's one SapienRenderer (kept alive for reuse across scenes; see module docstring)."""
+    import sapien
+
+    # uint8 colour straight from the GPU buffer: no float conversion per frame.
+    sapien.render.set_picture_format("Color", "r8g8b8a8unorm")
+    return sapien.render.SapienRenderer()
+
+
+# ---- textures and meshes --------------------------------------------------------------------------
+
+TEXTURE_TILE_M = 0.5
+"""Metres covered by one texture tile (bricks and floor)."""
+BRICK_SIZE_M = (0.25, 0.0625)  # (length, course height): 2 bricks x 8 courses per tile
+_TEXTURE_SEED = 20240613
+
+
+@functools.lru_cache(maxsize=1)
+def brick_texture(size: int = 256) -> np.ndarray:
+    """A seamless brick tile, uint8 (size, size, 4) RGBA, deterministic (fixed seed).
+
+    Running bond: 2 bricks per course, 8 courses per 0.5 m tile, every other course shifted by half a
+    brick, 1 cm mortar joints. Each brick gets its own red-brown shade; fine noise adds grain.
+    """
+    rng = np.random.default_rng([_TEXTURE_SEED, 1])
+    y, x = np.mgrid[0:size, 0:size].astype(np.float64) / size  # tile coordinates in [0, 1)
+    courses = int(round(TEXTURE_TILE_M / BRICK_SIZE_M[1]))
+    per_course = int(round(TEXTURE_TILE_M / BRICK_SIZE_M[0]))
+    row = np.floor(y * courses).astype(int)
+    shifted = (x * per_course + 0.5 * (row % 2)) % per_course
+    col = np.floor(shifted).astype(int)
+    fy = y * courses - row
+    fx = shifted - col
+    joint = 0.01 / TEXTURE_TILE_M  # mortar half-width as a tile fraction
+    mortar = (
+        (fy < joint * courses)
+        | (fy > 1 - joint * courses)
+        | (fx < joint * per_course)
+        | (fx > 1 - joint * per_course)
+    )
+    shades = rng.uniform(0.75, 1.1, size=(courses, per_course))
+    base = np.array([0.62, 0.25, 0.18])
+    brick = base[None, None, :] * shades[row, col][..., None]
+    grain = rng.normal(0.0, 0.03, size=(size, size, 1))
+    rgb = np.where(mortar[..., None], np.array([0.78, 0.76, 0.72]), brick) + grain
+    rgba = np.concatenate([np.clip(rgb, 0, 1), np.ones((size, size, 1))], axis=-1)
+    return np.round(rgba * 255).astype(np.uint8)
+
+
+@functools.lru_cache(maxsize=1)
+def floor_texture(size: int = 256) -> np.ndarray:
+    """Grey floor tiles, 4 x 4 tiles of 0.125 m per texture tile with dark grout, two shades alternating."""
+    rng = np.random.default_rng([_TEXTURE_SEED, 2])
+    y, x = np.mgrid[0:size, 0:size].astype(np.float64) / size
+    n = 4
+    i, j = np.floor(x * n).astype(int), np.floor(y * n).astype(int)
+    fx, fy = x * n - i, y * n - j
+    grout = (fx < 0.03) | (fx > 0.97) | (fy < 0.03) | (fy > 0.97)
+    shade = np.where((i + j) % 2 == 0, 0.62, 0.52)
+    rgb = np.stack([shade, shade * 0.98, shade * 0.93], axis=-1) + rng.normal(0, 0.015, (size, size, 1))
+    rgb = np.where(grout[..., None], 0.3, rgb)
+    rgba = np.concatenate([np.clip(rgb, 0, 1), np.ones((size, size, 1))], axis=-1)
+    return np.round(rgba * 255).astype(np.uint8)
+
+
+def box_mesh(half_size, uv_origin=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Vertices, triangles, normals and UVs of an axis-aligned box in SAPIEN axes, centred at 0.
+
+    UVs are world metres over :data:`TEXTURE_TILE_M` measured from ``-uv_origin`` (the box's position in
+    the texture's world frame), so adjacent boxes (curtain slats) continue the pattern. Side faces use
+    (horizontal, vertical) as (u, v); top and bottom use (x, y).
+    """
+    hx, hy, hz = (float(h) for h in half_size)
+    ox, oy, oz = (float(o) for o in uv_origin)
+    # (normal axis, sign, a-axis, b-axis) with a x b = sign * normal, so (0,1,2),(0,2,3) is CCW outside.
+    faces = [(0, 1, 1, 2), (0, -1, 2, 1), (1, 1, 2, 0), (1, -1, 0, 2), (2, 1, 0, 1), (2, -1, 1, 0)]
+    half = np.array([hx, hy, hz])
+    origin = np.array([ox, oy, oz])
+    verts, norms, uvs, tris = [], [], [], []
+    for n, (axis, sign, a, b) in enumerate(faces):
+        corners = []
+        for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
+            p = np.zeros(3)
+            p[axis] = sign * half[axis]
+            p[a] = sa * half[a]
+            p[b] = sb * half[b]
+            corners.append(p)
+        corners = np.array(corners)
+        normal = np.zeros(3)
+        normal[axis] = sign
+        world = corners + origin
+        if axis == 2:  # top/bottom: (x, y)
+            uv = world[:, [0, 1]]
+        else:  # sides: horizontal axis then z (up)
+            horizontal = 1 if axis == 0 else 0
+            uv = np.stack([world[:, horizontal], world[:, 2]], axis=1)
+        verts.append(corners)
+        norms.append(np.repeat(normal[None], 4, axis=0))
+        uvs.append(uv / TEXTURE_TILE_M)
+        tris.append(np.array([[0, 1, 2], [0, 2, 3]]) + 4 * n)
+    return (
+        np.concatenate(verts).astype(np.float32),
+        np.concatenate(tris).astype(np.uint32),
+        np.concatenate(norms).astype(np.float32),
+        np.concatenate(uvs).astype(np.float32),
+    )
+
+
+def textured_box_shape(half_size, material, uv_origin=(0.0, 0.0, 0.0)):
+    """A RenderShapeTriangleMesh box (SAPIEN axes) whose texture is laid out in world metres."""
+    import sapien
+
+    v, t, n, uv = box_mesh(half_size, uv_origin)
+    return sapien.render.RenderShapeTriangleMesh(v, t, n, uv, material)
+
+
+class Materials:
+    """Render materials shared by every scene of the process (textures upload once)."""
+
+    def __init__(self) -> None:
+        import sapien
+
+        R = sapien.render
+        self.brick = R.RenderMaterial(base_color=[1, 1, 1, 1], roughness=0.9)
+        self.brick.base_color_texture = R.RenderTexture2D(brick_texture(), "R8G8B8A8Unorm", srgb=True)
+        self.floor = R.RenderMaterial(base_color=[1, 1, 1, 1], roughness=0.8)
+        self.floor.base_color_texture = R.RenderTexture2D(floor_texture(), "R8G8B8A8Unorm", srgb=True)
+        self.wall = R.RenderMaterial(base_color=[0.72, 0.78, 0.86, 1], roughness=0.9)
+        self.dynamic = R.RenderMaterial(base_color=[0.95, 0.55, 0.1, 1], roughness=0.6)
+        self.goal = R.RenderMaterial(base_color=[0.1, 0.85, 0.2, 1], roughness=0.5)
+        self.goal.emission = [0.05, 0.4, 0.1, 1]
+        self.agent = R.RenderMaterial(base_color=[0.2, 0.35, 0.9, 1], roughness=0.5)
+        self.rail = R.RenderMaterial(base_color=[0.3, 0.3, 0.32, 1], roughness=0.4, metallic=0.6)
+
+
+@functools.lru_cache(maxsize=1)
+def get_materials() -> Materials:
+    get_renderer()
+    return Materials()
+
+
+# ---- the scene ------------------------------------------------------------------------------------
+
+GOAL_POST_RADIUS = 0.04
+GOAL_POST_HEIGHT = 1.0
+GOAL_SPHERE_RADIUS = 0.09
+
+
+def _entity(scene, name: str, pose, render_shapes=(), physx=None):
+    import sapien
+
+    e = sapien.Entity()
+    e.name = name
+    if render_shapes:
+        body = sapien.render.RenderBodyComponent()
+        for s in render_shapes:
+            body.attach(s)
+        e.add_component(body)
+    if physx is not None:
+        e.add_component(physx)
+    e.set_pose(pose)
+    scene.add_entity(e)
+    return e
+
+
+def _static_box(scene, name, centre_sapien, half_size, material, physx_material, textured=True):
+    import sapien
+
+    shape = (
+        textured_box_shape(half_size, material, centre_sapien)
+        if textured
+        else sapien.render.RenderShapeBox(half_size, material)
+    )
+    body = sapien.physx.PhysxRigidStaticComponent()
+    body.attach(sapien.physx.PhysxCollisionShapeBox(half_size=list(half_size), material=physx_material))
+    return _entity(scene, name, sapien.Pose(list(centre_sapien)), [shape], body)
+
+
+class GoinavScene:
+    """The SAPIEN scene of one job (physical boxes, walls, floor, goal marker, lights).
+
+    ``job`` must already be validated (``goinav_sim.jobs.validate_job``). The agent and cameras are
+    added by their own modules (``goinav_sim.agent``, ``goinav_sim.camera``).
+    """
+
+    def __init__(self, job: Mapping, render: RenderConfig | None = None) -> None:
+        import sapien
+
+        from goinav_sim.curtain import Curtain
+
+        self.render_config = render or RenderConfig()
+        get_renderer()  # keeps the Vulkan engine alive across scenes
+        mats = get_materials()
+        self.scene = sapien.Scene([sapien.physx.PhysxCpuSystem(), sapien.render.RenderSystem()])
+        self.scene.set_timestep(1.0 / C.SIM_HZ)
+        self.scene.set_ambient_light([0.45, 0.45, 0.45])
+        shadows = self.render_config.shadows
+        self.scene.add_directional_light(
+            [0.3, 0.6, -1.0],
+            [0.75, 0.73, 0.7],
+            shadow=shadows,
+            position=[0, 0, 3],
+            shadow_scale=6.0,
+            shadow_map_size=1024,
+        )
+        self.scene.add_directional_light([-0.4, -0.2, -0.6], [0.25, 0.25, 0.28])
+        self.wall_material = self.scene.create_physical_material(0.4, 0.4, 0.0)
+        self.curtain_material = self.scene.create_physical_material(0.02, 0.02, 0.0)
+        self._build_room(mats)
+        self.curtains: list[Curtain] = []
+        self.dynamic: list[tuple[object, dict]] = []
+        self.rigid_entities = []
+        for i, box in enumerate(job["physical_boxes"]):
+            self._build_box(i, box, mats)
+        self.goal_entity = self._build_goal(
+            float(job["goal_x"]), float(job["goal_z"]), float(job["success_radius"]), mats
+        )
+        self.set_block_time(0.0)
+
+    # -- building
+
+    def _build_room(self, mats: Materials) -> None:
+        import sapien
+
+        h = C.ROOM_HALF + C.WALL_THICKNESS
+        floor = textured_box_shape([h, h, 0.005], mats.floor, [0.0, 0.0, -0.005])
+        _entity(self.scene, "floor", sapien.Pose([0, 0, -0.005]), [floor])
+        t, H, R = C.WALL_THICKNESS, C.WALL_HEIGHT, C.ROOM_HALF
+        walls = {
+            "wall_+x": ([R + t / 2, 0, H / 2], [t / 2, R + t, H / 2]),
+            "wall_-x": ([-R - t / 2, 0, H / 2], [t / 2, R + t, H / 2]),
+            "wall_+z": ([0, R + t / 2, H / 2], [R + t, t / 2, H / 2]),
+            "wall_-z": ([0, -R - t / 2, H / 2], [R + t, t / 2, H / 2]),
+        }
+        self.walls = [
+            _static_box(self.scene, name, c, hs, mats.wall, self.wall_material, textured=False)
+            for name, (c, hs) in walls.items()
+        ]
+
+    def _build_box(self, i: int, box: Mapping, mats: Materials) -> None:
+        import sapien
+
+        from goinav_sim.curtain import Curtain
+
+        kind = box["kind"]
+        half = [box["size_x"] / 2, box["size_z"] / 2, box["height"] / 2]  # SAPIEN (x, y=z_c, z=up)
+        centre = [box["cx"], box["cz"], box["height"] / 2]
+        if kind == "rigid":
+            self.rigid_entities.append(
+                _static_box(self.scene, f"box{i}_rigid", centre, half, mats.brick, self.wall_material)
+            )
+        elif kind == "deformable":
+            self.curtains.append(
+                Curtain(self.scene, box, mats, self.curtain_material, name=f"box{i}_curtain")
+            )
+        elif kind == "dynamic":
+            body = sapien.physx.PhysxRigidDynamicComponent()
+            body.kinematic = True
+            body.attach(sapien.physx.PhysxCollisionShapeBox(half_size=half, material=self.wall_material))
+            shape = sapien.render.RenderShapeBox(half, mats.dynamic)
+            e = _entity(self.scene, f"box{i}_dynamic", sapien.Pose(centre), [shape], body)
+            self.dynamic.append((e, dict(box)))
+        else:  # validate_job rules this out; keep a clear message for hand-made jobs
+            raise ValueError(f"unknown box kind {kind!r}")
+
+    def _build_goal(self, gx: float, gz: float, radius: float, mats: Materials):
+        import sapien
+
+        R = sapien.render
+        up = sapien.Pose(q=_Q_X_TO_Z)
+        disc = R.RenderShapeCylinder(radius, 0.002, mats.goal)
+        disc.local_pose = sapien.Pose([0, 0, 0.003]) * up
+        post = R.RenderShapeCylinder(GOAL_POST_RADIUS, GOAL_POST_HEIGHT / 2, mats.goal)
+        post.local_pose = sapien.Pose([0, 0, GOAL_POST_HEIGHT / 2]) * up
+        ball = R.RenderShapeSphere(GOAL_SPHERE_RADIUS, mats.goal)
+        ball.local_pose = sapien.Pose([0, 0, GOAL_POST_HEIGHT])
+        return _entity(self.scene, "goal_marker", sapien.Pose([gx, gz, 0.0]), [disc, post, ball])
+
+    # -- time
+
+    def set_block_time(self, t: float) -> None:
+        """Place every dynamic obstacle at (fractional) action block ``t`` (A.1.2).
+
+        Its centre is ``cx(t) = cx0 + dynamic_obstacle_x(t) - dynamic_obstacle_x(0)`` with the paper's
+        formula evaluated at the fractional block: at integer t the obstacle is exactly where the paper
+        puts it at block t, and within a block it moves smoothly along the same sine. The kinematic
+        target is set for the coming physics frame, so a body in its way is pushed.
+        """
+        import sapien
+
+        for entity, box in self.dynamic:
+            x = box["cx"] + dynamic_obstacle_x_continuous(t) - dynamic_obstacle_x_continuous(0.0)
+            pose = sapien.Pose([x, box["cz"], box["height"] / 2])
+            body = entity.find_component_by_type(sapien.physx.PhysxRigidDynamicComponent)
+            if t == 0.0:
+                entity.set_pose(pose)
+            body.kinematic_target = pose
+
+    def dynamic_positions(self) -> list[tuple[float, float]]:
+        """Current (x, z) centres of the dynamic obstacles (contract frame)."""
+        return [(float(e.pose.p[0]), float(e.pose.p[1])) for e, _ in self.dynamic]
+
+    def rigid_bodies(self) -> Iterable:
+        return [*self.walls, *self.rigid_entities]
+
+
+def dynamic_obstacle_x_continuous(t: float) -> float:
+    """:func:`goinav_sim.constants.dynamic_obstacle_x` at a fractional block time (equal at integers)."""
+    return C.DYNAMIC_OBSTACLE_AMPLITUDE * math.sin(2.0 * math.pi * t / C.DYNAMIC_OBSTACLE_PERIOD_BLOCKS)
+
+
+# Rotations (w, x, y, z). SAPIEN cylinders lie along their local x; this turns local x to +z (up).
+_Q_X_TO_Z = [math.sqrt(0.5), 0.0, -math.sqrt(0.5), 0.0]
