@@ -1,0 +1,490 @@
+"""Typed configuration of GeoMamba-WM, its baselines and every ablation of the paper's tables.
+
+One dataclass per part; ``GeoMambaConfig`` nests them. Presets: ``paper`` (the paper's values, cited by
+section), ``cpu`` (reduced for the 2-core machines) and ``tiny`` (unit tests). Overrides use dotted keys,
+``apply_overrides(cfg, ["corrector.enabled=false", "fusion.kind=adaln"])``, parsed by the type of the
+field they replace. ``ABLATIONS`` maps each ablation row of the paper to the overrides that produce it.
+
+Field comments (``#:``) are the help text of ``--set`` keys; ``describe_fields()`` lists them.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+
+from goinav_sim import constants as C
+
+VISION_DIM = 384  # DINOv2 ViT-S/14 token width (A.2.3); fixed by the pretrained weights
+VISION_TOKENS = 256  # 224 / 14 = 16 -> 16 x 16 patch tokens
+
+
+@dataclass
+class VisionConfig:
+    """Frozen DINOv2 ViT-S/14 (3.1, A.2.3)."""
+
+    image_size: int = 224  #: encoder input side; 256 x 256 renders are resized to it (A.2.3)
+    resize: str = "bicubic"  #: resize filter 256 -> 224: "bicubic" or "bilinear" (antialiased)
+    patch_pool: int = (
+        1  #: average-pool the 16 x 16 patch grid by this factor (1 = off, 2 -> 64, 4 -> 16 tokens)
+    )
+    weights: str | None = (
+        None  #: checkpoint (.pth official / .safetensors official or HF); None = offline default
+    )
+
+
+@dataclass
+class GeometryConfig:
+    """Point-cloud geometry encoder and its autoencoder (3.2, A.2.2, A.2.3, A.5.2, A.5.3, A.5.5)."""
+
+    points: int = C.PRIOR_QUERY_POINTS  #: points per prior query (1024, A.2.2)
+    features: int = len(C.PRIOR_COLUMNS)  #: x, y, z, walkable, deformable
+    tokens: int = 16  #: learned queries -> Z_g tokens (3.2)
+    layers: int = 2  #: transformer layers over the points (A.2.3)
+    heads: int = 4  #: attention heads (A.2.3)
+    mlp_ratio: int = 4
+    decoder_queries: int = 100  #: autoencoder reconstruction points (A.2.2)
+    decoder_layers: int = 2  #: decoder layers (self-attn, cross-attn, FFN each)
+    lambda_walk: float = 0.1  #: BCE(walkable) weight (A.2.3)
+    lambda_deform: float = 0.01  #: BCE(deformable) weight (A.2.3)
+    pretrain_epochs: int = 20  #: autoencoder epochs (A.2.3)
+    pretrain_lr: float = 3e-4
+    pretrain_weight_decay: float = 1e-4
+    pretrain_batch: int = 64
+    frozen: bool = True  #: False = jointly trained, randomly initialised encoder (A.5.2)
+    input: str = "local"  #: "local" (1 m query), "full_world" (full map, world frame), "full_agent" (full map, agent-centred) (A.5.3)
+    deformable_label: bool = True  #: False zeroes the deformability column (A.5.5)
+    weights: str | None = None  #: stage-0 encoder checkpoint (.safetensors)
+
+
+@dataclass
+class CorrectorConfig:
+    """SSM geometry corrector (3.3, A.2.1, Table 2)."""
+
+    enabled: bool = True  #: False = no SSM, i.e. DINO-WM + Geometry (Table 2 "No SSM")
+    observation_only: bool = False  #: True = SSM without geometry input (Table 2 "Observation-Only SSM")
+    heads: int = 4
+    mlp_ratio: int = 4
+    dropout: float = 0.1
+    alpha_init: float = 0.1  #: initial value of the learned observation gate alpha (A.2.1)
+    gamma: float = 0.05  #: fixed correction bound, not learned (A.2.1)
+    reset_state: bool = False  #: re-initialise the hidden state at every step (A.8 reset-state ablation)
+
+
+@dataclass
+class FusionConfig:
+    """Latent fusion of visual and corrected geometry tokens (3.4, A.2.3, A.5.1)."""
+
+    kind: str = "cross_attention"  #: "cross_attention" (ours), "adaln" or "concat" (Table 12)
+    heads: int = 4
+    mlp_ratio: int = 4
+    dropout: float = 0.1
+
+
+@dataclass
+class PredictorConfig:
+    """Action-conditioned causal transformer predictor (3.1, A.2.3)."""
+
+    layers: int = 4
+    heads: int = 4
+    dim: int = 256  #: inner width; 384 -> 256 -> 384 (A.2.3)
+    mlp_ratio: int = 4
+    dropout: float = 0.1
+    window: int = (
+        3  #: frames of context (4-frame clips = 3 transitions, A.2.3); older frames drop out of the KV cache
+    )
+
+
+@dataclass
+class AuxConfig:
+    """Hidden-state auxiliary head (3.5, A.2.3, A.6)."""
+
+    enabled: bool = True  #: False = "SSM, No Aux Head" (Tables 2, 20)
+    coupled: bool = (
+        False  #: True = the encoded aux gradient also updates fusion and SSM (A.6.1 "Coupled Aux Heads")
+    )
+    hidden: int = 256
+    weight: float = 0.05  #: lambda_A on L_aux^pred (A.2.3)
+    coupled_weight: float = (
+        0.05  #: lambda_A1 on L_aux^enc into the fusion objective (A.6.1; value not given, = lambda_A)
+    )
+
+
+@dataclass
+class EMAConfig:
+    """EMA target copies (3.4, A.2.3)."""
+
+    fusion_rate: float = 0.999
+    hidden_rate: float = 0.999
+
+
+@dataclass
+class TargetConfig:
+    """World-model target (3.4, A.9)."""
+
+    corrected: bool = False  #: True = the EMA SSM corrects the target geometry (A.9 "Corrected Target")
+
+
+@dataclass
+class OdometryConfig:
+    """Odometry drift of the prior query position (A.5.4): p_bar = p + clip_r(delta_{t-1} + eps_t).
+
+    The prior is queried by the data loader (training) and the environment loop (inference), which call
+    ``geomamba.drift.drift_offsets`` with these values; the model core only sees the resulting points.
+    """
+
+    train_radius: float = 0.0  #: drift clip radius r in metres during training (0 = off; paper 0.1 and 0.4)
+    infer_radius: float = 0.0  #: drift clip radius r at inference (0 = off; paper 0.1 and 0.4)
+    sigma: float = 0.05  #: per-step Gaussian sd in metres (not given by the paper; our choice)
+
+
+@dataclass
+class TrainConfig:
+    """Two-stage curriculum (5.1, A.2.4, A.2.5) and its ablations (A.10)."""
+
+    curriculum: str = (
+        "two_stage"  #: "two_stage" (ours), "aligned_only", "direct_variational", "ladder" (A.10)
+    )
+    clip_frames: int = 4  #: frames per clip = 3 transitions (A.2.3)
+    batch_size: int = 64
+    stage1_epochs: int = 20
+    stage1_lr: float = 3e-4
+    stage2_epochs: int = 2
+    stage2_lr: float = 3e-5
+    weight_decay: float = 1e-4
+    variational_fraction: float = 0.1  #: share of inconsistent clips in the stage-2 cycle (90/10)
+    ladder: tuple[tuple[int, float], ...] = (
+        (5, 0.0),
+        (5, 0.1),
+        (5, 0.2),
+        (5, 0.3),
+    )  #: (epochs, variational share) of the from-scratch ladder (A.10)
+    teacher: bool = True  #: frozen stage-1 teacher in stage 2 (5.1)
+    lambda_e: float = 1.0
+    lambda_p: float = 1.0
+    lambda_h: float = 0.1
+    grad_clip: float = 1.0  #: max gradient norm (0 = off; not in the paper)
+    bf16: bool = False  #: autocast to bfloat16
+    seed: int = 0
+
+
+@dataclass
+class PlanningConfig:
+    """CEM planning protocol (3.6, A.2.6, A.2.7)."""
+
+    horizon: int = 8
+    candidates: int = 256
+    elites: int = 25
+    iterations: int = 5
+    init_std: float = 0.15
+    min_std: float = 0.01
+    max_action: float = C.MAX_ACTION
+    goal_fusion: str = "online"  #: "online" fusion module (A.2.6) or its "ema" copy for z_goal
+
+
+@dataclass
+class GeoMambaConfig:
+    """The whole model and its training; ``dim`` is the latent width (384 = DINOv2-S; smaller only in tiny)."""
+
+    name: str = "paper"
+    model: str = "geomamba"  #: "geomamba" or "dino_wm" (RGB-only patch-token baseline, A.3.3)
+    dim: int = VISION_DIM
+    vision: VisionConfig = field(default_factory=VisionConfig)
+    geometry: GeometryConfig = field(default_factory=GeometryConfig)
+    corrector: CorrectorConfig = field(default_factory=CorrectorConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    predictor: PredictorConfig = field(default_factory=PredictorConfig)
+    aux: AuxConfig = field(default_factory=AuxConfig)
+    ema: EMAConfig = field(default_factory=EMAConfig)
+    target: TargetConfig = field(default_factory=TargetConfig)
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    planning: PlanningConfig = field(default_factory=PlanningConfig)
+
+    @property
+    def visual_tokens(self) -> int:
+        return VISION_TOKENS // (self.vision.patch_pool**2)
+
+    def validate(self) -> GeoMambaConfig:
+        """Raise ValueError on inconsistent settings; returns self."""
+        choices = {
+            "model": (self.model, ("geomamba", "dino_wm")),
+            "fusion.kind": (self.fusion.kind, ("cross_attention", "adaln", "concat")),
+            "geometry.input": (self.geometry.input, ("local", "full_world", "full_agent")),
+            "train.curriculum": (
+                self.train.curriculum,
+                ("two_stage", "aligned_only", "direct_variational", "ladder"),
+            ),
+            "vision.resize": (self.vision.resize, ("bicubic", "bilinear")),
+            "planning.goal_fusion": (self.planning.goal_fusion, ("online", "ema")),
+        }
+        for key, (value, allowed) in choices.items():
+            if value not in allowed:
+                raise ValueError(f"{key}={value!r}: expected one of {', '.join(allowed)}")
+        if 16 % self.vision.patch_pool:
+            raise ValueError(f"vision.patch_pool={self.vision.patch_pool} must divide the 16 x 16 patch grid")
+        for key, width, heads in (
+            ("dim", self.dim, self.fusion.heads),
+            ("predictor.dim", self.predictor.dim, self.predictor.heads),
+        ):
+            if width % heads:
+                raise ValueError(f"{key}={width} is not divisible by {heads} heads")
+        if self.target.corrected and not self.corrector.enabled:
+            raise ValueError("target.corrected needs corrector.enabled (the EMA SSM corrects the target)")
+        if self.aux.enabled and not self.corrector.enabled:
+            raise ValueError("aux.enabled needs corrector.enabled (the aux target is the SSM hidden state)")
+        if self.predictor.window < 1 or self.train.clip_frames < 2:
+            raise ValueError("predictor.window must be >= 1 and train.clip_frames >= 2")
+        return self
+
+    def stages(self) -> list[dict]:
+        """The curriculum as phases ``{"name", "epochs", "lr", "variational_fraction", "teacher"}`` (5.1, A.10)."""
+        t = self.train
+        if t.curriculum == "two_stage":
+            return [
+                {
+                    "name": "aligned",
+                    "epochs": t.stage1_epochs,
+                    "lr": t.stage1_lr,
+                    "variational_fraction": 0.0,
+                    "teacher": False,
+                },
+                {
+                    "name": "variational",
+                    "epochs": t.stage2_epochs,
+                    "lr": t.stage2_lr,
+                    "variational_fraction": t.variational_fraction,
+                    "teacher": t.teacher,
+                },
+            ]
+        if t.curriculum == "aligned_only":
+            return [
+                {
+                    "name": "aligned",
+                    "epochs": t.stage1_epochs,
+                    "lr": t.stage1_lr,
+                    "variational_fraction": 0.0,
+                    "teacher": False,
+                }
+            ]
+        if t.curriculum == "direct_variational":
+            # A.10: trained on the inconsistent benchmark data directly, from scratch, with the stage-1 budget.
+            return [
+                {
+                    "name": "variational",
+                    "epochs": t.stage1_epochs,
+                    "lr": t.stage1_lr,
+                    "variational_fraction": 1.0,
+                    "teacher": False,
+                }
+            ]
+        return [
+            {
+                "name": f"ladder{i}",
+                "epochs": e,
+                "lr": t.stage1_lr,
+                "variational_fraction": frac,
+                "teacher": False,
+            }
+            for i, (e, frac) in enumerate(t.ladder)
+        ]
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> GeoMambaConfig:
+        """Rebuild a config from ``to_dict`` output; unknown keys raise (a config.json from a newer build)."""
+        return _from_dict(cls, data).validate()
+
+
+def _from_dict(cls, data: dict):
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(f"unknown config keys for {cls.__name__}: {sorted(unknown)}")
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        value = data[f.name]
+        if dataclasses.is_dataclass(hints[f.name]):
+            value = _from_dict(hints[f.name], value)
+        elif f.name == "ladder":
+            value = tuple(tuple(x) for x in value)
+        kwargs[f.name] = value
+    return cls(**kwargs)
+
+
+def paper() -> GeoMambaConfig:
+    """The paper's configuration (A.2.1-A.2.6)."""
+    return GeoMambaConfig().validate()
+
+
+def cpu() -> GeoMambaConfig:
+    """Reduced schedule for the 2-core CPU machines.
+
+    What it reduces, and why: the patch grid is pooled 4 x 4 -> 16 visual tokens (fusion and the
+    corrector's cross-attention cost scale with the token count); batch 32; stage 1 runs 6 epochs and
+    stage 2 one; the geometry autoencoder is pretrained for 5 epochs. Widths, depths, heads and every
+    loss weight stay at the paper's values, so checkpoints keep the paper's shapes.
+    """
+    cfg = paper()
+    cfg.name = "cpu"
+    cfg.vision.patch_pool = 4
+    cfg.geometry.pretrain_epochs = 5
+    cfg.train.batch_size = 32
+    cfg.train.stage1_epochs = 6
+    cfg.train.stage2_epochs = 1
+    cfg.train.ladder = ((2, 0.0), (1, 0.1), (1, 0.2), (1, 0.3))
+    return cfg.validate()
+
+
+def tiny() -> GeoMambaConfig:
+    """Unit-test size: narrow widths, 16 visual tokens, 64 prior points, one epoch per stage."""
+    cfg = paper()
+    cfg.name = "tiny"
+    cfg.dim = 32
+    cfg.vision.patch_pool = 4
+    cfg.geometry.points = 64
+    cfg.geometry.tokens = 4
+    cfg.geometry.layers = 1
+    cfg.geometry.decoder_queries = 16
+    cfg.geometry.decoder_layers = 1
+    cfg.geometry.pretrain_epochs = 1
+    cfg.geometry.pretrain_batch = 8
+    cfg.predictor.layers = 2
+    cfg.predictor.dim = 32
+    cfg.aux.hidden = 32
+    cfg.train.batch_size = 8
+    cfg.train.stage1_epochs = 1
+    cfg.train.stage2_epochs = 1
+    cfg.train.ladder = ((1, 0.0), (1, 0.3))
+    cfg.planning.candidates = 16
+    cfg.planning.elites = 4
+    cfg.planning.iterations = 2
+    return cfg.validate()
+
+
+PRESETS: dict[str, typing.Callable[[], GeoMambaConfig]] = {"paper": paper, "cpu": cpu, "tiny": tiny}
+
+# Each ablation row of the paper's tables as overrides on top of a preset.
+ABLATIONS: dict[str, list[str]] = {
+    "no_ssm": ["corrector.enabled=false", "aux.enabled=false"],  # Table 2 "No SSM" = DINO-WM + Geometry
+    "ssm_no_aux": ["aux.enabled=false"],  # Table 2, Table 20 "No Aux Heads"
+    "coupled_aux": ["aux.coupled=true"],  # Table 20
+    "observation_only_ssm": ["corrector.observation_only=true", "aux.enabled=false"],  # Table 2
+    "fusion_adaln": ["fusion.kind=adaln"],  # Table 12
+    "fusion_concat": ["fusion.kind=concat"],  # Table 12
+    "joint_geometry_encoder": [
+        "geometry.frozen=false",
+        "corrector.enabled=false",
+        "aux.enabled=false",
+    ],  # Table 14
+    "geometry_full_world": ["geometry.input=full_world"],  # Table 16
+    "geometry_full_agent": ["geometry.input=full_agent"],  # Table 16
+    "no_deformability_label": ["geometry.deformable_label=false"],  # Table 18
+    "noisy_inference_0.1": ["odometry.infer_radius=0.1"],  # Table 17
+    "noisy_train_inference_0.1": ["odometry.train_radius=0.1", "odometry.infer_radius=0.1"],
+    "noisy_inference_0.4": ["odometry.infer_radius=0.4"],
+    "noisy_train_inference_0.4": ["odometry.train_radius=0.4", "odometry.infer_radius=0.4"],
+    "corrected_target": ["target.corrected=true"],  # Table 28
+    "aligned_only": ["train.curriculum=aligned_only"],  # Table 29
+    "direct_variational": ["train.curriculum=direct_variational"],
+    "from_scratch_curriculum": ["train.curriculum=ladder"],
+    "reset_state_ssm": ["corrector.reset_state=true"],  # Table 25 (planning-time)
+    "dino_wm": ["model=dino_wm", "corrector.enabled=false", "aux.enabled=false"],  # Table 1, A.3.3
+}
+
+
+def preset(name: str, overrides: typing.Sequence[str] = (), ablation: str | None = None) -> GeoMambaConfig:
+    """A preset by name with an optional named ablation and ``key=value`` overrides applied in order."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}: expected one of {', '.join(PRESETS)}")
+    cfg = PRESETS[name]()
+    if ablation is not None:
+        if ablation not in ABLATIONS:
+            raise ValueError(f"unknown ablation {ablation!r}: expected one of {', '.join(ABLATIONS)}")
+        cfg = apply_overrides(cfg, ABLATIONS[ablation])
+    return apply_overrides(cfg, overrides)
+
+
+def _parse_value(raw: str, hint, key: str):
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType) and type(None) in args:
+        if raw.strip().lower() in ("none", "null", ""):
+            return None
+        (hint,) = [a for a in args if a is not type(None)]
+    if hint is bool:
+        low = raw.strip().lower()
+        if low in ("1", "true", "yes", "on"):
+            return True
+        if low in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"{key}: {raw!r} is not a boolean")
+    if hint is int:
+        return int(raw)
+    if hint is float:
+        return float(raw)
+    if hint is str:
+        return raw
+    try:
+        value = ast.literal_eval(raw)
+    except (ValueError, SyntaxError) as exc:
+        raise ValueError(f"{key}: cannot parse {raw!r}") from exc
+    return tuple(tuple(v) if isinstance(v, list | tuple) else v for v in value)
+
+
+def apply_overrides(cfg: GeoMambaConfig, overrides: typing.Sequence[str]) -> GeoMambaConfig:
+    """Return a copy of ``cfg`` with dotted ``key=value`` overrides applied, then validated.
+
+    Values are parsed by the type of the field: booleans accept true/false/1/0/yes/no, optional fields
+    accept none. An unknown key or an unparsable value raises ValueError naming it.
+    """
+    cfg = GeoMambaConfig.from_dict(cfg.to_dict())  # a deep copy: the caller's config stays untouched
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"override {item!r} is not key=value")
+        key, raw = item.split("=", 1)
+        key = key.strip()
+        parts = key.split(".")
+        target = cfg
+        for p in parts[:-1]:
+            if not dataclasses.is_dataclass(target) or p not in {f.name for f in dataclasses.fields(target)}:
+                raise ValueError(f"unknown config key {key!r}")
+            target = getattr(target, p)
+        if not dataclasses.is_dataclass(target) or parts[-1] not in {
+            f.name for f in dataclasses.fields(target)
+        }:
+            raise ValueError(f"unknown config key {key!r}")
+        hint = typing.get_type_hints(type(target))[parts[-1]]
+        if dataclasses.is_dataclass(hint):
+            raise ValueError(f"{key!r} is a section; set one of its fields")
+        setattr(target, parts[-1], _parse_value(raw, hint, key))
+    return cfg.validate()
+
+
+def describe_fields(cls=GeoMambaConfig, prefix: str = "") -> dict[str, str]:
+    """Dotted key -> help text, read from the ``#:`` comments of this module (for ``--set`` help)."""
+    import inspect
+    import re
+
+    src = inspect.getsource(cls)
+    docs = dict(re.findall(r"^\s+(\w+):[^=\n]+=.*?#:\s*(.+)$", src, flags=re.M))
+    out: dict[str, str] = {}
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if dataclasses.is_dataclass(hints[f.name]):
+            out.update(describe_fields(hints[f.name], prefix + f.name + "."))
+        else:
+            out[prefix + f.name] = docs.get(f.name, "")
+    return out

@@ -1,0 +1,174 @@
+"""Point-cloud geometry encoder E_G and its autoencoder (paper 3.2, A.2.2, A.2.3, A.5.3, A.5.5).
+
+E_G: the prior query (B, P, 5) = 1024 points (x, y, z, walkable, deformable) is embedded point-wise
+(a two-layer MLP; coordinates carry position, so no positional encoding), passed through two
+transformer layers (four heads, width 384), then 16 learned queries cross-attend to the point tokens
+(the final multi-head cross-attention layer) and a LayerNorm gives Z_g (B, 16, 384).
+
+D_G: 100 learned queries self-attend, then cross-attend to the 16 tokens (one such layer per decoder
+layer), and a linear head gives 100 points (x, y, z, walkable logit, deformable logit).
+
+Loss (A.2.2): symmetric Chamfer distance (mean squared nearest-neighbour distance both ways) on
+x, y, z, plus 0.1 BCE(walkable) + 0.01 BCE(deformable), where each BCE compares the labels of the
+Chamfer nearest-neighbour pairs in both directions (each predicted point against its nearest input
+point's label, each input point's label against its nearest predicted point's logit).
+
+``deformable_label=False`` (A.5.5) zeroes the deformability column before encoding. Inputs other than
+the 1 m local query (A.5.3, ``geometry.input``) change only what the data side feeds in;
+``full_map_input`` builds them from a full static map.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from geomamba.layers import CrossAttentionBlock, FeedForward, MultiHeadAttention, SelfAttentionBlock
+
+
+class GeometryEncoder(nn.Module):
+    def __init__(
+        self,
+        dim: int = 384,
+        tokens: int = 16,
+        layers: int = 2,
+        heads: int = 4,
+        mlp_ratio: int = 4,
+        features: int = 5,
+        deformable_label: bool = True,
+    ) -> None:
+        super().__init__()
+        self.features = features
+        self.deformable_label = deformable_label
+        self.embed = nn.Sequential(nn.Linear(features, dim), nn.GELU(), nn.Linear(dim, dim))
+        self.layers = nn.ModuleList(SelfAttentionBlock(dim, heads, mlp_ratio, 0.0) for _ in range(layers))
+        self.queries = nn.Parameter(torch.randn(tokens, dim) * 0.02)
+        self.pool = CrossAttentionBlock(dim, heads, mlp_ratio, 0.0)
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        """points (..., P, 5) -> Z_g (..., K, d); leading dims are flattened and restored."""
+        if points.shape[-1] != self.features:
+            raise ValueError(f"prior points must have {self.features} columns, got {tuple(points.shape)}")
+        lead = points.shape[:-2]
+        x = points.reshape(-1, *points.shape[-2:]).float()
+        if not self.deformable_label:
+            x = torch.cat([x[..., :4], torch.zeros_like(x[..., 4:])], -1)
+        h = self.embed(x)
+        for layer in self.layers:
+            h = layer(h)
+        z = self.pool(self.queries.expand(h.shape[0], -1, -1), h)
+        z = self.norm(z)
+        return z.reshape(*lead, *z.shape[-2:])
+
+
+class _DecoderLayer(nn.Module):
+    def __init__(self, dim: int, heads: int, mlp_ratio: int) -> None:
+        super().__init__()
+        self.self_block = SelfAttentionBlock(dim, heads, mlp_ratio, 0.0)
+        self.norm_q = nn.LayerNorm(dim)
+        self.norm_kv = nn.LayerNorm(dim)
+        self.cross = MultiHeadAttention(dim, heads)
+        self.norm_ff = nn.LayerNorm(dim)
+        self.ff = FeedForward(dim, mlp_ratio, 0.0)
+
+    def forward(self, q: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        q = self.self_block(q)
+        q = q + self.cross(self.norm_q(q), self.norm_kv(z))
+        return q + self.ff(self.norm_ff(q))
+
+
+class PointDecoder(nn.Module):
+    def __init__(
+        self, dim: int = 384, queries: int = 100, layers: int = 2, heads: int = 4, mlp_ratio: int = 4
+    ) -> None:
+        super().__init__()
+        self.queries = nn.Parameter(torch.randn(queries, dim) * 0.02)
+        self.layers = nn.ModuleList(_DecoderLayer(dim, heads, mlp_ratio) for _ in range(layers))
+        self.norm = nn.LayerNorm(dim)
+        self.head = nn.Linear(dim, 5)
+
+    def forward(self, z_g: torch.Tensor) -> torch.Tensor:
+        """Z_g (B, K, d) -> (B, Q, 5): x, y, z, walkable logit, deformable logit."""
+        q = self.queries.expand(z_g.shape[0], -1, -1)
+        for layer in self.layers:
+            q = layer(q, z_g)
+        return self.head(self.norm(q))
+
+
+def reconstruction_loss(
+    pred: torch.Tensor, target: torch.Tensor, lambda_walk: float = 0.1, lambda_deform: float = 0.01
+) -> dict[str, torch.Tensor]:
+    """Chamfer + lambda_walk BCE(walkable) + lambda_deform BCE(deformable) on Chamfer neighbours (A.2.2).
+
+    pred (B, Q, 5) with logits in columns 3, 4; target (B, P, 5) with 0/1 labels in columns 3, 4.
+    """
+    d = torch.cdist(pred[..., :3].float(), target[..., :3].float()) ** 2  # (B, Q, P)
+    d_pt, nn_pt = d.min(dim=2)  # each predicted point -> nearest input
+    d_tp, nn_tp = d.min(dim=1)  # each input point -> nearest prediction
+    chamfer = d_pt.mean() + d_tp.mean()
+    labels_for_pred = torch.gather(target[..., 3:5], 1, nn_pt.unsqueeze(-1).expand(-1, -1, 2))
+    logits_for_target = torch.gather(pred[..., 3:5], 1, nn_tp.unsqueeze(-1).expand(-1, -1, 2))
+    bce = 0.5 * (
+        F.binary_cross_entropy_with_logits(pred[..., 3:5], labels_for_pred.float(), reduction="none").mean(
+            (0, 1)
+        )
+        + F.binary_cross_entropy_with_logits(
+            logits_for_target, target[..., 3:5].float(), reduction="none"
+        ).mean((0, 1))
+    )
+    total = chamfer + lambda_walk * bce[0] + lambda_deform * bce[1]
+    return {"loss": total, "chamfer": chamfer, "bce_walk": bce[0], "bce_deform": bce[1]}
+
+
+class PointAutoencoder(nn.Module):
+    """E_G + D_G for stage 0. After pretraining the decoder is dropped and ``encoder`` frozen."""
+
+    def __init__(self, cfg) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = GeometryEncoder(
+            cfg.dim,
+            cfg.geometry.tokens,
+            cfg.geometry.layers,
+            cfg.geometry.heads,
+            cfg.geometry.mlp_ratio,
+            cfg.geometry.features,
+            cfg.geometry.deformable_label,
+        )
+        self.decoder = PointDecoder(
+            cfg.dim,
+            cfg.geometry.decoder_queries,
+            cfg.geometry.decoder_layers,
+            cfg.geometry.heads,
+            cfg.geometry.mlp_ratio,
+        )
+
+    def forward(self, points: torch.Tensor) -> dict[str, torch.Tensor]:
+        target = points.float()
+        if not self.encoder.deformable_label:
+            target = torch.cat([target[..., :4], torch.zeros_like(target[..., 4:])], -1)
+        pred = self.decoder(self.encoder(points))
+        out = reconstruction_loss(
+            pred, target, self.cfg.geometry.lambda_walk, self.cfg.geometry.lambda_deform
+        )
+        out["pred"] = pred
+        return out
+
+
+def full_map_input(
+    map_points: np.ndarray, position: np.ndarray, frame: str, n_points: int, rng: np.random.Generator
+) -> np.ndarray:
+    """Full-map geometry input of the A.5.3 ablation: ``n_points`` sampled from the whole static map
+    (M, 5), either in the world frame (``full_world``) or translated so the agent position (x, z) is
+    the origin (``full_agent``). The local 1 m query stays the simulator's (goinav_sim)."""
+    if frame not in ("full_world", "full_agent"):
+        raise ValueError(f"frame must be full_world or full_agent, got {frame!r}")
+    idx = rng.choice(map_points.shape[0], size=n_points, replace=map_points.shape[0] < n_points)
+    pts = np.array(map_points[idx], dtype=np.float32)
+    if frame == "full_agent":
+        pts[:, 0] -= position[0]
+        pts[:, 2] -= position[1]
+    return pts
