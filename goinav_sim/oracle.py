@@ -420,7 +420,8 @@ class WaypointFollower:
     """Closed-loop follower of world-frame keypoints (A.1.5).
 
     Each call drops the keypoints already reached (within ``tolerance``) and returns the displacement
-    to the next one, shortened to ``max_step`` (0.4 m). It never aims past a keypoint, so the executed
+    to the next one, split into equal steps of at most ``max_step`` (0.4 m) that end on it (the same
+    number of blocks as full steps, without a last sliver). It never aims past a keypoint, so the executed
     path does not cut the corners the keypoints keep clear of; from wherever the body actually is after
     a block, it re-aims, so tracking errors do not accumulate.
     """
@@ -452,5 +453,7 @@ class WaypointFollower:
         d = np.array([wx - position[0], wz - position[1]], dtype=np.float64)
         n = float(np.hypot(*d))
         if n > self.max_step:
-            d *= self.max_step / n
+            # Equal steps that land on the keypoint: as few blocks as full 0.4 m steps would take, and
+            # no sliver left short of the keypoint that would be skipped (cutting its corner).
+            d *= 1.0 / math.ceil(n / self.max_step - 1e-9)
         return d

@@ -19,16 +19,20 @@ Detours plan with :mod:`goinav_sim.oracle` on the job's physical geometry (rigid
 deformable curtain block; see the oracle's module docstring) and follow the keypoints with
 :class:`~goinav_sim.oracle.WaypointFollower`. They are done once the goal keypoint is reached.
 
-Contact probes. Phase 1 pushes along a fixed direction u until the agent is past the primary barrier
-(its centre beyond the barrier's far face by the agent radius) or has been stalled for
-``PROBE_STALL_BLOCKS`` blocks (moved less than ``PROBE_STALL_EPS`` while pushing); phase 2 then heads
-straight for the goal. The direct probe's u points from the start to the goal (which the layout rule
-makes cross the barrier). An oblique probe aims at the point where its body centre would touch the
-barrier's near face, ``PROBE_OBLIQUE_DEG`` = 30 degrees off the barrier normal toward -x (``probe_left``)
-or +x (``probe_right``), pulled inside the barrier's extent by ``PROBE_END_MARGIN`` so the body meets
-the barrier rather than its end (the angle shrinks when the barrier is too narrow for 30 degrees).
-In rigid scenes the probe pushes into the barrier (and may slide along it, as physics allows) and
-stops once stalled; in deformable scenes it passes through the curtain and continues to the goal.
+Contact probes. The direct probe (``probe``) pushes from the start along the fixed start-goal direction
+u, which the layout rule makes cross the barrier. An oblique probe first walks to a staging point and
+pushes from there along u at ``PROBE_OBLIQUE_DEG`` = 30 degrees off the barrier normal, heading toward
+-x (``probe_left``) or +x (``probe_right``); the line of u meets the barrier's centre line at X, the
+point where the direct line crosses it pulled at least ``PROBE_END_MARGIN`` (one agent radius) inside
+the barrier's ends so the whole body meets the barrier and not an end, and the staging point is
+``PROBE_STAGE_DISTANCE`` = 0.8 m back from X along u. The push goes on until the agent is past the
+primary barrier (its centre beyond the far face by the agent radius) or has been stalled for
+``PROBE_STALL_BLOCKS`` = 4 consecutive blocks (a block is blocked when it advances less than
+``PROBE_BLOCKED_FRACTION`` = half of the commanded push along u; sliding along a face counts as
+blocked), at most ``PROBE_MAX_PUSH_BLOCKS`` pushes; once past, the probe heads straight for the goal.
+In rigid scenes it pushes into the barrier (sliding along it as the simulator's frictionless-looking
+contact allows; an oblique push may slide off the end and then go on to the goal) and stops once
+stalled; in deformable scenes it passes through the curtain, slowed, and continues to the goal.
 
 Dynamic-obstacle scenes: the oracle has no space-time planning (A.1.7), so every policy ignores the
 moving obstacle: detours plan on the static geometry and follow their keypoints, probes push as
@@ -66,8 +70,9 @@ PAPER_POLICIES = {
 }
 POLICY_SALT = 0x9011C7
 PROBE_OBLIQUE_DEG = 30.0
-PROBE_END_MARGIN = 0.10  # m inside the barrier end: the whole body front meets the barrier
-PROBE_STALL_EPS = 0.02  # m per block: less than this while pushing counts as stalled
+PROBE_END_MARGIN = C.AGENT_RADIUS  # the centre crosses the barrier line this far inside its end
+PROBE_STAGE_DISTANCE = 0.8  # m from the staging point to the barrier line, along the push
+PROBE_BLOCKED_FRACTION = 0.5  # a push that advances less than this share of its length along u is blocked
 PROBE_STALL_BLOCKS = 4
 PROBE_MAX_PUSH_BLOCKS = 30  # phase 1 never outlasts half the episode budget
 FOLLOW_TOLERANCE = 0.03
@@ -114,20 +119,38 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / n if n > 0 else np.array([0.0, 1.0])
 
 
-def probe_direction(job: dict, approach: str) -> np.ndarray:
-    """Unit push direction of the contact probe: "direct", "left" or "right" (see the module docstring)."""
+def _crossing(job: dict) -> np.ndarray:
+    """X: where the direct start-goal line meets the barrier's centre line, clamped inside its ends."""
     start = np.array([job["start_x"], job["start_z"]], dtype=np.float64)
     goal = np.array([job["goal_x"], job["goal_z"]], dtype=np.float64)
-    if approach == "direct":
-        return _unit(goal - start)
     b = job["physical_boxes"][0]
-    near_z = b["cz"] - math.copysign(b["size_z"] / 2.0 + C.AGENT_RADIUS, b["cz"] - start[1])
-    sign = -1.0 if approach == "left" else 1.0
-    x = start[0] + sign * math.tan(math.radians(PROBE_OBLIQUE_DEG)) * abs(near_z - start[1])
+    t = (b["cz"] - start[1]) / (goal[1] - start[1]) if goal[1] != start[1] else 0.0
+    x = start[0] + t * (goal[0] - start[0])
     lo = b["cx"] - b["size_x"] / 2.0 + PROBE_END_MARGIN
     hi = b["cx"] + b["size_x"] / 2.0 - PROBE_END_MARGIN
     x = min(max(x, lo), hi) if lo <= hi else b["cx"]
-    return _unit(np.array([x, near_z]) - start)
+    return np.array([x, b["cz"]], dtype=np.float64)
+
+
+def probe_direction(job: dict, approach: str) -> np.ndarray:
+    """Unit push direction of the contact probe: "direct", "left" or "right" (see the module docstring)."""
+    if approach == "direct":
+        start = np.array([job["start_x"], job["start_z"]], dtype=np.float64)
+        goal = np.array([job["goal_x"], job["goal_z"]], dtype=np.float64)
+        return _unit(goal - start)
+    if approach not in ("left", "right"):
+        raise ValueError(f"approach must be 'direct', 'left' or 'right', got {approach!r}")
+    angle = math.radians(PROBE_OBLIQUE_DEG) * (-1.0 if approach == "left" else 1.0)
+    toward_goal = 1.0 if job["goal_z"] >= job["physical_boxes"][0]["cz"] else -1.0
+    return np.array([math.sin(angle), toward_goal * math.cos(angle)], dtype=np.float64)
+
+
+def probe_staging_point(job: dict, approach: str) -> tuple[float, float] | None:
+    """Where an oblique probe starts its push (None for the direct probe, which pushes from the start)."""
+    if approach == "direct":
+        return None
+    p = _crossing(job) - PROBE_STAGE_DISTANCE * probe_direction(job, approach)
+    return (float(p[0]), float(p[1]))
 
 
 class ProbePolicy(Policy):
@@ -143,10 +166,11 @@ class ProbePolicy(Policy):
         # Past the barrier: the body centre beyond its far face by the agent radius.
         self._far = float(b["cz"] + side * (b["size_z"] / 2.0 + C.AGENT_RADIUS))
         self._side = side
-        self.phase = "push"
+        stage = probe_staging_point(job, approach)
+        self._stage = None if stage is None else WaypointFollower([stage], tolerance=FOLLOW_TOLERANCE)
+        self.phase = "push" if stage is None else "stage"
         self.stalled = 0
         self.push_blocks = 0
-        self.contact_suspected = False  # set when a push was stopped short
         self._last: tuple[float, float] | None = None
         self._last_cmd = 0.0
         self._final = WaypointFollower([self.goal], tolerance=FOLLOW_TOLERANCE)
@@ -156,12 +180,18 @@ class ProbePolicy(Policy):
         pos = (float(position_xz[0]), float(position_xz[1]))
         if self._done:
             return np.zeros(2)
+        if self.phase == "stage":
+            a = self._stage.act(pos)
+            if not self._stage.done:
+                return a
+            self.phase = "push"
         if self.phase == "push":
             if self._last is not None and self._last_cmd > 0.1:
-                moved = math.hypot(pos[0] - self._last[0], pos[1] - self._last[1])
-                if moved < 0.5 * self._last_cmd:
-                    self.contact_suspected = True
-                self.stalled = self.stalled + 1 if moved < PROBE_STALL_EPS else 0
+                # Progress along the push, not distance: sliding along a face is still being blocked.
+                progress = (pos[0] - self._last[0]) * self.direction[0] + (
+                    pos[1] - self._last[1]
+                ) * self.direction[1]
+                self.stalled = self.stalled + 1 if progress < PROBE_BLOCKED_FRACTION * self._last_cmd else 0
             if (pos[1] - self._far) * self._side >= 0.0:
                 self.phase = "goal"
             elif self.stalled >= PROBE_STALL_BLOCKS or self.push_blocks >= PROBE_MAX_PUSH_BLOCKS:
