@@ -1,0 +1,116 @@
+"""Benchmark: the fast batched CEM planner against the naive reference (paper A.2.6, A.2.7).
+
+Both plan the same solve (same seed, same random-init paper-shape predictor, fp32) at a preset
+(default ``paper``: 256 candidates, 25 elites, 5 rounds, horizon 8). Timed is the planner alone on
+latents that are already encoded (the vision and geometry encoders cost the same in both paths, once
+per solve in the fast one); GFLOPs come from ``torch.utils.flop_counter.FlopCounterMode``.
+
+    .venv/bin/python bench/cem.py --json
+    {"naive_ms": ..., "fast_ms": ..., "speedup": ..., "naive_gflops": ..., "fast_gflops": ...,
+     "flops_ratio": ..., "same_actions": true, "predictor": "geomamba" | "stand-in", ...}
+
+The predictor is ``geomamba``'s (through ``eval.wm_adapter.geomamba_predictor``) when it can be
+built, else :class:`eval.wm_adapter.StandInPredictor` of the same shape (A.2.3); the line says which.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch  # noqa: E402
+from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
+
+from eval.cem import get_preset, seed_generator, solve, solve_naive  # noqa: E402
+from eval.wm_adapter import PredictorPlanningModel, StandInPredictor  # noqa: E402
+
+
+def build_predictor(seed: int = 0) -> tuple[torch.nn.Module, str]:
+    """The paper-shape predictor, random init: geomamba's if available, else the stand-in."""
+    try:
+        from eval.wm_adapter import geomamba_predictor
+
+        return geomamba_predictor(seed=seed), "geomamba"
+    except ImportError:
+        torch.manual_seed(seed)
+        return StandInPredictor(), "stand-in"
+
+
+def _gflops(fn) -> float:
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops() / 1e9
+
+
+def run(preset: str = "paper", envs: int = 1, repeats: int = 3, seed: int = 42) -> dict:
+    pred, which = build_predictor()
+    model = PredictorPlanningModel(pred)
+    cfg = get_preset(preset)
+    g = torch.Generator().manual_seed(seed)
+    obs = list(torch.randn(envs, 384, generator=g))
+    goals = list(torch.randn(envs, 384, generator=g))
+
+    def gens():
+        return [seed_generator(seed, "bench", e) for e in range(envs)]
+
+    def fast():
+        return solve(model, cfg, obs, goals, gens())
+
+    def naive():
+        return solve_naive(model, cfg, obs, goals, gens())
+
+    fast()  # warm-up (allocator, kernels)
+    fast_times, naive_times = [], []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        res_fast = fast()
+        fast_times.append(time.perf_counter() - t)
+    for _ in range(max(1, repeats // 2)):
+        t = time.perf_counter()
+        res_naive = naive()
+        naive_times.append(time.perf_counter() - t)
+    fast_ms = statistics.median(fast_times) * 1e3
+    naive_ms = statistics.median(naive_times) * 1e3
+    fast_gf, naive_gf = _gflops(fast), _gflops(naive)
+    return {
+        "naive_ms": round(naive_ms, 1),
+        "fast_ms": round(fast_ms, 1),
+        "speedup": round(naive_ms / fast_ms, 2),
+        "naive_gflops": round(naive_gf, 2),
+        "fast_gflops": round(fast_gf, 2),
+        "flops_ratio": round(naive_gf / fast_gf, 2),
+        "same_actions": bool(torch.equal(res_fast.plan, res_naive.plan)),
+        "predictor": which,
+        "preset": preset,
+        "n_envs": envs,
+        "threads": torch.get_num_threads(),
+        "device": "cpu",
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON line")
+    ap.add_argument("--preset", default="paper", help="planner preset: paper, cpu or tiny")
+    ap.add_argument("--envs", type=int, default=1, help="environments planned in one batch")
+    ap.add_argument("--repeats", type=int, default=3, help="timed fast solves (naive: half, at least one)")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out = run(args.preset, args.envs, args.repeats)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for k, v in out.items():
+            print(f"{k:>14}: {v}")
+
+
+if __name__ == "__main__":
+    main()

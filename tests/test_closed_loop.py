@@ -1,0 +1,275 @@
+"""Closed-loop evaluation runner (CONTRACTS.md "Rollouts and results"; paper A.1.6, A.1.7, A.2.7):
+the rollouts file's columns and types, resume (skips done work, identical bytes), the reference
+policies, batching over environments, and the oracle end to end in the SAPIEN environment."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from eval.cem import PointMassModel, get_preset
+from eval.closed_loop import (
+    SIDE_CAR,
+    OraclePolicy,
+    PlannerPolicy,
+    RandomPolicy,
+    ReferencePolicyFactory,
+    evaluate,
+)
+from goinav_sim import constants as C
+from goinav_sim.jobs import make_job
+
+torch.set_num_threads(1)
+
+JOBS = [
+    make_job(1, "aligned-canonical"),
+    make_job(2, "aligned-matched_static_obstacle"),
+    make_job(3, "aligned-canonical"),
+]
+
+
+class ToyEnv:
+    """A point mass with the GoinavEnv API: the action is the displacement (projected onto the disk);
+    a move ending within the agent radius of a rigid physical box or beyond the walls is cancelled
+    (collided). Observations are blank images and priors."""
+
+    def __init__(self, fail_on_reset: int | None = None):
+        self.fail_on_reset = fail_on_reset
+        self.resets = 0
+
+    def _obs(self):
+        return {
+            "rgb": np.zeros((C.IMAGE_SIZE, C.IMAGE_SIZE, 3), np.uint8),
+            "prior": np.zeros((C.PRIOR_QUERY_POINTS, 5), np.float32),
+            "goal_rgb": np.zeros((C.IMAGE_SIZE, C.IMAGE_SIZE, 3), np.uint8),
+        }
+
+    def _info(self, collided=False, clipped=False):
+        return {
+            "position": tuple(self.pos),
+            "goal": tuple(self.goal),
+            "block": self.block,
+            "collided": collided,
+            "clipped": clipped,
+        }
+
+    def reset(self, *, seed=None, options=None):
+        self.resets += 1
+        if self.fail_on_reset is not None and self.resets >= self.fail_on_reset:
+            raise KeyboardInterrupt("simulated interruption")
+        job = options["job"]
+        self.job = job
+        self.pos = np.array([job["start_x"], job["start_z"]], dtype=np.float64)
+        self.goal = np.array([job["goal_x"], job["goal_z"]], dtype=np.float64)
+        self.block = 0
+        return self._obs(), self._info()
+
+    def _blocked(self, p):
+        if np.abs(p).max() > C.ROOM_HALF - C.AGENT_RADIUS:
+            return True
+        for b in self.job["physical_boxes"]:
+            if b["kind"] != "rigid":
+                continue
+            dx = max(abs(p[0] - b["cx"]) - b["size_x"] / 2, 0.0)
+            dz = max(abs(p[1] - b["cz"]) - b["size_z"] / 2, 0.0)
+            if math.hypot(dx, dz) < C.AGENT_RADIUS:
+                return True
+        return False
+
+    def step(self, action):
+        a = np.asarray(action, dtype=np.float64)
+        n = float(np.hypot(*a))
+        clipped = n > C.MAX_ACTION
+        if clipped:
+            a = a * (C.MAX_ACTION / n)
+        nxt = self.pos + a
+        collided = self._blocked(nxt)
+        if not collided:
+            self.pos = nxt
+        self.block += 1
+        terminated = bool(np.hypot(*(self.pos - self.goal)) <= self.job["success_radius"])
+        truncated = self.block >= self.job["max_blocks"]
+        return self._obs(), float(terminated), terminated, truncated, self._info(collided, clipped)
+
+
+class PointMassPlanning(PointMassModel):
+    """The analytic model as a closed-loop planning model: latent = measured position."""
+
+    def observation_item(self, key, obs, info):
+        return tuple(info["position"])
+
+    def goal_item(self, key, job, obs, info):
+        return tuple(info["goal"])
+
+
+def zero_clock() -> float:
+    return 0.0
+
+
+def _run(tmp_path, name, policy="oracle", jobs=JOBS, seeds=(42, 43), **kw):
+    return evaluate(
+        jobs,
+        list(seeds),
+        ReferencePolicyFactory(policy),
+        tmp_path / name,
+        env_factory=ToyEnv,
+        progress=False,
+        **kw,
+    )
+
+
+def test_rollouts_contract_types_and_order(tmp_path):
+    res = _run(tmp_path, "oracle", clock=zero_clock)
+    t = pq.read_table(tmp_path / "oracle" / "rollouts.parquet")
+    s = t.schema
+    assert str(s.field("job_id").type) == "string"
+    assert str(s.field("seed").type) == "int64"
+    assert str(s.field("positions").type) == "list<element: list<element: double>>"
+    assert str(s.field("success").type) == "bool"
+    assert str(s.field("collided").type) == "list<element: bool>"
+    assert str(s.field("policy_ms").type) == "list<element: double>"
+    rows = t.to_pylist()
+    # Suite order, then seed order.
+    assert [(r["job_id"], r["seed"]) for r in rows] == [(j["job_id"], s) for j in JOBS for s in (42, 43)]
+    for r, (j, _) in zip(rows, [(j, s) for j in JOBS for s in (42, 43)], strict=True):
+        assert r["positions"][0] == [j["start_x"], j["start_z"]]
+        assert all(len(p) == 2 for p in r["positions"])
+        assert r["blocks"] == len(r["positions"]) - 1 == len(r["collided"]) == len(r["sim_ms"])
+        steps = np.diff(np.asarray(r["positions"]), axis=0)
+        assert (np.hypot(steps[:, 0], steps[:, 1]) <= C.MAX_ACTION + 1e-9).all()
+        # The oracle reaches the goal; the rollout stops at the first successful block.
+        assert r["success"]
+        d = np.hypot(*(np.asarray(r["positions"]) - [j["goal_x"], j["goal_z"]]).T)
+        assert d[-1] <= j["success_radius"] and (d[:-1] > j["success_radius"]).all()
+    assert res.sr == 100.0
+    run = json.loads((tmp_path / "oracle" / "run.json").read_text())
+    assert run["name"] == "oracle" and run["seeds"] == [42, 43] and run["policy"] == "oracle"
+    assert set(run["costs"]) >= {"params_loaded", "latency_ms_median", "latency_ms_p95", "gflops_per_action",
+                                 "model_evals_per_action", "peak_mem_mb"}  # fmt: skip
+    assert run["summary"]["rollouts"] == 6
+    assert not (tmp_path / "oracle" / SIDE_CAR).exists()
+
+
+def test_resume_skips_done_work_and_gives_identical_bytes(tmp_path):
+    _run(tmp_path, "full", clock=zero_clock)
+    full = (tmp_path / "full" / "rollouts.parquet").read_bytes()
+    # An interruption after two rollouts (the third reset raises), then a resume.
+    with pytest.raises(KeyboardInterrupt):
+        evaluate(JOBS, [42, 43], ReferencePolicyFactory("oracle"), tmp_path / "cut",
+                 env_factory=lambda: ToyEnv(fail_on_reset=3), progress=False, clock=zero_clock)  # fmt: skip
+    assert len((tmp_path / "cut" / SIDE_CAR).read_text().splitlines()) == 2
+    with pytest.raises(FileExistsError):
+        _run(tmp_path, "cut", clock=zero_clock)
+    res = _run(tmp_path, "cut", clock=zero_clock, resume=True)
+    assert (res.skipped, res.ran) == (2, 4)
+    assert (tmp_path / "cut" / "rollouts.parquet").read_bytes() == full
+    # Resuming a finished run does nothing and rewrites the same bytes.
+    again = _run(tmp_path, "cut", clock=zero_clock, resume=True)
+    assert (again.skipped, again.ran) == (6, 0)
+    assert (tmp_path / "cut" / "rollouts.parquet").read_bytes() == full
+    # A resume must not mix runs: another seed list is refused.
+    with pytest.raises(ValueError, match="seeds"):
+        _run(tmp_path, "cut", seeds=(42,), resume=True)
+
+
+def test_limit_then_resume_completes(tmp_path):
+    a = _run(tmp_path, "lim", limit=1, clock=zero_clock)
+    assert a.ran == 2
+    b = _run(tmp_path, "lim", resume=True, clock=zero_clock)
+    assert (b.skipped, b.ran) == (2, 4)
+    _run(tmp_path, "ref", clock=zero_clock)
+    assert (tmp_path / "lim" / "rollouts.parquet").read_bytes() == (
+        tmp_path / "ref" / "rollouts.parquet"
+    ).read_bytes()
+
+
+def test_random_policy_seeded_and_in_disk(tmp_path):
+    a = _run(tmp_path, "r1", policy="random", jobs=JOBS[:2], clock=zero_clock)
+    b = _run(tmp_path, "r2", policy="random", jobs=JOBS[:2], clock=zero_clock)
+    assert [r["positions"] for r in a.rows] == [r["positions"] for r in b.rows]
+    assert a.rows[0]["positions"] != a.rows[1]["positions"]  # seeds 42 and 43 differ
+    pol = RandomPolicy()
+    pol.begin(("j", 1), {}, {}, {})
+    acts = pol.act([("j", 1)] * 1, [{}], [{}])
+    for _ in range(200):
+        acts = np.vstack([acts, pol.act([("j", 1)], [{}], [{}])])
+    assert (np.hypot(acts[:, 0], acts[:, 1]) <= C.MAX_ACTION).all()
+    assert np.hypot(acts[:, 0], acts[:, 1]).max() > 0.35  # covers the disk, not a smaller one
+
+
+def test_planner_policy_batched_equals_sequential(tmp_path):
+    cfg = get_preset("tiny")
+
+    def run(name, batch):
+        return evaluate(JOBS, [42], policy=PlannerPolicy(PointMassPlanning(), cfg), out_dir=tmp_path / name,
+                        env_factory=ToyEnv, batch_envs=batch, progress=False, clock=zero_clock)  # fmt: skip
+
+    seq, bat = run("seq", 1), run("bat", 3)
+    assert [r["positions"] for r in seq.rows] == [r["positions"] for r in bat.rows]
+    costs = seq.run["costs"]
+    assert costs["model_evals_per_action"] == cfg.model_evals_per_action
+    assert costs["latency_samples"] > 0
+    assert seq.run["planner"]["num_candidates"] == cfg.num_candidates
+
+
+def test_oracle_curtain_passable():
+    """The evaluation oracle goes through the deformable curtain (the scorer's geodesic treats it as
+    free), so its route is shorter than the blocked detour of the data-collection policy."""
+    from goinav_sim.oracle import plan_route, route_length
+
+    job = make_job(5, "deformable")
+    pol = OraclePolicy()
+    key = (job["job_id"], 42)
+    pol.begin(key, job, {}, {})
+    start = (job["start_x"], job["start_z"])
+    a = pol.act([key], [{}], [{"position": start, "block": 0}])[0]
+    open_len = route_length(plan_route(job, "shortest", blocking=("rigid",)))
+    blocked_len = route_length(plan_route(job, "shortest"))
+    assert open_len < blocked_len
+    goal = np.array([job["goal_x"], job["goal_z"]]) - start
+    assert np.dot(a, goal) / (np.linalg.norm(a) * np.linalg.norm(goal)) > 0.99  # straight at the goal
+
+
+# --------------------------------------------------------------------------- the SAPIEN environment
+
+
+@pytest.fixture(scope="module")
+def sim_env():
+    env_mod = pytest.importorskip("goinav_sim.env")
+    try:
+        env = env_mod.GoinavEnv()
+    except RuntimeError as exc:  # no Vulkan device
+        pytest.skip(f"SAPIEN cannot render here: {exc}")
+    yield env
+    env.close()
+
+
+@pytest.mark.slow  # the process's first SAPIEN render (shader compilation on lavapipe) takes 5-45 s
+def test_oracle_in_sapien_scores(tmp_path, sim_env):
+    """Oracle on two aligned jobs and a deformable one in the real simulator: every rollout succeeds,
+    and the scorer accepts the files and agrees."""
+    import polars as pl
+
+    from eval.score import score_directory
+    from goinav_data.suite import SUITE_SCHEMA, job_row, write_parquet_atomic
+    from goinav_sim.jobs import job_condition
+
+    jobs = [
+        make_job(11, "aligned-canonical"),
+        make_job(12, "aligned-matched_shuffled_barrier"),
+        make_job(13, "deformable"),
+    ]
+    rows = [job_row(j, job_condition(j), j["job_id"], C.MAX_BLOCKS, C.SUCCESS_RADIUS) for j in jobs]
+    suite = tmp_path / "suite.parquet"
+    write_parquet_atomic(pl.DataFrame(rows, schema=SUITE_SCHEMA, orient="row"), suite)
+    res = evaluate(suite, [42], ReferencePolicyFactory("oracle"), tmp_path / "results" / "oracle",
+                   env_factory=lambda: sim_env, progress=False)  # fmt: skip
+    assert res.sr == 100.0
+    report = score_directory(tmp_path / "results")
+    (run,) = report.runs
+    assert run.per_rollout["success"].to_list() == [True, True, True]
