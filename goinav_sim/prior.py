@@ -25,7 +25,8 @@ The prior (:func:`build_prior`)
        ``d = 1`` for kind ``deformable`` and 0 for ``rigid`` (and for ``dynamic``, which never
        belongs in a map but is treated as rigid if it is there).
 
-    The empty room has 230,400 points; a canonical map (one barrier 1.0-1.3 m wide) about 237,000.
+    The empty room has 230,400 points; a canonical map (one barrier 1.0-1.3 m wide) 237,200 to
+    239,144 (238,172 for a 1.15 m barrier).
 
 The local query (:meth:`PriorQuery.query`)
     The ball is a 3D sphere of radius :data:`~goinav_sim.constants.PRIOR_QUERY_RADIUS` = 1 m centred
@@ -43,8 +44,8 @@ The local query (:meth:`PriorQuery.query`)
        the prior's density needs) and moves to the largest ``v_k`` (smallest k) whose voxel count is
        still >= 1024, stepping one rung at a time (up while the next larger voxel still gives >= 1024,
        else down until the count reaches 1024). Each occupied voxel keeps one original point, its
-       earliest row (on the cell-centred surface grids that is a regular pattern). If even the finest rung gives fewer than
-       1024 voxels (duplicate points), every candidate is its own voxel. Of the M >= 1024 kept
+       earliest row (on the cell-centred surface grids that is a regular pattern). If even the
+       finest rung gives fewer than 1024 voxels (duplicate points), every candidate is its own voxel. Of the M >= 1024 kept
        points, in row order, those at positions ``(i * M) // 1024``, i = 0..1023, are returned
        (evenly spaced: drops are spread over every surface). Points are original points, so labels
        stay exactly 0 or 1.
@@ -55,7 +56,8 @@ The local query (:meth:`PriorQuery.query`)
     off the surfaces, fractional labels) and its ``voxel_down_sample_and_trace`` takes about 5 ms for
     5,000 points. The grid is open3d's (``tests/test_prior.py`` checks the partition against
     ``voxel_down_sample_and_trace``). Output rows are float32 ``(x - x_t, y, z - z_t, w, d)`` in the
-    world's axes. Cost: about 1 ms per query on one core (see the tests' printout).
+    world's axes. Cost: about 2 ms per query on the project's shared 2-core machine (median; the
+    tests print it), half of it the two radius searches.
 
 :meth:`PriorQuery.from_boxes` is the fast constructor (cached per map): the room's floor and walls
 and their KD-tree are built once per process and only the boxes get a small tree per map; its queries
