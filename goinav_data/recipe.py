@@ -148,7 +148,7 @@ class MixSpec:
 class FormatSpec:
     """How episodes are stored (FACTS.md: image chunks uncompressed or small keep clip reads fast)."""
 
-    image_encoding: str = "png"
+    image_encoding: str = "raw"
     png_compress_level: int = 1
     chunk_size: int = 262144
     chunk_compression: str = "none"
@@ -361,7 +361,7 @@ def parse_recipe(data: dict[str, Any], origin: str = "<recipe>") -> Recipe:
 
     fr = r.sub("format")
     fmt = FormatSpec(
-        image_encoding=fr.get("image_encoding", str, "png"),
+        image_encoding=fr.get("image_encoding", str, "raw"),
         png_compress_level=fr.get("png_compress_level", int, 1),
         chunk_size=_positive(fr, "chunk_size", fr.get("chunk_size", int, 262144)),
         chunk_compression=fr.get("chunk_compression", str, "none"),
