@@ -78,6 +78,7 @@ OCCLUSION_TINT = (1.00, 0.96, 0.90)
 DISTORTION_STRENGTH_RANGE = (0.03, 0.12)  # |s|
 
 _KIND_INDEX = {kind: i for i, kind in enumerate(NOISES)}
+_FLOAT_FIELDS = ("sigma", "aspect", "angle_deg", "opacity", "center_x", "center_y", "feather", "strength")
 _U8_SCALE = np.float32(255.0)
 
 
@@ -89,7 +90,8 @@ class CorruptionParams:
     Fields: ``kind`` (``gaussian``, ``occlusion`` or ``distortion``); ``seed`` (gaussian: seeds each
     frame's noise; occlusion: seeds the texture; distortion: 0); ``sigma``; ``aspect``, ``angle_deg``,
     ``opacity``, ``center_x`` and ``center_y`` (fractions of width and height), ``feather``;
-    ``strength`` (the signed s: > 0 pincushion, < 0 barrel).
+    ``strength`` (the signed s: > 0 pincushion, < 0 barrel). ``dataclasses.asdict(p)`` and
+    ``CorruptionParams(**d)`` round-trip it (for episode metadata).
     """
 
     kind: str
@@ -106,21 +108,30 @@ class CorruptionParams:
     def __post_init__(self) -> None:
         if self.kind not in _KIND_INDEX:
             raise ValueError(f"unknown corruption {self.kind!r} (expected one of {NOISES})")
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed < 2**63:
-            raise ValueError(f"seed must be an int in [0, 2**63), got {self.seed!r}")
-        values = (self.sigma, self.aspect, self.angle_deg, self.opacity)
-        values += (self.center_x, self.center_y, self.feather, self.strength)
-        if not all(math.isfinite(v) for v in values):
-            raise ValueError(f"non-finite corruption parameter in {self!r}")
+        seed = self.seed
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or not 0 <= seed < 2**63:
+            raise ValueError(f"seed must be an int in [0, 2**63), got {seed!r}")
+        # Normalise numpy scalars (parameters read back from Parquet or JSON) to Python numbers, so
+        # equal parameters compare and hash equal whatever they were stored as.
+        object.__setattr__(self, "seed", int(seed))
+        for name in _FLOAT_FIELDS:
+            try:
+                value = float(getattr(self, name))
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"{name} must be a number, got {getattr(self, name)!r}") from exc
+            if not math.isfinite(value):
+                raise ValueError(f"non-finite corruption parameter {name} in {self!r}")
+            object.__setattr__(self, name, value)
         if self.sigma < 0:
             raise ValueError("sigma must be >= 0")
         if self.kind == "occlusion" and not (
             self.aspect >= 1 and 0 < self.feather <= 1 and 0 <= self.opacity <= 1
         ):
             raise ValueError(f"occlusion needs aspect >= 1, feather in (0, 1], opacity in [0, 1]: {self!r}")
-        if self.kind == "distortion" and abs(self.strength) >= 0.5:
-            # beyond 0.5 the inverse map folds over (r(1 - s r^2) stops increasing inside the frame)
-            raise ValueError(f"|strength| must be < 0.5, got {self.strength}")
+        if self.kind == "distortion" and not -0.5 < self.strength < 1.0 / 6.0:
+            # From s = 1/6 the inverse map r (1 - s r^2) stops increasing before the corners (r^2 = 2)
+            # and the image folds over; the paper's |s| <= 0.12 stays well inside.
+            raise ValueError(f"strength must lie in (-0.5, 1/6), got {self.strength}")
 
 
 def _check_index(name: str, value: int) -> int:

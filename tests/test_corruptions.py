@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import subprocess
@@ -92,11 +93,24 @@ def test_bad_sampling_arguments(args):
         sample_corruption(*args)
 
 
+def test_params_round_trip_through_stored_types():
+    for kind in KINDS:
+        p = sample_corruption(kind, 42, 7)
+        d = dataclasses.asdict(p)
+        stored = {
+            k: (np.int64(v) if k == "seed" else np.float32(v) if k == "opacity" else v) for k, v in d.items()
+        }
+        stored["sigma"] = np.float64(d["sigma"])
+        q = CorruptionParams(**{**stored, "opacity": d["opacity"]})
+        assert q == p and hash(q) == hash(p) and type(q.seed) is int
+        assert type(CorruptionParams(**stored).opacity) is float
+
+
 def test_bad_params_and_frames():
     with pytest.raises(ValueError):
         CorruptionParams("blur")
     with pytest.raises(ValueError):
-        CorruptionParams("distortion", strength=0.6)
+        CorruptionParams("distortion", strength=0.17)
     with pytest.raises(ValueError):
         CorruptionParams("gaussian", sigma=float("nan"))
     p = sample_corruption("gaussian", 1, 1)
