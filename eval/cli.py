@@ -1,5 +1,60 @@
-"""Command-line verbs of `eval` (a typer sub-app composed by `goinav_cli`)."""
+"""Command-line verbs of `eval` (a typer sub-app composed by `goinav_cli`).
+
+Each verb is a thin wrapper over a library function; heavy imports stay inside the functions so
+``goinav --help`` stays fast.
+"""
+
+from pathlib import Path
 
 import typer
 
 app = typer.Typer(no_args_is_help=True)
+
+
+@app.command("score")
+def score(
+    directory: Path = typer.Argument(
+        ...,
+        help="A results directory (every folder below it holding run.json is a run) or one run folder.",
+        show_default=False,
+    ),
+    suite: Path | None = typer.Option(
+        None,
+        "--suite",
+        help="The suite.parquet to score against; default: run.json's 'suite' (file) or 'dataset' "
+        "(root holding suite.parquet). Its sha256 must equal run.json's suite_sha256.",
+    ),
+    as_json: bool = typer.Option(
+        False, "--json", help="Print the CONTRACTS.md score JSON on stdout and nothing else there."
+    ),
+    by: str | None = typer.Option(
+        None,
+        "--by",
+        help="'condition': also break the scores down over the aligned variants and the 47 "
+        "inconsistent conditions (scores.md, scores_by_condition.csv).",
+    ),
+    partial: bool = typer.Option(
+        False,
+        "--partial",
+        help="Accept runs that lack some suite jobs: score the jobs present and report coverage.",
+    ),
+    plots: bool = typer.Option(
+        False,
+        "--plots",
+        help="Also draw overhead path plots (one PNG per job, every run's paths) into DIR/plots with an index page.",
+    ),
+) -> None:
+    """Score stored rollouts: SR and SoftSPL per group, mean ± sd over seeds (paper A.1.7, CONTRACTS.md).
+
+    Writes DIR/scores.md, DIR/scores.csv and DIR/scores.json. Bad input (missing or mistyped columns,
+    NaN/inf or out-of-room positions, duplicate (job_id, seed), unknown job_id, suite hash mismatch,
+    different seed sets across jobs, missing run.json, missing suite jobs without --partial) prints
+    one line per problem on stderr, writes nothing and exits with code 2. A rollout starting in the
+    goal's cell (d0 = 0) scores SoftSPL 1 if it ends there and 0 otherwise; infinite distances are
+    null in JSON.
+    """
+    from eval.report import score_command
+
+    code = score_command(directory, suite=suite, as_json=as_json, by=by, partial=partial, plots=plots)
+    if code:
+        raise typer.Exit(code)
