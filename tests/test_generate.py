@@ -1,4 +1,5 @@
 """The work list (A.1.5), views and mixes (A.2.4), and `goinav generate`: atomic, resumable, deterministic."""
+# ruff: noqa: F811  (pytest fixtures imported from tests.data_factories are named as parameters)
 
 from __future__ import annotations
 
