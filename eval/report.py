@@ -167,11 +167,11 @@ def conditions_frame(report: ScoreReport) -> pl.DataFrame:
         "condition": pl.String,
         "group": pl.String,
         "factors": pl.Int64,
+        "jobs": pl.Int64,
         "sr": pl.Float64,
         "sr_std": pl.Float64,
         "softspl": pl.Float64,
         "softspl_std": pl.Float64,
-        "jobs": pl.Int64,
     }
     return pl.DataFrame(rows, schema=schema, orient="row")
 
