@@ -11,10 +11,12 @@ predicts patch tokens, A.3.3) the mask is frame-causal: a token sees every token
 frames; a learned spatial embedding tells tokens of one frame apart.
 
 Time enters only through rotary position embeddings over the frame index, so attention depends on
-frame offsets alone; ``window`` frames of context are kept (3 = the training clips' transitions), and
-the incremental API ``init_cache`` / ``step`` drops older frames. In eval mode ``step`` reproduces
-``forward`` exactly (to float rounding) for any sequence length, which is what the CEM planner relies
-on to roll out 256 candidates x 8 steps cheaply.
+frame offsets alone. Each layer attends over a band of ``window`` frames (3 = the training clips'
+transitions), so every attention offset stays inside the range seen in training however long a
+rollout gets; as in sliding-window attention, stacked layers still pass older context on through the
+cached keys and values. The incremental API ``init_cache`` / ``step`` keeps exactly that band, so in
+eval mode ``step`` reproduces ``forward`` (to float rounding) for any sequence length, which is what
+the CEM planner relies on to roll out 256 candidates x 8 steps cheaply.
 """
 
 from __future__ import annotations
@@ -266,8 +268,7 @@ class Predictor(nn.Module):
         a_hist = ctx_a.expand(bc, *ctx_a.shape[1:]) if ctx_a.shape[0] != bc else ctx_a
         for k in range(h):
             a_all = torch.cat([a_hist, actions[:, : k + 1]], 1)
-            lo = max(0, zs.shape[1] - self.window)
-            nxt = self(zs[:, lo:], a_all[:, lo:])[:, -1]
+            nxt = self(zs, a_all)[:, -1]  # the whole sequence again: O(T^2), the cache's reference
             preds.append(nxt)
             zs = torch.cat([zs, nxt.unsqueeze(1)], 1)
         return torch.stack(preds, 1)
