@@ -50,7 +50,9 @@ def test_v1_work_list_is_the_papers():
         per_layout = Counter((e.layout_id, POLICY_KIND[e.policy]) for e in eps if e.family == f)
         assert set(per_layout.values()) == {1} and len(per_layout) == 270
         probes = Counter(e.policy for e in eps if e.family == f and POLICY_KIND[e.policy] == "probe")
-        assert probes == ({"probe": 30, "probe_left": 30, "probe_right": 30} if f.endswith("deformable") else {"probe": 90})
+        assert probes == (
+            {"probe": 30, "probe_left": 30, "probe_right": 30} if f.endswith("deformable") else {"probe": 90}
+        )
         sides = Counter(e.policy for e in eps if e.family == f and POLICY_KIND[e.policy] == "detour")
         assert sides == {"shortest": 45, "alternate": 45}
     for e in eps:
@@ -106,7 +108,9 @@ def test_mixes_follow_a24():
     aligned = var["condition"].str.starts_with("aligned-")
     assert aligned.sum() == 0.9 * var.height  # exactly 90 % aligned
     inc = Counter(var.filter(~aligned)["condition"].to_list())
-    assert len(inc) == 47 and set(inc.values()) == {10}  # benchmark-matched: the suite weights conditions equally
+    assert len(inc) == 47 and set(inc.values()) == {
+        10
+    }  # benchmark-matched: the suite weights conditions equally
     vp = {v.view_id: v.policy for v in views}
     pol = Counter(vp[x] for x in var.filter(pl.col("condition") == "surprise_static_obstacle")["view_id"])
     assert max(pol.values()) - min(pol.values()) <= 1  # controllers round-robin
@@ -226,7 +230,12 @@ def test_mini_one_worker_equals_two_workers_killed_and_resumed(tmp_path):
     """Issue 3 "Done when": the mini recipe, 1 worker vs 2 workers killed midway and resumed."""
     recipe = str(ROOT / "datasets" / "goinav-mini.toml")
     one, two = tmp_path / "one", tmp_path / "two"
-    subprocess.run([*GOINAV, "generate", "-r", recipe, "-o", str(one), "--no-progress"], check=True, cwd=ROOT, timeout=1800)
+    subprocess.run(
+        [*GOINAV, "generate", "-r", recipe, "-o", str(one), "--no-progress"],
+        check=True,
+        cwd=ROOT,
+        timeout=1800,
+    )
     proc = subprocess.Popen([*GOINAV, "generate", "-r", recipe, "-o", str(two), "-w", "2", "--no-progress"], cwd=ROOT,
                             start_new_session=True)  # fmt: skip
     n_total = len(episode_specs(MINI))
