@@ -64,6 +64,10 @@ class ControllerConfig:
                 raise ValueError(f"{name} must be a positive finite number, got {getattr(self, name)}")
 
 
+ACTION_TOLERANCE = 1e-6
+"""Metres by which an action may exceed 0.4 m (float32 rounding) before it counts as clipped."""
+
+
 def clip_action(action) -> tuple[np.ndarray, bool]:
     """The action as float64 (2,), projected onto the 0.4 m disk, and whether it was clipped.
 
@@ -78,7 +82,8 @@ def clip_action(action) -> tuple[np.ndarray, bool]:
     if not np.all(np.isfinite(a)):
         raise ValueError(f"an action must be finite, got {a.tolist()}")
     n = math.hypot(a[0], a[1])
-    if n > C.MAX_ACTION:
+    # float32 inputs of norm 0.4 round to 0.4000000059...: within 1 um is not a clip
+    if n > C.MAX_ACTION + ACTION_TOLERANCE:
         return a * (C.MAX_ACTION / n), True
     return a, False
 
