@@ -182,6 +182,20 @@ def test_start_goal_free_and_goal_reachable_in_scene_and_map(name):
             assert astar(grid, start, goal) is not None, (name, lid, which)
 
 
+def test_start_and_goal_keep_the_clearance_over_many_layouts():
+    # Closed form over 500 layouts and every geometry (the A* check above covers routes on 30).
+    for lid in range(500):
+        for name in GEOMETRY_CONDITIONS[:-1]:
+            job = make_job(lid, name)
+            for b in job["physical_boxes"] + job["map_boxes"]:
+                hx = b["size_x"] / 2 + (C.DYNAMIC_OBSTACLE_AMPLITUDE if b["kind"] == "dynamic" else 0.0)
+                for px, pz in ((job["start_x"], job["start_z"]), (job["goal_x"], job["goal_z"])):
+                    d = math.hypot(
+                        max(abs(px - b["cx"]) - hx, 0.0), max(abs(pz - b["cz"]) - b["size_z"] / 2, 0.0)
+                    )
+                    assert d >= CLEAR, (name, lid, b)
+
+
 def test_default_job_is_the_canonical_job_of_layout_seed():
     assert default_job(5) == make_job(5, "aligned-canonical")
     assert default_job(5)["job_id"] == "L0005-aligned-canonical"

@@ -169,8 +169,9 @@ def test_side_routes_keep_the_clearance_and_go_round_their_end(name):
 
 
 def test_shortest_detour_is_close_to_the_continuous_optimum():
-    # Canonical scene: the continuous shortest path around an inflated end is start -> corner disk ->
-    # goal; the grid-compressed route may be a little longer (discretisation) but never shorter.
+    # Reference: the polygon start -> (end +- 0.23, -0.02) -> (end +- 0.23, +0.02) -> goal around the
+    # better end, which the continuous optimum (taut around the 0.23 m rounded end) matches to a few
+    # mm. The grid route (8-connected A*, 0.05 m cells, compressed) is 4-12 cm longer, never shorter.
     for lid in LAYOUTS:
         job = make_job(lid, "aligned-canonical")
         lay = sample_layout(lid)
@@ -178,16 +179,14 @@ def test_shortest_detour_is_close_to_the_continuous_optimum():
         best = math.inf
         for end in (lay.barrier_x - lay.barrier_width / 2, lay.barrier_x + lay.barrier_width / 2):
             side = -1 if end < lay.barrier_x else 1
-            # Two tangent lines to the corner disks (radius 0.23 around (end, +-0.02)) bound it below.
             cx = end + side * O.CLEARANCE
-            lower = (
+            ref = (
                 math.hypot(cx - lay.start_x, -0.02 - lay.start_z)
                 + 0.04
                 + math.hypot(lay.goal_x - cx, lay.goal_z - 0.02)
             )
-            best = min(best, lower)
-        assert length >= best - 0.02  # the polygonal bound through the disk's outer point is slightly loose
-        assert length <= best + 0.12
+            best = min(best, ref)
+        assert best - 0.01 <= length <= best + 0.12
 
 
 def test_astar_route_in_a_deformable_scene_treats_the_curtain_as_an_obstacle():

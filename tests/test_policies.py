@@ -4,7 +4,6 @@ Part 1 is pure geometry: the agent moves exactly by each action (detours), or mo
 would touch a rigid box (probes). Part 2 drives ``goinav_sim.env.GoinavEnv``.
 """
 
-import importlib.util
 import math
 
 import numpy as np
@@ -188,9 +187,6 @@ def test_oblique_probe_directions():
 
 # ---- part 2: the real simulator ------------------------------------------------------------------
 
-HAVE_ENV = importlib.util.find_spec("goinav_sim.env") is not None
-needs_env = pytest.mark.skipif(not HAVE_ENV, reason="goinav_sim.env is not there yet")
-
 
 def _env_rollout(env, job, name, seed=0):
     obs, info = env.reset(seed=seed, options={"job": job})
@@ -254,19 +250,19 @@ def _sim_checks(env, layouts, policies_per_layout=None):
 
 @pytest.fixture(scope="module")
 def env():
-    from goinav_sim.env import GoinavEnv
-
-    e = GoinavEnv()
+    env_mod = pytest.importorskip("goinav_sim.env")
+    try:
+        e = env_mod.GoinavEnv()
+    except RuntimeError as exc:  # no Vulkan device (make setup installs lavapipe)
+        pytest.skip(f"SAPIEN cannot render here: {exc}")
     yield e
     e.close()
 
 
-@needs_env
 def test_policies_in_the_simulator_fast(env):
     _sim_checks(env, range(3), policies_per_layout="rotating")
 
 
-@needs_env
 @pytest.mark.slow
 def test_policies_in_the_simulator_twenty_layouts(env):
     _sim_checks(env, LAYOUTS)
