@@ -16,6 +16,7 @@ def score(
     directory: Path = typer.Argument(
         ...,
         help="A results directory (every folder below it holding run.json is a run) or one run folder.",
+        metavar="DIR",
         show_default=False,
     ),
     suite: Path | None = typer.Option(
@@ -46,12 +47,11 @@ def score(
 ) -> None:
     """Score stored rollouts: SR and SoftSPL per group, mean ± sd over seeds (paper A.1.7, CONTRACTS.md).
 
-    Writes DIR/scores.md, DIR/scores.csv and DIR/scores.json. Bad input (missing or mistyped columns,
-    NaN/inf or out-of-room positions, duplicate (job_id, seed), unknown job_id, suite hash mismatch,
-    different seed sets across jobs, missing run.json, missing suite jobs without --partial) prints
-    one line per problem on stderr, writes nothing and exits with code 2. A rollout starting in the
-    goal's cell (d0 = 0) scores SoftSPL 1 if it ends there and 0 otherwise; infinite distances are
-    null in JSON.
+    Writes DIR/scores.md, DIR/scores.csv and DIR/scores.json (and scores_by_condition.csv, plots/).
+
+    Bad input (missing or mistyped columns, NaN/inf or out-of-room positions, duplicate (job_id, seed), unknown job_id, suite hash mismatch, different seed sets across jobs, missing run.json, missing suite jobs without --partial) prints one line per problem on stderr, writes nothing and exits with code 2.
+
+    A rollout that starts in the goal's cell (d0 = 0) scores SoftSPL 1 if it ends there, else 0; infinite geodesic distances are null in the JSON.
     """
     from eval.report import score_command
 

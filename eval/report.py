@@ -257,33 +257,42 @@ def write_outputs(report: ScoreReport, out_dir: Path, by_condition: bool = False
     return written
 
 
-def print_rich(report: ScoreReport, by_condition: bool, file: TextIO) -> None:
-    from rich.console import Console
+def _rich_table(title: str, header: list[str], rows: list[list[str]], first: str):
     from rich.table import Table
 
-    # Table 1 is wide: on a terminal rich fits it to the window; in a file or pipe keep whole lines.
-    console = Console(file=file, width=None if file.isatty() else 260)
-    header, rows = table_rows(report)
-    t = Table(title=f"GOI-NAV scores (%, mean ± sd over seeds {seeds_text(report)})", show_lines=False)
+    t = Table(title=title)
     for h in header:
-        t.add_column(
-            h.replace(" Marginal", "\nmarginal").replace(" SoftSPL", "\nSoftSPL").replace(" SR", "\nSR"),
-            justify="left" if h == "Method" else "right",
-        )
+        label = h.replace(" Marginal", "\nmarginal").replace(" SoftSPL", "\nSoftSPL").replace(" SR", "\nSR")
+        # Score cells never wrap ("37.78 ± 6.94" on one line); a narrow terminal crops instead.
+        t.add_column(label, justify="left" if h == first else "right", no_wrap=h != first)
     for r in rows:
         t.add_row(*r)
-    console.print(t)
+    return t
+
+
+def print_rich(report: ScoreReport, by_condition: bool, file: TextIO) -> None:
+    """The Table 1 layout, then the costs (own table, so the scores fit ~200 columns), then conditions."""
+    from rich.console import Console
+
+    # On a terminal rich fits the window; in a file or a pipe keep whole lines.
+    console = Console(file=file, width=None if file.isatty() else 240)
+    header, rows = table_rows(report)
+    n_cost = len(cost_keys_present(report))
+    cut = len(header) - n_cost
+    title = f"GOI-NAV scores (%, mean ± sd over seeds {seeds_text(report)})"
+    console.print(_rich_table(title, header[:cut], [r[:cut] for r in rows], "Method"))
+    if n_cost:
+        console.print(
+            _rich_table(
+                "Costs per action (run.json)",
+                ["Method", *header[cut:]],
+                [[r[0], *r[cut:]] for r in rows],
+                "Method",
+            )
+        )
     if by_condition:
         h, r = condition_table(report)
-        ct = Table(title="By condition")
-        for x in h:
-            ct.add_column(
-                x.replace(" SoftSPL", "\nSoftSPL").replace(" SR", "\nSR"),
-                justify="left" if x == "Condition" else "right",
-            )
-        for row in r:
-            ct.add_row(*row)
-        console.print(ct)
+        console.print(_rich_table("By condition", h, r, "Condition"))
     for n in report.notes:
         console.print(f"note: {n}")
 

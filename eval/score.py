@@ -393,6 +393,15 @@ def validate_suite_table(table: pa.Table, name: str) -> list[str]:
         problems.append(f"{name}: success_radius must be finite and > 0")
     for col in ("physical_boxes", "map_boxes"):
         problems += _boxes_problems(table.column(col).to_pylist(), name, col, ids)
+    if "condition" in table.column_names and _is_str(table.schema.field("condition").type):
+        # goinav's suites also store the condition name; it must agree with the factor columns.
+        stored = table.column("condition").to_pylist()
+        derived = [condition_name(a, g, bool(d), n) for a, g, d, n in zip(av, geo, dfm, noi, strict=True)]
+        off = [ids[k] for k in range(len(ids)) if stored[k] != derived[k]]
+        if off:
+            problems.append(
+                f"{name}: column 'condition' disagrees with group/geometry/deformable/noise in jobs {_examples(off)}"
+            )
     return problems
 
 

@@ -285,3 +285,29 @@ def test_several_problems_one_line_each(results):
     _rewrite(results, "run-b", _set_positions(_table(results, "run-b"), 2, [float("nan"), 1.0]))
     lines = _expect_failure(results, "run-a/rollouts.parquet: duplicate", "run-b/rollouts.parquet: NaN")
     assert len(lines) == 2
+
+
+def test_empty_rollouts(results):
+    p = _rewrite(results, "run-a", rollouts_table([]))
+    _expect_failure(results, f"{p}: no rollouts")
+
+
+def test_json_identical_in_a_second_process(results):
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from goinav_cli import app; sys.argv = ['goinav', 'score', sys.argv[1], '--json']; app()"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(results)], capture_output=True, text=True, check=True
+    )
+    assert out.stdout == invoke(results, "--json").stdout
+
+
+def test_suite_condition_column_must_agree(results, tmp_path):
+    suite = tmp_path / "data" / "suite.parquet"
+    t = pq.read_table(suite)
+    names = ["aligned-canonical"] * t.num_rows  # wrong for all but the first job
+    pq.write_table(t.append_column("condition", pa.array(names)), suite)
+    _expect_failure(results, f"{suite}: column 'condition' disagrees", args=("--suite", suite))
