@@ -29,7 +29,17 @@ from goinav_sim.inconsistencies import build_scene
 from goinav_sim.inconsistencies.base import BOX_KINDS, Box
 from goinav_sim.layout import sample_layout
 
-__all__ = ["JOB_COLUMNS", "Box", "default_job", "job_condition", "job_id", "make_job", "validate_job"]
+__all__ = [
+    "JOB_COLUMNS",
+    "Box",
+    "check_job_feasible",
+    "default_job",
+    "job_boxes",
+    "job_condition",
+    "job_id",
+    "make_job",
+    "validate_job",
+]
 
 # The CONTRACTS.md columns, in its order.
 JOB_COLUMNS = (
@@ -232,3 +242,28 @@ def job_boxes(job: dict, which: str = "physical") -> list[Box]:
     if which not in ("physical", "map"):
         raise ValueError(f"which must be 'physical' or 'map', got {which!r}")
     return [Box.from_dict(b) for b in job[f"{which}_boxes"]]
+
+
+def check_job_feasible(job: dict) -> None:
+    """Raise ``ValueError`` unless the job is playable with the planner's clearance (A.1.1, A.1.5):
+
+    start and goal lie at least ``AGENT_RADIUS + PLANNER_CLEARANCE`` from every box of the physical
+    scene and of the map (for the dynamic obstacle, from its whole swept band), and A* on the
+    planner's grid finds a route from start to goal in both the physical scene and the map.
+    Every job ``make_job`` builds passes (tests/test_jobs.py); use it on jobs from elsewhere.
+    """
+    from goinav_sim.oracle import CLEARANCE, PLAN_BLOCKING, OccupancyGrid, astar
+
+    start = (float(job["start_x"]), float(job["start_z"]))
+    goal = (float(job["goal_x"]), float(job["goal_z"]))
+    for which in ("physical_boxes", "map_boxes"):
+        for n, b in enumerate(job[which]):
+            sweep = C.DYNAMIC_OBSTACLE_AMPLITUDE if b["kind"] == "dynamic" else 0.0
+            for label, (px, pz) in (("start", start), ("goal", goal)):
+                dx = max(abs(px - b["cx"]) - b["size_x"] / 2.0 - sweep, 0.0)
+                dz = max(abs(pz - b["cz"]) - b["size_z"] / 2.0, 0.0)
+                if math.hypot(dx, dz) < CLEARANCE:
+                    raise ValueError(f"{job['job_id']}: the {label} is within {CLEARANCE} m of {which}[{n}]")
+        grid = OccupancyGrid.from_boxes(job[which], blocking=PLAN_BLOCKING)
+        if astar(grid, start, goal) is None:
+            raise ValueError(f"{job['job_id']}: no collision-free route from start to goal in {which}")

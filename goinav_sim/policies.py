@@ -30,9 +30,12 @@ primary barrier (its centre beyond the far face by the agent radius) or has been
 ``PROBE_STALL_BLOCKS`` = 4 consecutive blocks (a block is blocked when it advances less than
 ``PROBE_BLOCKED_FRACTION`` = half of the commanded push along u; sliding along a face counts as
 blocked), at most ``PROBE_MAX_PUSH_BLOCKS`` pushes; once past, the probe heads straight for the goal.
-In rigid scenes it pushes into the barrier (sliding along it as the simulator's frictionless-looking
-contact allows; an oblique push may slide off the end and then go on to the goal) and stops once
-stalled; in deformable scenes it passes through the curtain, slowed, and continues to the goal.
+In rigid scenes it pushes into the barrier and stops once stalled. In GoinavEnv a push held at the
+face slides along it by about the push's tangential part (2-20 cm a block), so an oblique probe often
+slides off the barrier's end within its four blocked pushes and then goes on to the goal (measured on
+layouts 0-9: the direct probe stops at the face after 6 blocks; the oblique ones reach the goal in
+40-70% of layouts, contact made in all). In deformable scenes it passes through the curtain and goes
+on to the goal.
 
 Dynamic-obstacle scenes: the oracle has no space-time planning (A.1.7), so every policy ignores the
 moving obstacle: detours plan on the static geometry and follow their keypoints, probes push as

@@ -14,9 +14,16 @@ import pytest
 from goinav_sim import constants as C
 from goinav_sim import inconsistencies as inc
 from goinav_sim.condition import Condition, all_conditions
-from goinav_sim.jobs import JOB_COLUMNS, default_job, job_condition, make_job, validate_job
+from goinav_sim.jobs import (
+    JOB_COLUMNS,
+    check_job_feasible,
+    default_job,
+    job_condition,
+    make_job,
+    validate_job,
+)
 from goinav_sim.layout import sample_layout
-from goinav_sim.oracle import PLAN_BLOCKING, OccupancyGrid, astar
+from goinav_sim.oracle import PLAN_BLOCKING, OccupancyGrid
 
 LAYOUTS = range(0, 40)
 CLEAR = C.AGENT_RADIUS + C.PLANNER_CLEARANCE
@@ -179,7 +186,18 @@ def test_start_goal_free_and_goal_reachable_in_scene_and_map(name):
                     assert math.hypot(dx, dz) >= CLEAR, (name, lid, which, b)
             grid = OccupancyGrid.from_boxes(boxes, blocking=PLAN_BLOCKING)
             assert not grid.occupied[grid.cell(*start)] and not grid.occupied[grid.cell(*goal)]
-            assert astar(grid, start, goal) is not None, (name, lid, which)
+        check_job_feasible(job)  # and A* finds a route in the scene and in the map
+
+
+def test_feasibility_check_refuses_blocked_jobs():
+    job = make_job(0, "surprise_static_obstacle")
+    check_job_feasible(job)
+    wall = {"kind": "rigid", "cx": 0.0, "cz": 0.5, "size_x": 8.0, "size_z": 0.1, "height": 2.0}
+    with pytest.raises(ValueError, match="no collision-free route"):
+        check_job_feasible(dict(job, physical_boxes=[*job["physical_boxes"], wall]))
+    near = dict(wall, cx=job["goal_x"], cz=job["goal_z"] - 0.25, size_x=0.2)
+    with pytest.raises(ValueError, match="the goal is within"):
+        check_job_feasible(dict(job, map_boxes=[*job["map_boxes"], near]))
 
 
 def test_start_and_goal_keep_the_clearance_over_many_layouts():
