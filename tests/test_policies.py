@@ -125,6 +125,27 @@ def test_policies_are_deterministic_in_name_job_seed(name):
         assert c == a  # nothing else is random
 
 
+def _policy_digest():
+    import hashlib
+
+    h = hashlib.sha256()
+    for cond in ("aligned-matched_static_obstacle", "shuffled_physical_barrier+deformable"):
+        job = make_job(8, cond)
+        for name in POLICIES:
+            path, _ = _contact_rollout(make_policy(name, job, 42), job)
+            h.update(np.asarray(path, dtype=np.float64).tobytes())
+    return h.hexdigest()
+
+
+def test_policies_are_identical_in_a_second_process():
+    import subprocess
+    import sys
+
+    code = "import tests.test_policies as t; print(t._policy_digest())"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == _policy_digest()
+
+
 def test_dynamic_scene_detours_ignore_the_moving_obstacle():
     # Documented: no space-time planning, so the plan is the one of the scene without the obstacle.
     for lid in range(5):
