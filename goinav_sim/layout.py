@@ -7,7 +7,7 @@ on the z < 0 side and a goal on the z > 0 side:
     x_s, x_g ~ U(-0.20, 0.20),  z_s ~ U(-1.15, -1.05),  z_g ~ U(1.05, 1.15).
 
 Sampling is a pure function of ``layout_id``: one generator ``np.random.default_rng([layout_id, SALT])``
-draws the five values of attempt 0 in a fixed order (width, centre, start x, start z, goal x, goal z);
+draws the six values of attempt 0 in a fixed order (width, centre, start x, start z, goal x, goal z);
 a rejected attempt is redrawn from the same generator (attempt 1, 2, ...), so the accepted layout
 depends on nothing but the id.
 

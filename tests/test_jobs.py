@@ -126,6 +126,15 @@ def test_jobs_are_identical_in_a_second_process():
     assert out.strip() == _digest()
 
 
+# Pinned: layouts, scene variants and job layout are a versioned contract (a change to any of them
+# changes every dataset and suite built from it). Update only with a version bump and a changelog note.
+GOLDEN_JOBS_SHA256 = "ab030e1150c8254119b83a8e68c0addb77250c40cd85fd88e8a9816af8eff332"
+
+
+def test_jobs_match_the_pinned_golden_digest():
+    assert _digest() == GOLDEN_JOBS_SHA256
+
+
 def test_job_ids_are_unique_over_the_grid():
     ids = [make_job(i, c)["job_id"] for i in range(3) for c in all_conditions()]
     assert len(ids) == len(set(ids)) == 3 * 50

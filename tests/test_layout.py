@@ -22,6 +22,19 @@ def test_layout_is_a_pure_function_of_its_id():
     assert len({(x.barrier_x, x.start_x) for x in a}) == 50  # distinct ids give distinct layouts
 
 
+def test_layout_zero_is_pinned():
+    # A golden value: changing the sampler (salt, draw order, ranges) changes every dataset.
+    assert L.sample_layout(0) == L.Layout(
+        layout_id=0,
+        barrier_x=-0.04295074009871998,
+        barrier_width=1.0819328484846238,
+        start_x=0.046599603863228645,
+        start_z=-1.061056067847749,
+        goal_x=0.18802557090012578,
+        goal_z=1.0880554438248586,
+    )
+
+
 def test_layout_is_identical_in_a_second_process():
     code = (
         "import json, dataclasses; from goinav_sim.layout import sample_layout; "
