@@ -191,12 +191,27 @@ def _fields_batch(occs: np.ndarray, goals: np.ndarray) -> tuple[np.ndarray, int]
     tmp = np.empty((GRID_N, f))
     rounds = 0
     while True:
-        before = d.copy()
         _sweep_round(d, c_v, c_dm, c_da, c_ht, c_dmt, c_dat, tmp)
         rounds += 1
-        if np.array_equal(before, d):
+        if _is_fixed_point(d, c_v, c_h, c_dm, c_da):
             break
     return np.ascontiguousarray(np.moveaxis(d, -1, 0)), rounds
+
+
+def _is_fixed_point(d: np.ndarray, c_v, c_h, c_dm, c_da) -> bool:
+    """True when no edge can relax any more: d[v] <= d[u] + c(u, v) for every edge, both directions.
+
+    This is the Bellman-Ford termination test done in whole-array operations (much cheaper than a
+    sweep round that changes nothing). The relaxation only ever writes path costs, so at a fixed
+    point d is the shortest-path solution, computed with the same float additions as the sweeps.
+    """
+    pairs = (
+        (d[1:], d[:-1], c_v),  # (k, l)-(k+1, l)
+        (d[:, 1:], d[:, :-1], c_h),  # (k, l)-(k, l+1)
+        (d[1:, 1:], d[:-1, :-1], c_dm),  # (k, l)-(k+1, l+1)
+        (d[1:, :-1], d[:-1, 1:], c_da),  # (k+1, l)-(k, l+1)
+    )
+    return all(bool(np.all(a <= b + c)) and bool(np.all(b <= a + c)) for a, b, c in pairs)
 
 
 def distance_fields(occs: np.ndarray, goals: np.ndarray) -> np.ndarray:

@@ -163,3 +163,22 @@ def test_deterministic_bytes():
     a = g.distance_field(occ, (80, 101))
     b = g.distance_field(occ.copy(), (80, 101))
     assert a.tobytes() == b.tobytes()
+
+
+def test_serpentine_needs_many_rounds_and_still_matches():
+    # Walls alternately open at the left and right end: the shortest path turns many times, so the
+    # sweeps need several rounds; the fixed-point test must not stop early.
+    occ = g.occupancy(np.zeros((0, 4)))
+    for k, j in enumerate(range(15, 150, 12)):
+        occ[3:-3, j] = True
+        if k % 2:
+            occ[4:7, j] = False
+        else:
+            occ[-7:-4, j] = False
+    goal = (80, 5)
+    fast, rounds = g._fields_batch(occ[None], np.array([goal]))
+    ref = dijkstra_field(occ, goal)
+    assert rounds > 3
+    assert np.array_equal(np.isinf(fast[0]), np.isinf(ref))
+    fin = np.isfinite(ref)
+    np.testing.assert_allclose(fast[0][fin], ref[fin], rtol=0, atol=1e-9)
