@@ -127,7 +127,7 @@ class PlanningModel(Protocol):
         ...
 
     def encode_goal(self, goals: Sequence[Any]) -> torch.Tensor:
-        """Encode E goals: ``z_goal`` of shape (E, D)."""
+        """Encode E goals: ``z_goal`` of shape (E, D) (or (E, N, D) for token latents)."""
         ...
 
     def rollout(self, state: Any, actions: torch.Tensor) -> torch.Tensor:
@@ -195,9 +195,9 @@ def _sample(cfg: CEMConfig, mean: torch.Tensor, std: torch.Tensor, noise: torch.
 
 
 def _costs(z_h: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
-    """||z_H - z_goal||^2 in float64: (E, N, D), (E, D) -> (E, N)."""
-    diff = z_h.to(torch.float64) - z_goal.to(torch.float64)[:, None, :]
-    return (diff * diff).sum(-1)
+    """||z_H - z_goal||^2 in float64, summed over every latent dimension: (E, N, ...), (E, ...) -> (E, N)."""
+    diff = z_h.to(torch.float64) - z_goal.to(torch.float64)[:, None]
+    return (diff * diff).flatten(2).sum(-1)
 
 
 def _refit(cfg: CEMConfig, cand: torch.Tensor, costs: torch.Tensor):

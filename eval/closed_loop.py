@@ -154,7 +154,8 @@ class PlannerPolicy:
     """CEM over a world model (paper 3.6, A.2.6), receding horizon, batched over episodes.
 
     ``model`` is a :class:`eval.cem.PlanningModel` that also turns simulator observations into its
-    items: ``observation_item(key, obs, info)`` (it may keep per-episode memory, e.g. the SSM
+    items: ``observation_item(key, obs, info)`` or the batched ``observation_items(keys, obs, infos)``
+    (it may keep per-episode memory, e.g. the SSM
     corrector's hidden state and the previous action), ``goal_item(key, job, obs, info)`` and
     optionally ``end_episode(key)`` and ``modules()`` (for ``params_loaded``).
     """
@@ -173,7 +174,10 @@ class PlannerPolicy:
         self.ctl.begin(key, (int(key[1]), str(key[0])), self.model.goal_item(key, job, obs, info))
 
     def act(self, keys, obs, infos):
-        items = [self.model.observation_item(k, o, i) for k, o, i in zip(keys, obs, infos, strict=True)]
+        if hasattr(self.model, "observation_items"):  # one batched encoder pass for all episodes
+            items = self.model.observation_items(list(keys), list(obs), list(infos))
+        else:
+            items = [self.model.observation_item(k, o, i) for k, o, i in zip(keys, obs, infos, strict=True)]
         import torch
 
         actions = self.ctl.act(list(keys), items).detach().to("cpu", dtype=torch.float64).numpy()
@@ -410,7 +414,7 @@ def _recorder_frames(slot: _Slot) -> None:
 
 
 def _write_recording(out_dir: Path, slot: _Slot, policy_desc: Mapping) -> None:
-    from goinav_data.mcap_io import EpisodeData, display_prior, encode_episode
+    from goinav_data.mcap_io import FORMAT_VERSION, EpisodeData, display_prior, encode_episode
     from goinav_sim.prior import build_prior
 
     ro = slot.rollout
@@ -422,6 +426,7 @@ def _write_recording(out_dir: Path, slot: _Slot, policy_desc: Mapping) -> None:
             "job": job,
             "policy": dict(policy_desc),
             "source": "goinav eval",
+            "format_version": FORMAT_VERSION,
         },
         rgb=np.stack(slot.frames).astype(np.uint8),
         goal_rgb=np.asarray(slot.obs["goal_rgb"], dtype=np.uint8),
@@ -791,3 +796,42 @@ def _run_parallel(todo, policy_factory, env_factory, workers, record_dir, on_don
         futures = [ex.submit(_worker_run, job, seed) for job, seed in todo]
         for fut in as_completed(futures):
             on_done(_validate_row(fut.result()))
+
+
+def evaluate_model(
+    wm: Any,
+    cfg: Any,
+    jobs: Sequence[Mapping] | str | Path,
+    seeds: Sequence[int],
+    out_dir: str | Path,
+    *,
+    checkpoint: str | Path | None = None,
+    model_name: str | None = None,
+    naive: bool = False,
+    **kwargs: Any,
+) -> RunResult:
+    """Evaluate a loaded ``geomamba`` world model (GeoMambaWM or DinoWM) with the CEM planner ``cfg``
+    (:class:`eval.cem.CEMConfig`); ``kwargs`` go to :func:`evaluate`. The model path of
+    ``goinav eval``: whoever loads a checkpoint hands the model here."""
+    from eval.costs import count_params
+    from eval.wm_adapter import WorldModelPlanning
+
+    model = WorldModelPlanning(wm)
+    mcfg = getattr(wm, "cfg", None)
+    meta = {
+        "model": model_name or (getattr(mcfg, "model", None) or type(wm).__name__),
+        "checkpoint": str(checkpoint) if checkpoint is not None else None,
+        "model_config": mcfg.to_dict() if hasattr(mcfg, "to_dict") else None,
+        **dict(kwargs.pop("meta", None) or {}),
+    }
+    return evaluate(
+        jobs,
+        seeds,
+        policy=PlannerPolicy(model, cfg, naive=naive),
+        out_dir=out_dir,
+        meta=meta,
+        params_loaded=count_params([wm]),
+        model_evals_per_action=cfg.model_evals_per_action,
+        device=model.device,
+        **kwargs,
+    )

@@ -116,8 +116,16 @@ class StandInPredictor(nn.Module):
         return self.out(self.norm(x))[:, 0]
 
 
+def _step(predictor: nn.Module, z: torch.Tensor, a: torch.Tensor, cache: Any) -> tuple[torch.Tensor, Any]:
+    """``step`` of either style: returning (prediction, new cache) (geomamba) or the prediction with
+    the cache extended in place (the stand-in)."""
+    out = predictor.step(z, a, cache)
+    return out if isinstance(out, tuple) else (out, cache)
+
+
 class PredictorPlanningModel:
-    """:class:`eval.cem.PlanningModel` over a predictor; observations and goals are latents (D,).
+    """:class:`eval.cem.PlanningModel` over a predictor; observations and goals are latents of any
+    shape (D,) or (N, D) (patch tokens, DINO-WM), already encoded. The cost sums over all of it.
 
     The naive rollout re-runs ``forward`` on the whole sequence so far at every horizon step; any
     context window is the predictor's business (its ``forward`` mask and its cache must agree).
@@ -138,22 +146,129 @@ class PredictorPlanningModel:
     def encode_goal(self, goals: Sequence[Any]) -> torch.Tensor:
         return self._stack(goals)
 
+    @staticmethod
+    def _repeat(state: torch.Tensor, n: int) -> torch.Tensor:
+        e = state.shape[0]
+        return state[:, None].expand(e, n, *state.shape[1:]).reshape(e * n, *state.shape[1:])
+
     @torch.no_grad()
     def rollout(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         e, n, h, _ = actions.shape
-        z = state[:, None, :].expand(e, n, -1).reshape(e * n, -1)
+        z = self._repeat(state, n)
         a = actions.reshape(e * n, h, -1)
         cache = self.predictor.init_cache(e * n)
         for t in range(h):
-            z = self.predictor.step(z, a[:, t], cache)
-        return z.view(e, n, -1)
+            z, cache = _step(self.predictor, z, a[:, t], cache)
+        return z.view(e, n, *z.shape[1:])
 
     @torch.no_grad()
     def rollout_naive(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         e, n, h, _ = actions.shape
-        zs = [state[:, None, :].expand(e, n, -1).reshape(e * n, -1)]
+        zs = [self._repeat(state, n)]
         a = actions.reshape(e * n, h, -1)
         for t in range(h):
             out = self.predictor(torch.stack(zs, dim=1), a[:, : t + 1])
             zs.append(out[:, -1])
-        return zs[-1].view(e, n, -1)
+        return zs[-1].view(e, n, *zs[-1].shape[1:])
+
+
+def geomamba_predictor(seed: int = 0, preset: str = "paper", perturb_zero_init: float = 0.02) -> nn.Module:
+    """``geomamba``'s predictor at a config preset, random init (for tests and the benchmark).
+
+    Its AdaLN-Zero gates start at zero, which makes an untrained predictor ignore the action, so
+    every candidate would cost the same and the planner comparison would be vacuous. With
+    ``perturb_zero_init`` > 0 the zero-initialised layers get N(0, sd) weights, as a trained model's
+    are non-zero. Raises ImportError when geomamba is not available.
+    """
+    from geomamba.config import preset as config_preset
+    from geomamba.predictor import Predictor
+
+    cfg = config_preset(preset)
+    p = cfg.predictor
+    torch.manual_seed(seed)
+    pred = Predictor(
+        cfg.dim, p.dim, p.layers, p.heads, p.mlp_ratio, p.dropout, p.window, 1, cfg.planning.max_action
+    )
+    if perturb_zero_init > 0:
+        g = torch.Generator().manual_seed(seed + 1)
+        with torch.no_grad():
+            for prm in pred.parameters():
+                if prm.abs().sum() == 0:
+                    prm.copy_(torch.randn(prm.shape, generator=g) * perturb_zero_init)
+    return pred.eval()
+
+
+class WorldModelPlanning(PredictorPlanningModel):
+    """A ``geomamba`` world model (``GeoMambaWM`` or the ``DinoWM`` baseline, both with
+    ``encode_obs``/``encode_goal``/``predictor``) as the closed-loop planner's model.
+
+    Per episode it keeps the SSM corrector's state and the action executed since the last
+    observation (3.3, A.2.1), so each real observation is encoded exactly once: DINOv2, the geometry
+    encoder, the corrector and the fusion run in :meth:`observation_items` (batched over the
+    episodes of a block); the CEM then plans from the fused latent. The goal latent fuses the goal
+    image with the static-map query at the goal position (A.2.6).
+    """
+
+    def __init__(self, wm: nn.Module) -> None:
+        super().__init__(wm.predictor)
+        self.wm = wm.eval()
+        self._mem: dict[Any, dict] = {}
+
+    def modules(self) -> list[nn.Module]:
+        return [self.wm]
+
+    def _images(self, arrays) -> torch.Tensor:
+        import numpy as np
+
+        return torch.as_tensor(np.stack([np.asarray(a) for a in arrays]), device=self.device)
+
+    def _floats(self, arrays) -> torch.Tensor:
+        import numpy as np
+
+        return torch.as_tensor(
+            np.stack([np.asarray(a, dtype=np.float32) for a in arrays]), device=self.device
+        )
+
+    @torch.no_grad()
+    def observation_items(
+        self, keys: Sequence[Any], obs: Sequence[Any], infos: Sequence[Any]
+    ) -> list[torch.Tensor]:
+        out: list[torch.Tensor | None] = [None] * len(keys)
+        fresh = [i for i, k in enumerate(keys) if self._mem.get(k, {}).get("state") is None]
+        going = [i for i in range(len(keys)) if i not in fresh]
+        for group in (fresh, going):
+            if not group:
+                continue
+            rgb = self._images([obs[i]["rgb"] for i in group])
+            prior = self._floats([obs[i]["prior"] for i in group])
+            state = a_prev = None
+            if group is going:
+                mems = [self._mem[keys[i]] for i in group]
+                state = {k: torch.cat([m["state"][k] for m in mems]) for k in mems[0]["state"]} or None
+                a_prev = torch.stack([m["a_prev"] for m in mems])
+            z, new_state = self.wm.encode_obs(rgb, prior=prior, state=state, a_prev=a_prev)
+            for j, i in enumerate(group):
+                mem = self._mem.setdefault(keys[i], {})
+                mem["state"] = {k: v[j : j + 1] for k, v in new_state.items()}
+                out[i] = z[j]
+        return out
+
+    def observation_item(self, key: Any, obs: Any, info: Any) -> torch.Tensor:
+        return self.observation_items([key], [obs], [info])[0]
+
+    def observe_action(self, key: Any, action) -> None:
+        self._mem.setdefault(key, {})["a_prev"] = torch.as_tensor(
+            action, dtype=torch.float32, device=self.device
+        )
+
+    @torch.no_grad()
+    def goal_item(self, key: Any, job: Any, obs: Any, info: Any) -> torch.Tensor:
+        from goinav_sim.prior import PriorQuery
+
+        gx, gz = float(job["goal_x"]), float(job["goal_z"])
+        goal_prior = PriorQuery.from_boxes(job["map_boxes"]).query(gx, gz)
+        self._mem[key] = {"state": None, "a_prev": None}
+        return self.wm.encode_goal(self._images([obs["goal_rgb"]]), goal_prior=self._floats([goal_prior]))[0]
+
+    def end_episode(self, key: Any) -> None:
+        self._mem.pop(key, None)

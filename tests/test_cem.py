@@ -29,7 +29,7 @@ torch.set_num_threads(1)
 def _paper_predictor() -> tuple[torch.nn.Module, str]:
     """The paper-shape predictor: geomamba's when it is importable, else the stand-in."""
     try:
-        from eval.wm_adapter import geomamba_predictor  # noqa: PLC0415
+        from eval.wm_adapter import geomamba_predictor
 
         return geomamba_predictor(seed=0), "geomamba"
     except ImportError:

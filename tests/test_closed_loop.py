@@ -273,3 +273,66 @@ def test_oracle_in_sapien_scores(tmp_path, sim_env):
     report = score_directory(tmp_path / "results")
     (run,) = report.runs
     assert run.per_rollout["success"].to_list() == [True, True, True]
+
+
+# ------------------------------------------------------------------------------------------ the CLI
+
+
+def _cli():
+    import typer
+
+    from eval.eval_command import register
+
+    app = typer.Typer()
+    register(app)
+
+    @app.command("noop")
+    def noop() -> None:  # a second command keeps typer from collapsing `eval` into the root
+        pass
+
+    return app
+
+
+def test_eval_command_user_errors_exit_2(tmp_path):
+    from typer.testing import CliRunner
+
+    runner = CliRunner()
+    app = _cli()
+    r = runner.invoke(
+        app, ["eval", "--dataset", str(tmp_path), "--out", str(tmp_path / "o"), "--policy", "oracle"]
+    )
+    assert r.exit_code == 2 and "no suite.parquet" in r.output
+    (tmp_path / "suite.parquet").write_bytes(b"")
+    r = runner.invoke(app, ["eval", "--dataset", str(tmp_path), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "exactly one of" in r.output
+    r = runner.invoke(
+        app, ["eval", "--dataset", str(tmp_path), "--out", str(tmp_path / "o"), "--policy", "greedy"]
+    )
+    assert r.exit_code == 2 and "unknown --policy" in r.output
+    r = runner.invoke(app, ["eval", "--dataset", str(tmp_path), "--out", str(tmp_path / "o"), "--policy", "oracle",
+                            "--seeds", "42", "x"])  # fmt: skip
+    assert r.exit_code == 2 and "--seeds takes integers" in r.output
+    r = runner.invoke(app, ["eval", "--dataset", str(tmp_path), "--out", str(tmp_path / "o"),
+                            "--checkpoint", str(tmp_path / "missing")])  # fmt: skip
+    assert r.exit_code == 2 and "no checkpoint" in r.output
+    assert "Traceback" not in r.output
+
+
+def test_eval_command_seeds_take_several_values():
+    from eval.eval_command import _seeds
+
+    assert _seeds([42], ["43", "44"]) == [42, 43, 44]
+    assert _seeds(None, []) == [42, 43, 44]  # A.1.6
+    assert _seeds([7, 8], []) == [7, 8]
+
+
+def test_record_writes_readable_mcap(tmp_path):
+    from goinav_data.mcap_io import read_episode
+
+    res = _run(tmp_path, "rec", jobs=JOBS[:1], seeds=(42,), record=True, clock=zero_clock)
+    (row,) = res.rows
+    path = tmp_path / "rec" / "episodes" / f"{row['job_id']}__seed42.mcap"
+    ep = read_episode(path)
+    assert np.array_equal(ep.positions, np.asarray(row["positions"]))
+    assert ep.n_steps == row["blocks"]
+    assert ep.meta["job_id"] == row["job_id"]

@@ -1,0 +1,181 @@
+"""``goinav eval``: closed-loop evaluation of a world model or a reference policy (paper 3.6, A.1.6,
+A.2.6, A.2.7). A thin typer wrapper over :mod:`eval.closed_loop`; register it with :func:`register`.
+
+    goinav eval --policy oracle --dataset datasets/goinav-mini --suite aligned --seeds 42 43 44 --out results/oracle
+    goinav eval --checkpoint runs/geomamba --dataset datasets/goinav-v1 --planner-preset cpu --out results/geomamba
+
+Every (job, seed) of the dataset's ``suite.parquet`` is played in ``goinav_sim``; ``OUT/run.json`` and
+``OUT/rollouts.parquet`` follow CONTRACTS.md ("Rollouts and results"); ``goinav score`` scores them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+EVAL_CONTEXT_SETTINGS = {"allow_extra_args": True, "ignore_unknown_options": False}
+"""Lets ``--seeds 42 43 44`` take several values (the extra ones arrive as ``ctx.args``)."""
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be loaded (missing, malformed, or no loader in this build)."""
+
+
+def load_world_model(checkpoint: Path, device: str = "cpu"):
+    """The world model of a training run, through ``geomamba``'s trainer (issue 5) which owns the
+    checkpoint format. Raises :class:`CheckpointError` with a one-line reason."""
+    if not checkpoint.exists():
+        raise CheckpointError(f"no checkpoint at {checkpoint}")
+    try:
+        from geomamba.train import load_checkpoint
+    except ImportError as exc:
+        raise CheckpointError(
+            "loading a checkpoint needs geomamba's trainer (geomamba.train.load_checkpoint), "
+            "which this build does not have yet; use --policy oracle|random, or evaluate a loaded "
+            "model from Python with eval.closed_loop.evaluate_model"
+        ) from exc
+    try:
+        return load_checkpoint(checkpoint, device=device)
+    except (OSError, ValueError, KeyError) as exc:
+        raise CheckpointError(f"cannot load {checkpoint}: {exc}") from exc
+
+
+def _fail(msg: str) -> None:
+    typer.echo(f"goinav eval: {msg}", err=True)
+    raise typer.Exit(2)
+
+
+def _seeds(first: list[int] | None, extra: list[str]) -> list[int]:
+    if first is None:
+        if extra:
+            _fail(f"unexpected arguments {' '.join(extra)}")
+        from goinav_sim.constants import EVAL_SEEDS
+
+        return list(EVAL_SEEDS)
+    seeds = list(first)
+    for a in extra:
+        try:
+            seeds.append(int(a))
+        except ValueError:
+            _fail(f"unexpected argument {a!r} (--seeds takes integers)")
+    if len(set(seeds)) != len(seeds):
+        _fail("--seeds must be distinct")
+    if any(s < 0 for s in seeds):
+        _fail("--seeds must be non-negative")
+    return seeds
+
+
+def _device(name: str) -> str:
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        dev = torch.device(name)
+    except RuntimeError:
+        _fail(f"unknown --device {name!r}")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        _fail("--device cuda asked for, but torch sees no CUDA device")
+    return name
+
+
+def eval_command(
+    ctx: typer.Context,
+    dataset: Path = typer.Option(
+        ..., "--dataset", help="Dataset root (from `goinav generate`) whose suite.parquet lists the jobs."
+    ),
+    out: Path = typer.Option(
+        ..., "--out", help="Run folder, e.g. results/NAME: run.json and rollouts.parquet go here."
+    ),
+    checkpoint: Path | None = typer.Option(
+        None, "--checkpoint", help="Training run (checkpoint) of the world model to plan with."
+    ),
+    policy: str | None = typer.Option(
+        None, "--policy", help="Reference policy instead of a model: oracle (privileged A*) or random."
+    ),
+    suite: str = typer.Option("all", "--suite", help="Which jobs: aligned, inconsistent or all (A.1.6)."),
+    limit: int | None = typer.Option(
+        None, "--limit", min=1, help="Only the first N jobs of the chosen suite."
+    ),
+    seeds: list[int] | None = typer.Option(
+        None, "--seeds", help="Evaluation seeds, e.g. --seeds 42 43 44 (the default, A.1.6)."
+    ),
+    planner_preset: str = typer.Option(
+        "cpu", "--planner-preset", help="CEM preset: paper (A.2.6 exactly), cpu (2 cores) or tiny."
+    ),
+    resume: bool = typer.Option(
+        False, "--resume", help="Continue an interrupted run in OUT, skipping finished (job, seed) pairs."
+    ),
+    record: bool = typer.Option(
+        False, "--record", help="Also write every rollout as MCAP (Foxglove) under OUT/episodes/."
+    ),
+    workers: int = typer.Option(
+        1, "--workers", min=1, help="Simulator processes (reference policies only; latency needs 1)."
+    ),
+    batch_envs: int = typer.Option(
+        1, "--batch-envs", min=1, help="Episodes planned in one CEM batch (1 = the paper's latency setting)."
+    ),
+    device: str = typer.Option(
+        "auto", "--device", help="Torch device of the model: auto, cpu, cuda or cuda:N."
+    ),
+    name: str | None = typer.Option(
+        None, "--name", help="Run name in run.json (default: OUT's folder name)."
+    ),
+    progress: bool = typer.Option(
+        True, "--progress/--no-progress", help="Show the progress bar with the running SR."
+    ),
+) -> None:
+    """Play every (job, seed) of a suite in the simulator and write the rollouts (CONTRACTS.md)."""
+    from eval.cem import PRESETS, get_preset
+    from eval.closed_loop import (
+        POLICY_NAMES,
+        SUITES,
+        ReferencePolicyFactory,
+        dataset_suite_path,
+        evaluate,
+        evaluate_model,
+    )
+
+    seed_list = _seeds(seeds, list(ctx.args))
+    if (checkpoint is None) == (policy is None):
+        _fail("pass exactly one of --checkpoint RUN and --policy oracle|random")
+    if policy is not None and policy not in POLICY_NAMES:
+        _fail(f"unknown --policy {policy!r} (choose from {', '.join(POLICY_NAMES)})")
+    if suite not in SUITES:
+        _fail(f"unknown --suite {suite!r} (choose from {', '.join(SUITES)})")
+    if planner_preset not in PRESETS:
+        _fail(f"unknown --planner-preset {planner_preset!r} (choose from {', '.join(PRESETS)})")
+    suite_file = dataset_suite_path(dataset)
+    if not suite_file.is_file():
+        _fail(f"{dataset} is not a dataset root (no suite.parquet); run `goinav generate` first")
+    if workers > 1 and checkpoint is not None:
+        _fail("--workers > 1 is for reference policies; plan many jobs at once with --batch-envs")
+    common = dict(
+        dataset=dataset, suite=suite, limit=limit, resume=resume, record=record, batch_envs=batch_envs,
+        name=name, progress=progress,
+    )  # fmt: skip
+    try:
+        if policy is not None:
+            res = evaluate(
+                suite_file, seed_list, ReferencePolicyFactory(policy), out, workers=workers, **common
+            )
+        else:
+            dev = _device(device)
+            wm = load_world_model(checkpoint, dev)
+            res = evaluate_model(
+                wm, get_preset(planner_preset), suite_file, seed_list, out, checkpoint=checkpoint, **common
+            )
+    except (CheckpointError, FileExistsError, FileNotFoundError, ValueError) as exc:
+        _fail(str(exc))
+        return
+    s = res.run["summary"]
+    typer.echo(
+        f"{res.run['name']}: {s['rollouts']} rollouts ({res.ran} run, {res.skipped} already done), "
+        f"SR {res.sr:.1f}% as the simulator reported; score with `goinav score {out.parent}`"
+    )
+
+
+def register(app: typer.Typer, name: str = "eval") -> None:
+    """Add ``goinav eval`` to a typer app (the eval package's ``cli.py``)."""
+    app.command(name, context_settings=EVAL_CONTEXT_SETTINGS, help=eval_command.__doc__)(eval_command)
