@@ -16,7 +16,8 @@ Paper A.1.7 defines SoftSPL through "the physical-scene geodesic distance" to th
 
 The distance fields are exact shortest paths computed by Bellman-Ford relaxation organised as fast
 sweeps (Gauss-Seidel passes along +x, -x, +z, -z, each relaxing every edge that points along the pass),
-repeated until a whole round changes nothing. A fixed point of the relaxation is the shortest-path
+repeated until every edge satisfies the triangle inequality (checked in whole-array operations). A fixed
+point of the relaxation is the shortest-path
 solution (every edge satisfies the triangle inequality and every finite value is a path cost), and
 since float addition is monotone the fixed point is the same float values heapq Dijkstra gives
 (tests/test_geodesic.py checks it against a heapq reference on random scenes). Each pass step is one

@@ -320,11 +320,15 @@ def score_command(
             print(line, file=stderr)
         return 2
     by_condition = by == "condition"
-    written = write_outputs(report, Path(directory), by_condition)
-    if plots:
-        from eval.plots import write_plots
+    try:
+        written = write_outputs(report, Path(directory), by_condition)
+        if plots:
+            from eval.plots import write_plots
 
-        written += write_plots(report, Path(directory) / "plots")
+            written += write_plots(report, Path(directory) / "plots")
+    except OSError as exc:
+        print(f"{directory}: cannot write the score files ({exc})", file=stderr)
+        return 2
     if as_json:
         stdout.write(json.dumps(contract_json(report), indent=2, allow_nan=False) + "\n")
         for n in report.notes:
