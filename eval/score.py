@@ -554,9 +554,10 @@ def score_rollouts(suite: Suite, ro: Rollouts, oracle: GeodesicOracle | None = N
     row_of = dict(zip(jobs["job_id"].to_list(), jobs["row"].to_list(), strict=True))
     rows = np.fromiter((row_of[j] for j in ro.job_id), dtype=np.int64, count=n)
     goal_xz = jobs.select(["goal_x", "goal_z"]).to_numpy().astype(np.float64)
-    field_of_job = np.array(
-        [oracle.add(suite.physical_boxes[r], goal_xz[r]) for r in range(jobs.height)], dtype=np.int64
-    )
+    # Only the scenes of jobs that have rollouts get a field (a --partial run may cover few jobs).
+    field_of_job = np.full(jobs.height, -1, dtype=np.int64)
+    for r in np.unique(rows):
+        field_of_job[r] = oracle.add(suite.physical_boxes[r], goal_xz[r])
     goal = goal_xz[rows]
     radius = jobs["success_radius"].to_numpy()[rows]
     max_blocks = jobs["max_blocks"].to_numpy()[rows]
