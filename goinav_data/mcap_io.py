@@ -526,6 +526,7 @@ class EpisodeScan:
     prior_lengths: dict[str, np.ndarray]
     topic_counts: dict[str, int]
     log_times: dict[str, list[int]]
+    summary_counts: dict[str, int]  # the MCAP Statistics record's per-topic message counts
 
 
 def parse_meta(record: dict[str, str]) -> dict[str, Any]:
@@ -609,6 +610,7 @@ def scan_episode(data: bytes, where: str = "<episode>") -> EpisodeScan:
         prior_lengths=p_len,
         topic_counts=topic_counts,
         log_times=log_times,
+        summary_counts={scan.channels[c][0]: n for c, n in scan.summary_counts.items() if c in scan.channels},
     )
 
 

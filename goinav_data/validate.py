@@ -172,6 +172,8 @@ def check_episode(root: Path, row: dict, steps, priors, problems: list[str]) -> 
             t, np.arange(len(t), dtype=np.int64) * BLOCK_NS
         ):
             problems.append(f"{rel}: {topic} is not on the 0.4 s block clock")
+    if s.summary_counts != s.topic_counts:
+        problems.append(f"{rel}: the MCAP statistics record disagrees with the messages in the file")
     if s.topic_counts.get(TOPIC_ACTION, 0) != n - 1:
         problems.append(f"{rel}: {s.topic_counts.get(TOPIC_ACTION, 0)} actions for {n} frames")
     if steps is not None:
