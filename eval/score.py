@@ -175,9 +175,14 @@ def _check_columns(table: pa.Table, spec: dict[str, str], name: str) -> list[str
 
 def _read_parquet(path: Path, name: str) -> pa.Table:
     try:
-        return pq.read_table(path)
+        table = pq.read_table(path)
     except (OSError, pa.ArrowException, ValueError) as exc:
         raise ScoreInputError([f"{name}: not a readable Parquet file ({str(exc).splitlines()[0]})"]) from None
+    # Dictionary-encoded top-level columns (pandas/polars categoricals) are their values' type.
+    for i, f in enumerate(table.schema):
+        if pa.types.is_dictionary(f.type):
+            table = table.set_column(i, f.name, table.column(i).cast(f.type.value_type))
+    return table
 
 
 def _examples(items: Sequence, limit: int = 3) -> str:

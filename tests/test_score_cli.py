@@ -311,3 +311,21 @@ def test_suite_condition_column_must_agree(results, tmp_path):
     names = ["aligned-canonical"] * t.num_rows  # wrong for all but the first job
     pq.write_table(t.append_column("condition", pa.array(names)), suite)
     _expect_failure(results, f"{suite}: column 'condition' disagrees", args=("--suite", suite))
+
+
+def test_polars_written_rollouts_with_categorical_ids(results):
+    # A lab writing rollouts with polars (large_list positions, categorical job ids) scores the same.
+    import polars as pl
+
+    before = invoke(results, "--json").stdout
+    df = pl.from_arrow(_table(results)).with_columns(pl.col("job_id").cast(pl.Categorical))
+    df.write_parquet(results / "run-a" / "rollouts.parquet")
+    assert (
+        pq.read_schema(results / "run-a" / "rollouts.parquet").field("positions").type
+        != ROLLOUT_SCHEMA.field("positions").type
+    )
+    for p in results.glob("scores*"):
+        p.unlink()
+    res = invoke(results, "--json")
+    assert res.exit_code == 0, res.output
+    assert res.stdout == before
