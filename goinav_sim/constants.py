@@ -55,6 +55,9 @@ DYNAMIC_OBSTACLE_WIDTH = 1.10
 DYNAMIC_OBSTACLE_Z = 0.75
 DYNAMIC_OBSTACLE_AMPLITUDE = 0.85
 DYNAMIC_OBSTACLE_PERIOD_BLOCKS = 16
+# Our choice (A.1.2 gives only the width): the static obstacle's cross-section, so only motion differs.
+DYNAMIC_OBSTACLE_THICKNESS = 0.08
+DYNAMIC_OBSTACLE_HEIGHT = 2.0
 
 # A.1.5 Oracle planning.
 GRID_RESOLUTION = 0.05

@@ -18,9 +18,6 @@ Task card
 from goinav_sim import constants as C
 from goinav_sim.inconsistencies.base import Box, SceneVariant, register
 
-DYNAMIC_OBSTACLE_THICKNESS = 0.08  # our choice (A.1.2 gives only the width): the static obstacle's
-DYNAMIC_OBSTACLE_HEIGHT = 2.0  # cross-section, so only the motion differs
-
 
 def dynamic_obstacle() -> Box:
     """The dynamic obstacle at block 0."""
@@ -29,8 +26,8 @@ def dynamic_obstacle() -> Box:
         float(C.dynamic_obstacle_x(0)),
         C.DYNAMIC_OBSTACLE_Z,
         C.DYNAMIC_OBSTACLE_WIDTH,
-        DYNAMIC_OBSTACLE_THICKNESS,
-        DYNAMIC_OBSTACLE_HEIGHT,
+        C.DYNAMIC_OBSTACLE_THICKNESS,
+        C.DYNAMIC_OBSTACLE_HEIGHT,
     )
 
 
