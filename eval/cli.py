@@ -58,3 +58,9 @@ def score(
     code = score_command(directory, suite=suite, as_json=as_json, by=by, partial=partial, plots=plots)
     if code:
         raise typer.Exit(code)
+
+
+# `goinav eval` lives beside its runner (eval/eval_command.py); it is light to import.
+from eval.eval_command import register as _register_eval  # noqa: E402
+
+_register_eval(app)
