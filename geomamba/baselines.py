@@ -72,6 +72,9 @@ class DinoWM(nn.Module):
             out["vision"] = self.vision
         return out
 
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
     def parameter_counts(self) -> dict[str, int]:
         return {"loaded": count_parameters(self), "trainable": count_parameters(self, trainable_only=True)}
 

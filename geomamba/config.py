@@ -167,7 +167,7 @@ class TrainConfig:
     lambda_e: float = 1.0
     lambda_p: float = 1.0
     lambda_h: float = 0.1
-    grad_clip: float = 1.0  #: max gradient norm (0 = off; not in the paper)
+    grad_clip: float = 0.0  #: max gradient norm (0 = off, as in the paper)
     bf16: bool = False  #: autocast to bfloat16
     seed: int = 0
 

@@ -1,0 +1,379 @@
+"""The training procedure over generic batch sources (paper 5.1, A.2.2, A.2.3, A.2.5, A.10).
+
+Stage 0 pretrains the point autoencoder (20 epochs, AdamW 3e-4, wd 1e-4) and keeps the encoder.
+Then the curriculum of ``cfg.stages()``: for the paper's ``two_stage``, 20 aligned epochs at 3e-4
+(the best-validation checkpoint is kept), then 2 epochs of the 90/10 cycle at 3e-5 starting from that
+checkpoint with a frozen copy of it as teacher (teacher loss on aligned clips only). The ablation
+curricula (aligned only, direct variational, the from-scratch ladder) are other phase lists; a phase
+with a teacher starts from the previous phase's best checkpoint, any other from its last state.
+
+The trainer knows no files of the dataset: batch sources are callables
+``train_batches(phase: dict, epoch: int) -> Iterable[dict]`` (same for ``val_batches``) and
+``point_batches(epoch) -> Iterable[Tensor (B, P, 5)]``, each deterministic given its arguments (the
+data side's samplers realise the condition mix ``phase["variational_fraction"]``). Batches follow the
+contract of ``geomamba.model``.
+
+Run directory: ``config.json`` (resolved config + ``run_info``: dataset hash, encoder id and hash, git
+commit), ``metrics.jsonl`` (one line per update and per validation), ``geometry_encoder.safetensors``,
+``checkpoints/<phase>_{last,best}.safetensors`` (model, optimizer, RNG and position; the vision
+encoder is excluded and identified by its hash) and ``loss_curve.png``. ``resume=True`` continues
+from the newest checkpoint exactly: same batches, same dropout draws, same parameters as an
+uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+
+from geomamba.baselines import build_model
+from geomamba.config import GeoMambaConfig
+from geomamba.pointenc import PointAutoencoder
+
+Batches = Callable[[dict, int], Iterable[dict]]
+FORMAT_VERSION = "1"
+
+
+def _device(device: str | torch.device | None) -> torch.device:
+    if device is not None:
+        return torch.device(device)
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def _to(batch: dict, device: torch.device) -> dict:
+    return {
+        k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()
+    }
+
+
+def _batch_size(batch: dict) -> int:
+    return int(batch["actions"].shape[0])
+
+
+def _atomic_save(tensors: dict[str, torch.Tensor], path: Path, meta: dict[str, str]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(tmp), metadata=meta)
+    tmp.replace(path)
+
+
+def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
+    sd = opt.state_dict()
+    tensors, scalars = {}, {}
+    for idx, st in sd["state"].items():
+        for k, v in st.items():
+            if isinstance(v, torch.Tensor):
+                tensors[f"optim.{idx}.{k}"] = v
+            else:
+                scalars[f"{idx}.{k}"] = v
+    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
+
+
+def _load_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict) -> None:
+    state: dict = {}
+    for key, v in tensors.items():
+        _, idx, k = key.split(".", 2)
+        state.setdefault(int(idx), {})[k] = v
+    for key, v in meta["scalars"].items():
+        idx, k = key.split(".", 1)
+        state.setdefault(int(idx), {})[k] = v
+    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+
+
+def save_checkpoint(path: Path, model, opt, position: dict, cfg: GeoMambaConfig) -> None:
+    tensors = {f"model.{k}": v for k, v in model.checkpoint_state_dict().items()}
+    meta = {"format_version": FORMAT_VERSION, "config": cfg.to_json(), "position": json.dumps(position)}
+    if opt is not None:
+        ot, om = _optimizer_tensors(opt)
+        tensors.update(ot)
+        meta["optimizer"] = json.dumps(om)
+    tensors["rng.torch"] = torch.get_rng_state()
+    if torch.cuda.is_available():
+        tensors["rng.cuda"] = torch.cuda.get_rng_state()
+    _atomic_save(tensors, path, meta)
+
+
+def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict]:
+    """(tensors, metadata) of a checkpoint; the metadata's JSON fields are decoded."""
+    with safe_open(str(path), framework="pt") as f:
+        meta = dict(f.metadata() or {})
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path}: unknown checkpoint format {meta.get('format_version')!r}")
+    for key in ("config", "position", "optimizer"):
+        if key in meta:
+            meta[key] = json.loads(meta[key])
+    return tensors, meta
+
+
+def load_model(path: str | Path, vision=None, device=None):
+    """A model from a checkpoint file (its own config), in eval mode."""
+    tensors, meta = read_checkpoint(path)
+    cfg = GeoMambaConfig.from_dict(meta["config"])
+    with torch.random.fork_rng(devices=[]):  # loading a model must not shift the training RNG stream
+        model = build_model(cfg, vision)
+    model.load_checkpoint_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    return model.to(_device(device)).eval()
+
+
+class MetricsLog:
+    """Appends one JSON object per line; on resume, lines past the checkpoint are dropped first."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def truncate_after(self, step: int) -> None:
+        if not self.path.exists():
+            return
+        keep = [
+            ln for ln in self.path.read_text().splitlines() if ln and json.loads(ln).get("step", 0) <= step
+        ]
+        self.path.write_text("".join(ln + "\n" for ln in keep))
+
+    def write(self, record: dict) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps(record, sort_keys=True) + "\n")
+
+
+def pretrain_geometry(
+    cfg: GeoMambaConfig,
+    point_batches: Callable[[int], Iterable[torch.Tensor]],
+    out_dir: str | Path,
+    device=None,
+    log: Callable[[str], None] = print,
+) -> dict[str, torch.Tensor]:
+    """Stage 0 (A.2.2, A.2.3): train the point autoencoder, save and return the encoder's weights.
+    Skipped when ``geometry_encoder.safetensors`` already exists in ``out_dir`` (resume)."""
+    out = Path(out_dir)
+    path = out / "geometry_encoder.safetensors"
+    if path.exists():
+        with safe_open(str(path), framework="pt") as f:
+            return {k: f.get_tensor(k) for k in f.keys()}
+    dev = _device(device)
+    torch.manual_seed(cfg.train.seed)
+    ae = PointAutoencoder(cfg).to(dev).train()
+    g = cfg.geometry
+    opt = torch.optim.AdamW(ae.parameters(), lr=g.pretrain_lr, weight_decay=g.pretrain_weight_decay)
+    metrics = MetricsLog(out / "metrics.jsonl")
+    step = 0
+    for epoch in range(g.pretrain_epochs):
+        for pts in point_batches(epoch):
+            losses = ae(pts.to(dev))
+            opt.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            opt.step()
+            step += 1
+            metrics.write(
+                {"stage": "geometry", "epoch": epoch, "step": 0, "geometry_step": step}
+                | {k: float(v) for k, v in losses.items() if k != "pred"}
+            )
+        log(f"geometry epoch {epoch}: loss {float(losses['loss']):.4f}")
+    state = {k: v.detach().cpu() for k, v in ae.encoder.state_dict().items()}
+    _atomic_save(state, path, {"format_version": FORMAT_VERSION, "config": cfg.to_json()})
+    return state
+
+
+def _validate(model, val_batches: Batches | None, phase: dict, epoch: int, device) -> float | None:
+    if val_batches is None:
+        return None
+    model.eval()
+    total, n = 0.0, 0
+    with torch.no_grad():
+        for batch in val_batches(phase, epoch):
+            bs = _batch_size(batch)
+            total += float(model.compute_losses(_to(batch, device))["wm"]) * bs
+            n += bs
+    model.train()
+    return total / n if n else None
+
+
+def train(
+    cfg: GeoMambaConfig,
+    out_dir: str | Path,
+    train_batches: Batches,
+    val_batches: Batches | None = None,
+    point_batches: Callable[[int], Iterable[torch.Tensor]] | None = None,
+    resume: bool = False,
+    run_info: dict | None = None,
+    device=None,
+    vision=None,
+    checkpoint_every: int = 0,
+    stop_after_steps: int | None = None,
+    log: Callable[[str], None] = print,
+) -> dict:
+    """Run stage 0 (when ``point_batches`` is given and the encoder is frozen) and every curriculum
+    phase. ``checkpoint_every`` > 0 also checkpoints every that many updates; ``stop_after_steps``
+    stops early (after checkpointing) to simulate an interruption. Returns a summary."""
+    cfg.validate()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    dev = _device(device)
+    ckpt_dir = out / "checkpoints"
+    metrics = MetricsLog(out / "metrics.jsonl")
+    config_path = out / "config.json"
+    if resume and config_path.exists():
+        saved = json.loads(config_path.read_text())
+        if saved["config"] != json.loads(cfg.to_json()):
+            raise ValueError(
+                f"{config_path}: the run was started with a different config; resume with the same one"
+            )
+    elif not resume and (ckpt_dir.exists() and any(ckpt_dir.iterdir())):
+        raise FileExistsError(f"{out} already holds checkpoints: pass resume=True or use a new directory")
+    config_path.write_text(
+        json.dumps({"config": json.loads(cfg.to_json()), "run_info": run_info or {}}, indent=2) + "\n"
+    )
+
+    torch.manual_seed(cfg.train.seed)
+    model = build_model(cfg, vision).to(dev)
+    geometry_source = "random"
+    if cfg.model == "geomamba" and cfg.geometry.frozen:
+        if cfg.geometry.weights:
+            with safe_open(cfg.geometry.weights, framework="pt") as f:
+                model.load_geometry_encoder({k: f.get_tensor(k) for k in f.keys()})
+            geometry_source = cfg.geometry.weights
+        elif point_batches is not None:
+            model.load_geometry_encoder(pretrain_geometry(cfg, point_batches, out, dev, log))
+            geometry_source = str(out / "geometry_encoder.safetensors")
+    model.train()
+    phases = cfg.stages()
+
+    position = {"phase": 0, "epoch": 0, "batch": 0, "step": 0, "best_val": None}
+    opt = None
+    start_tensors = None
+    if resume:
+        latest = _latest_checkpoint(ckpt_dir)
+        if latest is not None:
+            start_tensors, meta = read_checkpoint(latest)
+            position = meta["position"]
+            model.load_checkpoint_state_dict(
+                {k[6:]: v for k, v in start_tensors.items() if k.startswith("model.")}
+            )
+            metrics.truncate_after(position["step"])
+            torch.set_rng_state(start_tensors["rng.torch"])
+            if "rng.cuda" in start_tensors and torch.cuda.is_available():
+                torch.cuda.set_rng_state(start_tensors["rng.cuda"])
+            log(
+                f"resuming from {latest.name} at phase {position['phase']} epoch {position['epoch']} batch {position['batch']}"
+            )
+
+    summary: dict = {"phases": [], "geometry_encoder": geometry_source}
+    stopped = False
+    for pi in range(position["phase"], len(phases)):
+        phase = phases[pi]
+        teacher = None
+        # A checkpoint taken at a phase boundary (epoch 0, batch 0) resumes as a fresh phase.
+        resumed_inside = position["epoch"] > 0 or position["batch"] > 0
+        fresh_phase = not (start_tensors is not None and pi == position["phase"] and resumed_inside)
+        if fresh_phase and pi > 0:
+            src = ckpt_dir / f"{phases[pi - 1]['name']}_{'best' if phase['teacher'] else 'last'}.safetensors"
+            tensors, _ = read_checkpoint(src)
+            model.load_checkpoint_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+        if phase["teacher"]:
+            teacher = load_model(ckpt_dir / f"{phases[pi - 1]['name']}_best.safetensors", vision, dev)
+        opt = torch.optim.AdamW(
+            model.trainable_parameters(), lr=phase["lr"], weight_decay=cfg.train.weight_decay
+        )
+        if not fresh_phase:
+            _load_optimizer(
+                opt, {k: v for k, v in start_tensors.items() if k.startswith("optim.")}, meta["optimizer"]
+            )
+            epoch0, skip, best = position["epoch"], position["batch"], position["best_val"]
+        else:
+            epoch0, skip, best = 0, 0, None
+        start_tensors = None
+        for epoch in range(epoch0, phase["epochs"]):
+            t0 = time.perf_counter()
+            for bi, batch in enumerate(train_batches(phase, epoch)):
+                if bi < skip:
+                    continue  # resume inside an epoch: the source is deterministic, replay to the same batch
+                batch = _to(batch, dev)
+                with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=cfg.train.bf16):
+                    losses = model.compute_losses(batch, teacher=teacher)
+                opt.zero_grad(set_to_none=True)
+                losses["loss"].backward()
+                if cfg.train.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(model.trainable_parameters(), cfg.train.grad_clip)
+                opt.step()
+                model.update_ema()
+                position["step"] += 1
+                metrics.write(
+                    {"stage": phase["name"], "epoch": epoch, "step": position["step"], "lr": phase["lr"]}
+                    | {k: float(v) for k, v in losses.items()}
+                )
+                position.update(phase=pi, epoch=epoch, batch=bi + 1, best_val=best)
+                if checkpoint_every and position["step"] % checkpoint_every == 0:
+                    save_checkpoint(ckpt_dir / f"{phase['name']}_last.safetensors", model, opt, position, cfg)
+                if stop_after_steps is not None and position["step"] >= stop_after_steps:
+                    save_checkpoint(ckpt_dir / f"{phase['name']}_last.safetensors", model, opt, position, cfg)
+                    stopped = True
+                    break
+            if stopped:
+                break
+            skip = 0
+            val = _validate(model, val_batches, phase, epoch, dev)
+            metrics.write(
+                {"stage": phase["name"], "epoch": epoch, "step": position["step"], "split": "val", "wm": val}
+            )
+            improved = val is None or best is None or val < best
+            if improved:
+                best = val
+            position.update(phase=pi, epoch=epoch + 1, batch=0, best_val=best)
+            save_checkpoint(ckpt_dir / f"{phase['name']}_last.safetensors", model, opt, position, cfg)
+            if improved:
+                save_checkpoint(ckpt_dir / f"{phase['name']}_best.safetensors", model, opt, position, cfg)
+            log(f"{phase['name']} epoch {epoch}: val wm {val} ({time.perf_counter() - t0:.1f} s)")
+        if stopped:
+            break
+        position.update(phase=pi + 1, epoch=0, batch=0, best_val=None)
+        save_checkpoint(ckpt_dir / f"{phase['name']}_last.safetensors", model, opt, position, cfg)
+        summary["phases"].append({"name": phase["name"], "best_val": best, "steps": position["step"]})
+    summary["stopped"] = stopped
+    summary["steps"] = position["step"]
+    try:
+        plot_metrics(out)
+    except Exception as exc:  # a plot must never fail a finished run
+        log(f"loss curve not written: {exc}")
+    return summary
+
+
+def _latest_checkpoint(ckpt_dir: Path) -> Path | None:
+    best = None
+    for path in ckpt_dir.glob("*_last.safetensors") if ckpt_dir.exists() else ():
+        _, meta = read_checkpoint(path)
+        pos = meta["position"]
+        key = (pos["step"], pos["phase"], pos["epoch"], pos["batch"])
+        if best is None or key > best[0]:
+            best = (key, path)
+    return None if best is None else best[1]
+
+
+def plot_metrics(out_dir: str | Path) -> Path:
+    """loss_curve.png from metrics.jsonl: training world-model loss per update, validation per epoch."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    rows = [json.loads(ln) for ln in (out / "metrics.jsonl").read_text().splitlines() if ln]
+    train_rows = [r for r in rows if r.get("split") != "val" and r.get("stage") != "geometry"]
+    val_rows = [r for r in rows if r.get("split") == "val" and r.get("wm") is not None]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot([r["step"] for r in train_rows], [r["wm"] for r in train_rows], lw=0.8, label="train L_WM")
+    if val_rows:
+        ax.plot([r["step"] for r in val_rows], [r["wm"] for r in val_rows], "o-", label="val L_WM")
+    ax.set_xlabel("update")
+    ax.set_ylabel("loss")
+    ax.set_yscale("log")
+    ax.legend()
+    fig.tight_layout()
+    path = out / "loss_curve.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
