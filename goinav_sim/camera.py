@@ -105,11 +105,12 @@ def project(points, agent_xz, model: CameraModel | None = None):
     return (model or CameraModel()).project(points, agent_xz)
 
 
-def overhead_pixel(x, z, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """(u, v) pixel coordinates of contract points (x, z) in the ``size`` x ``size`` overhead view."""
+def overhead_pixel(x, z, size: int, half_extent: float = OVERHEAD_HALF) -> tuple[np.ndarray, np.ndarray]:
+    """(u, v) pixel coordinates of contract points (x, z) in a ``size`` x ``size`` overhead view
+    centred on the room's centre and ``2 * half_extent`` metres wide."""
     x, z = np.asarray(x, dtype=np.float64), np.asarray(z, dtype=np.float64)
-    s = size / (2.0 * OVERHEAD_HALF)
-    return (x + OVERHEAD_HALF) * s, (OVERHEAD_HALF - z) * s
+    s = size / (2.0 * half_extent)
+    return (x + half_extent) * s, (half_extent - z) * s
 
 
 class _Camera:
@@ -153,12 +154,13 @@ class EgoCamera(_Camera):
 class OverheadCamera(_Camera):
     """An orthographic top-down camera over the whole room."""
 
-    def __init__(self, scene, shader_dir: str, size: int) -> None:
+    def __init__(self, scene, shader_dir: str, size: int, half_extent: float = OVERHEAD_HALF) -> None:
         import sapien
 
-        super().__init__(scene, "overhead_camera", size, size, shader_dir)
+        super().__init__(scene, f"overhead_camera_{size}_{half_extent:g}", size, size, shader_dir)
         self.size = size
-        self.component.set_orthographic_parameters(0.1, 20.0, OVERHEAD_HALF)
+        self.half_extent = half_extent
+        self.component.set_orthographic_parameters(0.1, 20.0, half_extent)
         T = np.eye(4)
         T[:3, 0], T[:3, 1], T[:3, 2] = [0, 0, -1], [-1, 0, 0], [0, 1, 0]
         T[:3, 3] = [0, 0, 10.0]

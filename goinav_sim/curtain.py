@@ -102,7 +102,9 @@ class Curtain:
         slat_shapes: dict[int, tuple[list, list]] = {}  # link index -> (half size, world centre)
         rail = ab.create_link_builder()
         rail.set_name(f"{name}_rail")
-        rail.add_box_visual(half_size=[width / 2, 0.015, 0.015], material=materials.rail)
+        # the rail covers the barrier's footprint (its thickness), so from above the curtain reads as a
+        # barrier of its own colour (orange-bronze, the prior sheets' "deformable" colour)
+        rail.add_box_visual(half_size=[width / 2, float(box["size_z"]) / 2, 0.015], material=materials.rail)
         for i in range(p.n_slats):
             sx = -width / 2 + pitch * (i + 0.5)
             lb = ab.create_link_builder(rail)

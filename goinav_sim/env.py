@@ -178,7 +178,7 @@ class GoinavEnv(gym.Env):
         mats = get_materials()
         self._agent = Agent(self._gscene.scene, job["start_x"], job["start_z"], mats.agent, self.controller)
         self._camera = EgoCamera(self._gscene.scene, self.render_config.shader_dir, self.camera_model)
-        self._overhead: OverheadCamera | None = None
+        self._overhead: dict[tuple[int, float], OverheadCamera] = {}
         self._prior = PriorQuery.from_boxes(job["map_boxes"])
         self._corruption = sample_corruption(job["noise"], self._seed, job["layout_id"])
         self._block = 0
@@ -204,18 +204,35 @@ class GoinavEnv(gym.Env):
 
     def render(self):
         """The overhead view (uint8 (S, S, 3), S = render_config.overhead_size), agent visible."""
+        return self.render_overhead()
+
+    def render_overhead(self, size: int | None = None, half_extent: float | None = None) -> np.ndarray:
+        """An orthographic top-down view, ``size`` pixels square, ``2 * half_extent`` m wide around the
+        room centre (defaults: ``render_config.overhead_size`` and the whole room with its walls)."""
+        from goinav_sim.camera import OVERHEAD_HALF
+
         self._need_reset()
-        if self._overhead is None:
-            self._overhead = OverheadCamera(
-                self._gscene.scene, self.render_config.shader_dir, self.render_config.overhead_size
+        key = (int(size or self.render_config.overhead_size), float(half_extent or OVERHEAD_HALF))
+        if not (16 <= key[0] <= 2048 and 0.1 <= key[1] <= 20.0):
+            raise ValueError(
+                f"overhead size must be in [16, 2048] px and half extent in [0.1, 20] m, got {key}"
+            )
+        cam = self._overhead.get(key)
+        if cam is None:
+            cam = self._overhead[key] = OverheadCamera(
+                self._gscene.scene, self.render_config.shader_dir, *key
             )
         self._agent.set_visible(True)
-        return self._overhead.rgb()
+        self._gscene.set_ceiling_visible(False)
+        img = cam.rgb()
+        self._gscene.set_ceiling_visible(True)
+        return img
 
     def close(self) -> None:
         # Drop the scene (the renderer stays alive process-wide: goinav_sim.scene.get_renderer).
         self._gscene = None
-        self._agent = self._camera = self._overhead = None
+        self._agent = self._camera = None
+        self._overhead = {}
 
     # ---- internals
 

@@ -20,6 +20,8 @@ What is built (:class:`GoinavScene`)
       kinematic box (orange), moved by :meth:`GoinavScene.set_block_time`.
     * goal marker: visual only (no collider): a green disc of the success radius (0.35 m) on the floor
       and a green post (radius 0.04 m, 1.0 m) with a sphere on top.
+    * ceiling: a visual-only plate at the wall height (2.5 m), so the egocentric camera never sees the
+      renderer's black background above the walls; hidden for the overhead view.
     * lights: ambient plus two directional lights; shadows only when :class:`RenderConfig` asks.
 
 The brick texture (:func:`brick_texture`) is generated in numpy from a fixed seed: no assets are
@@ -231,7 +233,8 @@ class Materials:
         self.goal = R.RenderMaterial(base_color=[0.1, 0.85, 0.2, 1], roughness=0.5)
         self.goal.emission = [0.05, 0.4, 0.1, 1]
         self.agent = R.RenderMaterial(base_color=[0.2, 0.35, 0.9, 1], roughness=0.5)
-        self.rail = R.RenderMaterial(base_color=[0.3, 0.3, 0.32, 1], roughness=0.4, metallic=0.6)
+        self.ceiling = R.RenderMaterial(base_color=[0.9, 0.9, 0.88, 1], roughness=0.9)
+        self.rail = R.RenderMaterial(base_color=[0.85, 0.45, 0.1, 1], roughness=0.5)
 
 
 @functools.lru_cache(maxsize=1)
@@ -326,6 +329,8 @@ class GoinavScene:
         h = C.ROOM_HALF + C.WALL_THICKNESS
         floor = textured_box_shape([h, h, 0.005], mats.floor, [0.0, 0.0, -0.005])
         _entity(self.scene, "floor", sapien.Pose([0, 0, -0.005]), [floor])
+        ceiling = sapien.render.RenderShapeBox([h, h, 0.005], mats.ceiling)
+        self.ceiling = _entity(self.scene, "ceiling", sapien.Pose([0, 0, C.WALL_HEIGHT + 0.005]), [ceiling])
         t, H, R = C.WALL_THICKNESS, C.WALL_HEIGHT, C.ROOM_HALF
         walls = {
             "wall_+x": ([R + t / 2, 0, H / 2], [t / 2, R + t, H / 2]),
@@ -400,6 +405,12 @@ class GoinavScene:
     def dynamic_positions(self) -> list[tuple[float, float]]:
         """Current (x, z) centres of the dynamic obstacles (contract frame)."""
         return [(float(e.pose.p[0]), float(e.pose.p[1])) for e, _ in self.dynamic]
+
+    def set_ceiling_visible(self, visible: bool) -> None:
+        import sapien
+
+        body = self.ceiling.find_component_by_type(sapien.render.RenderBodyComponent)
+        body.visibility = 1.0 if visible else 0.0
 
     def rigid_bodies(self) -> Iterable:
         return [*self.walls, *self.rigid_entities]

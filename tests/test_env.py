@@ -272,3 +272,24 @@ def test_identical_bytes_in_a_second_process(env, child):
     out, err = child.communicate(timeout=300)
     assert child.returncode == 0, err[-2000:]
     assert out.strip().splitlines()[-1] == here
+
+
+def test_show_writes_a_sheet_and_rejects_mistakes(env, tmp_path):
+    from typer.testing import CliRunner
+
+    from goinav_cli import app
+
+    runner = CliRunner()
+    out = tmp_path / "sheet.png"
+    res = runner.invoke(
+        app, ["sim", "show", "--layout", "3", "--condition", "shuffled_map_barrier+occlusion", "-o", str(out)]
+    )
+    assert res.exit_code == 0, res.output
+    from PIL import Image
+
+    with Image.open(out) as im:
+        assert im.format == "PNG" and im.size[0] > 800
+    for bad in (["--condition", "nonsense"], ["--layout", "-1"], ["-o", str(tmp_path / "x.jpg")]):
+        args = ["sim", "show", "-o", str(tmp_path / "y.png"), *bad]
+        res = runner.invoke(app, args)
+        assert res.exit_code == 2 and "Traceback" not in res.output, bad
