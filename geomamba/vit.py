@@ -192,31 +192,53 @@ def load_vision_encoder(
     weights: str | None = None, size: int = 224, resize: str = "bicubic", device: str | torch.device = "cpu"
 ) -> VisionEncoder:
     """Build the frozen encoder with weights resolved by ``geomamba.weights.resolve_weights`` (the named
-    checkpoint, else the cached offline default, converting it once)."""
-    from geomamba.weights import resolve_weights
+    checkpoint, else the cached offline default, converting it once). ``encoder.info`` is its
+    ``encoder_info`` (id, weight hash, source)."""
+    from geomamba.weights import encoder_id, resolve_weights
 
     state, info = resolve_weights(weights)
     vit = DinoV2ViTS14()
     vit.load_state_dict(state, strict=True)
-    info = dict(info, preprocess=f"{size}-{resize}-imagenet")
+    info = {"encoder_id": encoder_id(size, resize), **info}
     return VisionEncoder(vit.to(device), info, size, resize)
 
 
-def encoder_factory(weights: str | None = None, device: str | None = None, batch_size: int = 32):
-    """Entry point of the ``goinav.encoders`` group (used by ``goinav encode``).
+class FrozenDinoV2:
+    """The DINOv2 encoder in ``goinav_data``'s ``FrozenEncoder`` protocol (feature cache, ``goinav encode``):
+    ``encoder_id``, ``weight_sha256()`` and ``encode(uint8 (B, 256, 256, 3)) -> float32 (B, 256, 384)``
+    (a CPU torch tensor), computed in chunks of ``batch_size`` frames."""
 
-    Returns ``(encoder_id, weight_sha256, encode)`` where ``encode`` maps uint8 (B, 256, 256, 3) numpy
-    or torch arrays to float32 torch tensors (B, 256, 384) on the CPU, in chunks of ``batch_size``.
+    def __init__(self, encoder: VisionEncoder, batch_size: int = 32) -> None:
+        self.encoder = encoder
+        self.batch_size = batch_size
+        self.encoder_id = encoder.info["encoder_id"]
+        self.info = dict(encoder.info)
+
+    def weight_sha256(self) -> str:
+        return self.info["weights_sha256"]
+
+    def encode(self, rgb) -> torch.Tensor:
+        x = torch.as_tensor(rgb)
+        if x.dtype != torch.uint8 or x.ndim != 4 or x.shape[-1] != 3:
+            raise ValueError(f"expected uint8 (B, H, W, 3) frames, got {x.dtype} {tuple(x.shape)}")
+        chunks = [
+            self.encoder(x[i : i + self.batch_size]).float().cpu()
+            for i in range(0, x.shape[0], self.batch_size)
+        ]
+        return torch.cat(chunks) if chunks else torch.empty(0, 256, DIM)
+
+
+def frozen_dinov2(
+    weights: str | None = None, device: str | None = None, batch_size: int = 32
+) -> FrozenDinoV2:
+    """Factory of the ``goinav.encoders`` entry point (callable without arguments).
+
+    ``weights`` defaults to ``$GOINAV_DINOV2_WEIGHTS`` (a checkpoint path), else the offline default;
+    ``device`` to CUDA when available.
     """
+    import os
+
+    weights = weights or os.environ.get("GOINAV_DINOV2_WEIGHTS") or None
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
-    enc = load_vision_encoder(weights, device=device)
-
-    def encode(images) -> torch.Tensor:
-        x = torch.as_tensor(images)
-        if x.dtype != torch.uint8 or x.ndim != 4 or x.shape[-1] != 3:
-            raise ValueError(f"expected uint8 (B, H, W, 3) images, got {x.dtype} {tuple(x.shape)}")
-        out = [enc(x[i : i + batch_size]).float().cpu() for i in range(0, x.shape[0], batch_size)]
-        return torch.cat(out) if out else torch.empty(0, 256, DIM)
-
-    return enc.info["encoder_id"], enc.info["weights_sha256"], encode
+    return FrozenDinoV2(load_vision_encoder(weights, device=device), batch_size)
