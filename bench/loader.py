@@ -1,0 +1,234 @@
+"""Benchmark: training-clip throughput of ``goinav_data.ClipDataset`` against the in-memory limit (issue 3).
+
+Four loaders, the same sampler indices (the dataset's mix, default ``aligned``), the same DataLoader
+(``--workers``, ``--batch-size``, default collate), measured in this run one after the other:
+
+- image clips: ``ClipDataset`` reading raw frames and priors by ``pread`` at stored offsets, applying
+  each view's corruption;
+- image in-memory limit: the same clips sliced from numpy arrays preloaded with every frame (already
+  corrupted), prior and pose the views have;
+- feature clips: ``ClipDataset(features=ENCODER)`` reading tokens from the memory-mapped cache
+  (built first with ``build_feature_cache`` if missing);
+- feature in-memory limit: the same clips sliced from the cache shards loaded into RAM.
+
+Both sides build the same item dict, so the ratio isolates storage. Targets: feature clips >= 50 % of
+their in-memory limit; image clips >= 400/s with 2 workers. Timed after a warm-up (worker start and
+first page-cache reads excluded), best of ``--repeats``.
+
+    .venv/bin/python bench/loader.py                  # builds /tmp/goinav-mini-bench if missing
+    .venv/bin/python bench/loader.py --dataset datasets/goinav-mini --workers 2 --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+from goinav_data.dataset import ClipDataset  # noqa: E402
+from goinav_data.sampler import mix_sampler  # noqa: E402
+
+DEFAULT_ROOT = Path("/tmp/goinav-mini-bench")
+MINI_RECIPE = Path(__file__).resolve().parents[1] / "datasets" / "goinav-mini.toml"
+
+
+class InMemoryClips:
+    """The in-memory limit: ``ds``'s clips sliced from preloaded arrays (same item dict as ``ds``)."""
+
+    def __init__(self, ds: ClipDataset, features: bool) -> None:
+        self.ds, self.features = ds, features
+        t = ds.tables
+        self.rgb: list[np.ndarray | None] = []
+        self.tok: list[np.ndarray | None] = []
+        self.prior: list[np.ndarray] = []
+        full = {}
+        if features:  # whole shards in RAM (no memmap)
+            fc = ds.features
+            full = {
+                i: np.load(fc.dir / s["file"], allow_pickle=False)
+                for i, s in enumerate(fc.manifest["shards"])
+            }
+        for vi, r in enumerate(ds.view_rows):
+            n = int(ds.view_frames[vi])
+            if features:
+                fc = ds.features
+                s = fc.stream_of(r["view_id"])
+                st = fc.manifest["streams"][s]
+                self.tok.append(full[st["shard"]][st["row"] : st["row"] + n])
+                self.rgb.append(None)
+            else:
+                rgb = t.read_rgb(r["episode_id"], 0, n)
+                p = ds.params(vi)
+                if p is not None:
+                    from goinav_sim.corruptions import apply_corruption_batch
+
+                    rgb = apply_corruption_batch(rgb, p, 0)
+                self.rgb.append(rgb)
+                self.tok.append(None)
+            self.prior.append(t.read_prior(r["episode_id"], r["map_variant"], 0, n))
+        t.close()
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def __getitem__(self, index: int) -> dict:
+        ds = self.ds
+        vi, k = ds.locate(index)
+        r = ds.view_rows[vi]
+        t = ds.tables
+        T = ds.clip_len
+        s = t.episode(r["episode_id"]).step0 + k
+        item = {}
+        if self.features:
+            item["features"] = self.tok[vi][k : k + T].copy()
+        else:
+            item["rgb"] = self.rgb[vi][k : k + T].copy()
+        item["actions"] = np.stack([t.ax[s : s + T - 1], t.az[s : s + T - 1]], axis=1)
+        item["prior"] = self.prior[vi][k : k + T].copy()
+        item["positions"] = np.stack([t.x[s : s + T], t.z[s : s + T]], axis=1)
+        item["frames"] = np.arange(k, k + T, dtype=np.int64)
+        item.update(view_id=r["view_id"], episode_id=r["episode_id"], condition=r["condition"], group=r["group"],
+                    aligned=r["group"] == "aligned", noise=r["noise"] or "", map_variant=r["map_variant"],
+                    policy=r["policy"], layout_id=int(r["layout_id"]), start=int(k),
+                    index=int(ds.clip_offsets[vi]) + int(k))  # fmt: skip
+        return item
+
+
+def clips_per_second(
+    dataset, indices: list[int], workers: int, batch_size: int, warmup: int, repeats: int
+) -> float:
+    """Best of ``repeats`` timed passes over ``indices`` (after ``warmup`` batches) through a DataLoader."""
+    import torch
+    from torch.utils.data import DataLoader
+
+    best = 0.0
+    for _ in range(repeats):
+        loader = DataLoader(
+            dataset,
+            batch_size=batch_size,
+            sampler=list(indices[: warmup * batch_size]) + list(indices),
+            num_workers=workers,
+            persistent_workers=False,
+            prefetch_factor=4 if workers else None,
+        )
+        it = iter(loader)
+        for _ in range(warmup):
+            next(it)
+        n = 0
+        t0 = time.perf_counter()
+        for batch in it:
+            n += int(batch["actions"].shape[0])
+            assert isinstance(batch["prior"], torch.Tensor)
+        best = max(best, n / (time.perf_counter() - t0))
+        del it, loader
+    return best
+
+
+def ensure_dataset(root: Path, workers: int) -> Path:
+    if (root / "dataset.json").is_file():
+        return root
+    from goinav_data.generate import generate
+    from goinav_data.recipe import load_recipe
+
+    print(f"generating {MINI_RECIPE.name} into {root} (a few minutes) ...", file=sys.stderr)
+    generate(load_recipe(MINI_RECIPE), root, workers=workers, resume=root.exists(), progress=True)
+    return root
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument(
+        "--dataset",
+        type=Path,
+        default=DEFAULT_ROOT,
+        help="dataset root (generated from the mini recipe if missing)",
+    )
+    ap.add_argument("--split", default="train")
+    ap.add_argument("--mix", default="aligned", help="aligned or variational-90-10")
+    ap.add_argument("--clip-len", type=int, default=4)
+    ap.add_argument("--workers", type=int, default=2, help="DataLoader workers")
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--clips", type=int, default=3072, help="clips per timed pass")
+    ap.add_argument("--warmup", type=int, default=4, help="batches before timing")
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument(
+        "--encoder",
+        default="pixelpool-384",
+        help="encoder of the feature cache (DINOv2-shaped tokens by default)",
+    )
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    a = ap.parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)
+    root = ensure_dataset(a.dataset, max(1, a.workers))
+    from goinav_data.cache import build_feature_cache
+
+    build_feature_cache(root, a.encoder)  # no-op when an up-to-date cache exists
+
+    img = ClipDataset(root, a.split, clip_len=a.clip_len, mix=a.mix)
+    sampler = mix_sampler(img, seed=0, num_samples=a.clips)
+    idx = [int(i) for i in sampler.rank_indices(0)]
+    feat = ClipDataset(root, a.split, clip_len=a.clip_len, mix=a.mix, features=a.encoder)
+    t0 = time.perf_counter()
+    mem_img = InMemoryClips(img, features=False)
+    mem_feat = InMemoryClips(feat, features=True)
+    preload_s = time.perf_counter() - t0
+    for probe in idx[:8]:  # the in-memory copy really is the same data
+        a_, b_ = img[probe], mem_img[probe]
+        assert np.array_equal(a_["rgb"], b_["rgb"]) and np.array_equal(a_["prior"], b_["prior"])
+        assert np.array_equal(feat[probe]["features"], mem_feat[probe]["features"])
+    loaders = {"image": img, "image_in_memory": mem_img, "feature": feat, "feature_in_memory": mem_feat}
+    rates = {k: 0.0 for k in loaders}
+    # Interleaved rounds, best of each: on a shared machine the load drifts during a run.
+    for _ in range(a.repeats):
+        for k, d in loaders.items():
+            rates[k] = max(rates[k], clips_per_second(d, idx, a.workers, a.batch_size, a.warmup, 1))
+    res = {
+        "dataset": str(root),
+        "mix": a.mix,
+        "split": a.split,
+        "clip_len": a.clip_len,
+        "workers": a.workers,
+        "batch_size": a.batch_size,
+        "clips_timed": len(idx),
+        "encoder": a.encoder,
+        "token_shape": list(feat.features.token_shape),
+        "token_dtype": str(feat.features.dtype),
+        "cpu_count": os.cpu_count(),
+        "load_average": list(os.getloadavg()),
+        "image_clips_per_s": rates["image"],
+        "image_in_memory_clips_per_s": rates["image_in_memory"],
+        "feature_clips_per_s": rates["feature"],
+        "feature_in_memory_clips_per_s": rates["feature_in_memory"],
+        "preload_seconds": preload_s,
+    }
+    res["image_ratio"] = res["image_clips_per_s"] / res["image_in_memory_clips_per_s"]
+    res["feature_ratio"] = res["feature_clips_per_s"] / res["feature_in_memory_clips_per_s"]
+    res["image_target_met"] = bool(res["image_clips_per_s"] >= 400)
+    res["feature_target_met"] = bool(res["feature_ratio"] >= 0.5)
+    if a.json:
+        print(json.dumps(res, indent=1))
+    else:
+        print(f"{root} mix={a.mix} split={a.split} T={a.clip_len} workers={a.workers} batch={a.batch_size} "
+              f"clips={len(idx)} load={res['load_average'][0]:.1f}")  # fmt: skip
+        print(f"image clips    {res['image_clips_per_s']:8.0f} /s   in-memory limit "
+              f"{res['image_in_memory_clips_per_s']:8.0f} /s   ratio {res['image_ratio']:.2f}   (target >= 400/s: "
+              f"{'met' if res['image_target_met'] else 'NOT met'})")  # fmt: skip
+        print(f"feature clips  {res['feature_clips_per_s']:8.0f} /s   in-memory limit "
+              f"{res['feature_in_memory_clips_per_s']:8.0f} /s   ratio {res['feature_ratio']:.2f}   (target >= 0.50: "
+              f"{'met' if res['feature_target_met'] else 'NOT met'}; {a.encoder} tokens {tuple(res['token_shape'])} "
+              f"{res['token_dtype']})")  # fmt: skip
+    return res
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,431 @@
+"""Frozen-encoder feature cache (issue 3 "Feature cache"; paper A.2.4 "clips are sampled offline from the
+cached observation ... sequences").
+
+``goinav encode D --encoder NAME`` (:func:`build_feature_cache`) runs a frozen encoder
+(:mod:`goinav_data.encoders`) once over every frame the dataset's mixes need, and the loaders read the
+tokens back instead of pixels (``ClipDataset(..., features=NAME)``).
+
+What is encoded: *frame streams*. A stream is one physical episode's frames under one corruption
+(``None`` for clean frames). A clean view shares its episode's clean stream with every other clean view
+of that episode (prior-altered views included: the map does not change the pixels); a noisy view's
+stream is its episode's frames corrupted with its parameters (``sample_corruption(noise,
+corruption_seed, layout_id)``, frame index = step), shared with any view that has equal parameters
+(distortion is per layout, so the distortion views of one episode share one stream). By default the
+streams of every view listed in ``mixes.parquet`` (both mixes, train and val) are encoded.
+
+Layout (``<cache_root>/<encoder_id>-<weight_sha256[:8]>/``, ``cache_root`` defaulting to
+``<D>/.features``: a hidden directory, so the dataset's manifest, ``dataset_sha256`` and ``goinav
+validate`` are unaffected by caches beside it)::
+
+    cache.json           the manifest (below)
+    shard-00000.npy ...  tokens, numpy .npy (memory-mapped on read), (rows, N, D) in ``dtype``
+
+``cache.json``: ``cache_format_version``, ``encoder_id``, ``weight_sha256``, ``dataset_sha256`` (of the
+root it was built from), ``dtype``, ``token_shape`` [N, D], ``shards`` [{file, rows, sha256}],
+``streams`` [{episode_id, corruption (parameters or null), shard, row, frames}] (a stream's frames are
+contiguous rows of one shard, so a clip is one slice), ``views`` {view_id: stream}, ``content_sha256``
+(sha256 of the canonical JSON of everything above but itself), ``created_with`` (batch size, views).
+
+Staleness: :func:`open_feature_cache` refuses, with one line naming the fix, a cache built from another
+dataset (``dataset_sha256`` differs from the root's manifest), with other encoder weights
+(``weight_sha256`` differs from the encoder's now), of an unknown format, or whose recorded corruption
+parameters differ from what the corruption code draws now. :func:`verify_feature_cache` also rehashes
+the shards (``content_sha256``).
+
+dtype: float16 by default. DINOv2 tokens are O(1) to O(10) in magnitude, where float16's 11-bit mantissa
+keeps a relative error below 5e-4; it halves the bytes of float32 (256 x 384 tokens: 192 KiB per frame,
+the size of the raw frame) and numpy memory-maps it natively (numpy has no bfloat16). ``--dtype
+float32`` keeps exact tokens.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import shutil
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from goinav_data.dataset import DatasetError, DatasetTables, corruption_of, read_dataset_sha256
+from goinav_data.encoders import check_encoder, encode_batch, load_encoder
+
+CACHE_FORMAT_VERSION = "1.0.0"
+CACHE_MANIFEST = "cache.json"
+DEFAULT_DIRNAME = ".features"
+DTYPES = ("float16", "float32")
+SHARD_BYTES = 1 << 30  # at most ~1 GiB per shard (whole streams only), so files stay easy to move
+
+
+class FeatureCacheError(DatasetError):
+    """A feature cache that is missing, stale or malformed (one-line message with the fix)."""
+
+
+def cache_root_of(root: str | Path, cache_root: str | Path | None = None) -> Path:
+    return Path(cache_root) if cache_root is not None else Path(root) / DEFAULT_DIRNAME
+
+
+def cache_key(encoder: Any) -> str:
+    """Directory name of an encoder's cache: ``<encoder_id>-<weight_sha256[:8]>``."""
+    return f"{encoder.encoder_id}-{encoder.weight_sha256()[:8]}"
+
+
+def _resolve_encoder(encoder: Any) -> Any:
+    return load_encoder(encoder) if isinstance(encoder, str) else check_encoder(encoder)
+
+
+def _canonical(obj: Any) -> bytes:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
+
+
+def _content_sha256(manifest: dict[str, Any]) -> str:
+    body = {k: v for k, v in manifest.items() if k not in ("content_sha256", "created_with")}
+    return hashlib.sha256(_canonical(body)).hexdigest()
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _params_json(params: Any) -> dict | None:
+    return None if params is None else asdict(params)
+
+
+# ------------------------------------------------------------------------------------------ streams
+
+
+def default_cache_views(root: str | Path) -> list[str]:
+    """Every view id ``mixes.parquet`` lists (both mixes, every split), sorted."""
+    import polars as pl
+
+    from goinav_data.index import INDEX_FILES
+
+    return sorted(set(pl.read_parquet(Path(root) / INDEX_FILES["mixes"], columns=["view_id"])["view_id"]))
+
+
+def frame_streams(tables: DatasetTables, view_ids: list[str]) -> tuple[list[dict], dict[str, int]]:
+    """The distinct (episode, corruption) streams the views need, sorted, and each view's stream."""
+    rows = {r["view_id"]: r for r in tables.views.iter_rows(named=True)}
+    keyed: dict[tuple[str, bytes], dict] = {}
+    of_view: dict[str, tuple[str, bytes]] = {}
+    for vid in view_ids:
+        if vid not in rows:
+            raise FeatureCacheError(f"view {vid!r} is not in {tables.root}/views.parquet")
+        r = rows[vid]
+        params = corruption_of(r["noise"], r["corruption_seed"], r["layout_id"])
+        pj = _params_json(params)
+        key = (r["episode_id"], _canonical(pj))
+        if key not in keyed:
+            keyed[key] = {"episode_id": r["episode_id"], "corruption": pj, "_params": params}
+        of_view[vid] = key
+    order = sorted(keyed)
+    streams = [keyed[k] for k in order]
+    index = {k: i for i, k in enumerate(order)}
+    return streams, {vid: index[k] for vid, k in sorted(of_view.items())}
+
+
+# ------------------------------------------------------------------------------------------ building
+
+
+def build_feature_cache(
+    root: str | Path,
+    encoder: Any,
+    views: list[str] | None = None,
+    batch_size: int = 32,
+    dtype: str = "float16",
+    cache_root: str | Path | None = None,
+    force: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> Path:
+    """Encode every frame stream of ``views`` (default: the mixes' views) and write the cache.
+
+    Returns the cache directory. An up-to-date cache (same dataset, weights, dtype and views) is kept
+    unless ``force``; a stale one is replaced. Written into a temporary sibling directory and renamed,
+    so a kill never leaves a half cache under the final name. ``progress(done_frames, total_frames)``.
+    """
+    from goinav_sim.corruptions import apply_corruption_batch
+
+    if dtype not in DTYPES:
+        raise FeatureCacheError(f"dtype must be one of {DTYPES}, got {dtype!r}")
+    if batch_size < 1:
+        raise FeatureCacheError("batch_size must be >= 1")
+    enc = _resolve_encoder(encoder)
+    root = Path(root)
+    tables = DatasetTables(root)
+    view_ids = sorted(set(views)) if views is not None else default_cache_views(root)
+    if not view_ids:
+        raise FeatureCacheError(f"{root}: no views to encode")
+    streams, view_stream = frame_streams(tables, view_ids)
+    out_dir = cache_root_of(root, cache_root) / cache_key(enc)
+    if out_dir.exists() and not force:
+        try:
+            fc = open_feature_cache(root, enc, cache_root=cache_root)
+            if fc.manifest["dtype"] == dtype and set(view_ids) <= set(fc.manifest["views"]):
+                return out_dir
+        except FeatureCacheError:
+            pass  # stale or broken: rebuild below
+    weight_sha = enc.weight_sha256()
+    frames = [tables.episode(s["episode_id"]).n_frames for s in streams]
+    total = int(sum(frames))
+
+    # Probe one frame for the token shape before sizing the shards.
+    probe = encode_batch(enc, tables.read_rgb(streams[0]["episode_id"], 0, 1))
+    n_tok, dim = int(probe.shape[1]), int(probe.shape[2])
+    row_bytes = n_tok * dim * np.dtype(dtype).itemsize
+    max_rows = max(1, SHARD_BYTES // row_bytes)
+    shards: list[int] = []  # rows per shard
+    placed = []
+    for s, n in zip(streams, frames, strict=True):
+        if not shards or shards[-1] + n > max_rows:
+            shards.append(0)
+        placed.append({"episode_id": s["episode_id"], "corruption": s["corruption"],
+                       "shard": len(shards) - 1, "row": shards[-1], "frames": n})  # fmt: skip
+        shards[-1] += n
+
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        arrays = [
+            np.lib.format.open_memmap(
+                tmp / f"shard-{i:05d}.npy", mode="w+", dtype=dtype, shape=(rows, n_tok, dim)
+            )
+            for i, rows in enumerate(shards)
+        ]
+        # Batches of up to batch_size frames, each slice staying inside one stream, in stream order.
+        done = 0
+        pending: list[tuple[int, int, np.ndarray]] = []  # (stream, first frame, frames)
+        pending_n = 0
+
+        def flush() -> None:
+            nonlocal pending, pending_n, done
+            if not pending:
+                return
+            tok = encode_batch(enc, np.concatenate([p[2] for p in pending]))
+            if tok.shape[1:] != (n_tok, dim):
+                raise FeatureCacheError(f"{enc.encoder_id}: token shape changed to {tok.shape[1:]}")
+            at = 0
+            for si, k, fr in pending:
+                p = placed[si]
+                arrays[p["shard"]][p["row"] + k : p["row"] + k + len(fr)] = tok[at : at + len(fr)]
+                at += len(fr)
+            done += pending_n
+            pending, pending_n = [], 0
+            if progress is not None:
+                progress(done, total)
+
+        for si, s in enumerate(streams):
+            n = frames[si]
+            k = 0
+            while k < n:
+                take = min(n - k, batch_size - pending_n)
+                rgb = tables.read_rgb(s["episode_id"], k, take)
+                rgb = apply_corruption_batch(rgb, s["_params"], first_frame_index=k)
+                pending.append((si, k, rgb))
+                pending_n += take
+                k += take
+                if pending_n >= batch_size:
+                    flush()
+        flush()
+        for a in arrays:
+            a.flush()
+        arrays.clear()  # drop the maps before hashing and renaming
+        manifest: dict[str, Any] = {
+            "cache_format_version": CACHE_FORMAT_VERSION,
+            "encoder_id": enc.encoder_id,
+            "weight_sha256": weight_sha,
+            "dataset_sha256": tables.dataset_sha256,
+            "dtype": dtype,
+            "token_shape": [n_tok, dim],
+            "shards": [
+                {
+                    "file": f"shard-{i:05d}.npy",
+                    "rows": rows,
+                    "sha256": _file_sha256(tmp / f"shard-{i:05d}.npy"),
+                }
+                for i, rows in enumerate(shards)
+            ],
+            "streams": placed,
+            "views": view_stream,
+        }
+        manifest["content_sha256"] = _content_sha256(manifest)
+        manifest["created_with"] = {"batch_size": batch_size, "n_views": len(view_ids), "frames": total}
+        (tmp / CACHE_MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+        tables.close()
+        if out_dir.exists():
+            old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}"
+            os.replace(out_dir, old)
+            os.replace(tmp, out_dir)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out_dir
+
+
+# ------------------------------------------------------------------------------------------ reading
+
+
+class FeatureCache:
+    """An opened, checked cache: ``read(view_id, start, n)`` gives (n, N, D) tokens in the cache dtype.
+
+    Memory maps are opened lazily in each process and never pickled (DataLoader workers map their own).
+    """
+
+    def __init__(self, directory: Path, manifest: dict[str, Any]) -> None:
+        self.dir = directory
+        self.manifest = manifest
+        self.dtype = np.dtype(manifest["dtype"])
+        self.token_shape = tuple(manifest["token_shape"])
+        st = manifest["streams"]
+        self._shard = np.array([s["shard"] for s in st], np.int64)
+        self._row = np.array([s["row"] for s in st], np.int64)
+        self._frames = np.array([s["frames"] for s in st], np.int64)
+        self._views: dict[str, int] = manifest["views"]
+        self._maps: dict[int, np.ndarray] = {}
+        self._pid = os.getpid()
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["_maps"] = {}
+        state["_pid"] = -1
+        return state
+
+    def _map(self, shard: int) -> np.ndarray:
+        if self._pid != os.getpid():
+            self._maps, self._pid = {}, os.getpid()
+        m = self._maps.get(shard)
+        if m is None:
+            info = self.manifest["shards"][shard]
+            m = np.load(self.dir / info["file"], mmap_mode="r", allow_pickle=False)
+            if m.shape != (info["rows"], *self.token_shape) or m.dtype != self.dtype:
+                raise FeatureCacheError(
+                    f"{self.dir / info['file']}: shape {m.shape} {m.dtype} is not the manifest's"
+                )
+            self._maps[shard] = m
+        return m
+
+    def stream_of(self, view_id: str) -> int:
+        try:
+            return int(self._views[view_id])
+        except KeyError:
+            raise FeatureCacheError(
+                f"view {view_id} is not in the feature cache {self.dir}; rerun goinav encode with it"
+            ) from None
+
+    def read(self, view_id: str, start: int, n: int) -> np.ndarray:
+        s = self.stream_of(view_id)
+        if start < 0 or start + n > self._frames[s]:
+            raise FeatureCacheError(f"{view_id}: frames {start}..{start + n - 1} beyond the cached stream")
+        r0 = int(self._row[s]) + start
+        return np.array(self._map(int(self._shard[s]))[r0 : r0 + n])  # one contiguous copy
+
+    def check_views(self, view_rows: list[dict[str, Any]]) -> None:
+        """Every view is cached, on its episode, under the corruption the code draws today."""
+        streams = self.manifest["streams"]
+        for r in view_rows:
+            st = streams[self.stream_of(r["view_id"])]
+            pj = _params_json(corruption_of(r["noise"], r["corruption_seed"], r["layout_id"]))
+            if st["episode_id"] != r["episode_id"] or _canonical(st["corruption"]) != _canonical(pj):
+                raise FeatureCacheError(
+                    f"stale feature cache {self.dir}: view {r['view_id']} was encoded under another "
+                    "episode or corruption; rerun goinav encode"
+                )
+
+    def close(self) -> None:
+        self._maps = {}
+
+
+def _load_manifest(directory: Path) -> dict[str, Any]:
+    path = directory / CACHE_MANIFEST
+    try:
+        m = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise FeatureCacheError(f"{path}: unreadable feature-cache manifest ({e})") from None
+    need = ("cache_format_version", "encoder_id", "weight_sha256", "dataset_sha256", "dtype", "token_shape",
+            "shards", "streams", "views", "content_sha256")  # fmt: skip
+    if not isinstance(m, dict) or any(k not in m for k in need):
+        raise FeatureCacheError(f"{path}: not a goinav feature-cache manifest")
+    if str(m["cache_format_version"]).split(".")[0] != CACHE_FORMAT_VERSION.split(".")[0]:
+        raise FeatureCacheError(
+            f"{path}: cache format {m['cache_format_version']!r} is not {CACHE_FORMAT_VERSION}"
+        )
+    if m["dtype"] not in DTYPES:
+        raise FeatureCacheError(f"{path}: unknown dtype {m['dtype']!r}")
+    if _content_sha256(m) != m["content_sha256"]:
+        raise FeatureCacheError(f"{path}: content_sha256 does not match the manifest (edited or corrupt)")
+    for sh in m["shards"]:
+        f = sh.get("file") if isinstance(sh, dict) else None
+        if not isinstance(f, str) or "/" in f or "\\" in f or f.startswith("."):
+            raise FeatureCacheError(f"{path}: bad shard file name {f!r}")
+    return m
+
+
+def open_feature_cache(
+    root: str | Path, encoder: Any, cache_root: str | Path | None = None, verify: bool = False
+) -> FeatureCache:
+    """The cache of ``encoder`` (a name or an encoder object) for dataset ``root``, refusing a stale one."""
+    enc = _resolve_encoder(encoder)
+    base = cache_root_of(root, cache_root)
+    directory = base / cache_key(enc)
+    fix = f"rerun `goinav encode {root} --encoder {enc.encoder_id}`"
+    if not (directory / CACHE_MANIFEST).is_file():
+        others = sorted(
+            p.name
+            for p in base.glob(f"{enc.encoder_id}-*")
+            if re.fullmatch(re.escape(enc.encoder_id) + "-[0-9a-f]{8}", p.name)
+            and (p / CACHE_MANIFEST).is_file()
+        )
+        if others:
+            old = _load_manifest(base / others[0])
+            raise FeatureCacheError(
+                f"stale feature cache {base / others[0]}: built with {enc.encoder_id} weights "
+                f"{old['weight_sha256'][:12]}, the encoder now has {enc.weight_sha256()[:12]}; {fix}"
+            )
+        raise FeatureCacheError(f"no feature cache for encoder {enc.encoder_id} under {base}; {fix}")
+    m = _load_manifest(directory)
+    if m["encoder_id"] != enc.encoder_id or m["weight_sha256"] != enc.weight_sha256():
+        raise FeatureCacheError(
+            f"stale feature cache {directory}: built with {m['encoder_id']} weights {m['weight_sha256'][:12]}, "
+            f"the encoder now has {enc.weight_sha256()[:12]}; {fix}"
+        )
+    ds = read_dataset_sha256(root)
+    if m["dataset_sha256"] != ds:
+        raise FeatureCacheError(
+            f"stale feature cache {directory}: built for dataset {m['dataset_sha256'][:12]}, "
+            f"{root} is now {ds[:12]}; {fix}"
+        )
+    if verify:
+        problems = verify_feature_cache(directory)
+        if problems:
+            raise FeatureCacheError(problems[0])
+    return FeatureCache(directory, m)
+
+
+def verify_feature_cache(directory: str | Path) -> list[str]:
+    """Problems (one line each) of a cache directory: manifest, shard sizes and sha256s."""
+    directory = Path(directory)
+    try:
+        m = _load_manifest(directory)
+    except FeatureCacheError as e:
+        return [str(e)]
+    problems = []
+    for sh in m["shards"]:
+        p = directory / sh["file"]
+        if not p.is_file():
+            problems.append(f"{p}: missing")
+        elif _file_sha256(p) != sh["sha256"]:
+            problems.append(f"{p}: sha256 differs from {CACHE_MANIFEST} (the tokens changed)")
+    return problems

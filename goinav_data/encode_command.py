@@ -1,0 +1,80 @@
+"""``goinav encode D --encoder NAME``: build the frozen-encoder feature cache of a dataset root.
+
+A typer command function (registered by the lead in ``goinav_data/cli.py`` with
+``app.command("encode")(encode_command)``); the work is :func:`goinav_data.cache.build_feature_cache`.
+A user's mistake (no such root, unknown encoder, bad option) is one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+
+def encode_command(
+    dataset: Path = typer.Argument(..., help="Dataset root (the directory holding dataset.json)."),
+    encoder: str = typer.Option(
+        ...,
+        "--encoder",
+        "-e",
+        help="Registered frozen encoder (built-in: pixelpool, pixelpool-384; "
+        "model packages add theirs through the goinav.encoders entry points).",
+    ),
+    batch_size: int = typer.Option(32, "--batch-size", "-b", help="Frames per encoder call."),
+    dtype: str = typer.Option(
+        "float16", "--dtype", help="Token storage dtype: float16 (default) or float32."
+    ),
+    cache_root: Path | None = typer.Option(
+        None, "--cache-root", help="Where caches live (default: DATASET/.features)."
+    ),
+    force: bool = typer.Option(False, "--force", help="Rebuild even if an up-to-date cache exists."),
+    list_encoders: bool = typer.Option(False, "--list", help="List the available encoders and exit."),
+) -> None:
+    """Encode every frame (clean and corrupted) that the dataset's mixes need and store the tokens."""
+    from goinav_data.encoders import EncoderError, available_encoders
+
+    if list_encoders:
+        for name in available_encoders():
+            typer.echo(name)
+        return
+    from goinav_data.cache import build_feature_cache
+    from goinav_data.dataset import DatasetError
+
+    if not (dataset / "dataset.json").is_file():
+        typer.echo(f"error: {dataset}: not a dataset root (no dataset.json)", err=True)
+        raise typer.Exit(2)
+    bar = None
+    try:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        bar = Progress(TextColumn("[bold]frames"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                       transient=True)  # fmt: skip
+        task = bar.add_task("encode", total=None)
+        bar.start()
+
+        def tick(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        out = build_feature_cache(
+            dataset,
+            encoder,
+            batch_size=batch_size,
+            dtype=dtype,
+            cache_root=cache_root,
+            force=force,
+            progress=tick,
+        )
+    except (EncoderError, DatasetError) as e:
+        if bar is not None:
+            bar.stop()
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    bar.stop()
+    import json
+
+    m = json.loads((out / "cache.json").read_text())
+    typer.echo(
+        f"{out}: {m['created_with']['frames']} frames of {len(m['streams'])} streams for {len(m['views'])} views, "
+        f"tokens {tuple(m['token_shape'])} {m['dtype']}, content_sha256 {m['content_sha256'][:16]}"
+    )
