@@ -225,8 +225,11 @@ def train(
             )
     elif not resume and (ckpt_dir.exists() and any(ckpt_dir.iterdir())):
         raise FileExistsError(f"{out} already holds checkpoints: pass resume=True or use a new directory")
+    run_info = dict(run_info or {})
+    if vision is not None:
+        run_info.setdefault("encoder", vision.info)  # encoder id + weight hash of raw-RGB runs
     config_path.write_text(
-        json.dumps({"config": json.loads(cfg.to_json()), "run_info": run_info or {}}, indent=2) + "\n"
+        json.dumps({"config": json.loads(cfg.to_json()), "run_info": run_info}, indent=2) + "\n"
     )
 
     torch.manual_seed(cfg.train.seed)
