@@ -380,7 +380,10 @@ def open_feature_cache(
     enc = _resolve_encoder(encoder)
     base = cache_root_of(root, cache_root)
     directory = base / cache_key(enc)
-    fix = f"rerun `goinav encode {root} --encoder {enc.encoder_id}`"
+    name = encoder if isinstance(encoder, str) else enc.encoder_id  # the registry name the CLI takes
+    fix = f"rerun `goinav encode {root} --encoder {name}" + (
+        f" --cache-root {cache_root}`" if cache_root else "`"
+    )
     if not (directory / CACHE_MANIFEST).is_file():
         others = sorted(
             p.name

@@ -105,8 +105,8 @@ class PixelPoolEncoder:
         # (B, grid, cells_r, ch, grid, cells_c, cw, 3): pool the innermost pixel axes of each cell.
         v = x.reshape(b, self.grid, self.cells[0], ch, self.grid, self.cells[1], cw, 3)
         pooled = v.sum(axis=(3, 6), dtype=np.float32) * np.float32(1.0 / (255.0 * ch * cw))
-        # -> (B, grid_r, grid_c, cells_r, cells_c, 3) then tokens
-        tok = pooled.transpose(0, 1, 4, 2, 5, 3).reshape(b, self.grid * self.grid, -1)
+        # pooled axes: (B, grid_r, cells_r, grid_c, cells_c, 3) -> (B, grid_r, grid_c, cells_r, cells_c, 3)
+        tok = pooled.transpose(0, 1, 3, 2, 4, 5).reshape(b, self.grid * self.grid, -1)
         return tok - np.float32(0.5)
 
 
