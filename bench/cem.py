@@ -3,7 +3,9 @@
 Both plan the same solve (same seed, same random-init paper-shape predictor, fp32) at a preset
 (default ``paper``: 256 candidates, 25 elites, 5 rounds, horizon 8). Timed is the planner alone on
 latents that are already encoded (the vision and geometry encoders cost the same in both paths, once
-per solve in the fast one); GFLOPs come from ``torch.utils.flop_counter.FlopCounterMode``.
+per solve in the fast one); GFLOPs come from ``torch.utils.flop_counter.FlopCounterMode``. The two
+paths are timed interleaved (medians of ``--repeats``), in wall time (``*_ms``, ``speedup``) and in
+process CPU time (``*_cpu_ms``, ``speedup_cpu``: steadier on a machine shared with other jobs).
 
     .venv/bin/python bench/cem.py --json
     {"naive_ms": ..., "fast_ms": ..., "speedup": ..., "naive_gflops": ..., "fast_gflops": ...,
@@ -66,17 +68,21 @@ def run(preset: str = "paper", envs: int = 1, repeats: int = 3, seed: int = 42) 
         return solve_naive(model, cfg, obs, goals, gens())
 
     fast()  # warm-up (allocator, kernels)
-    fast_times, naive_times = [], []
+    # Interleaved, so that both paths meet the same load on a shared machine; wall and CPU time.
+    wall = {"fast": [], "naive": []}
+    cpu = {"fast": [], "naive": []}
     for _ in range(repeats):
-        t = time.perf_counter()
-        res_fast = fast()
-        fast_times.append(time.perf_counter() - t)
-    for _ in range(max(1, repeats // 2)):
-        t = time.perf_counter()
-        res_naive = naive()
-        naive_times.append(time.perf_counter() - t)
-    fast_ms = statistics.median(fast_times) * 1e3
-    naive_ms = statistics.median(naive_times) * 1e3
+        for key, fn in (("fast", fast), ("naive", naive)):
+            t, c = time.perf_counter(), time.process_time()
+            res = fn()
+            wall[key].append(time.perf_counter() - t)
+            cpu[key].append(time.process_time() - c)
+            if key == "fast":
+                res_fast = res
+            else:
+                res_naive = res
+    fast_ms, naive_ms = (statistics.median(wall[k]) * 1e3 for k in ("fast", "naive"))
+    fast_cpu, naive_cpu = (statistics.median(cpu[k]) * 1e3 for k in ("fast", "naive"))
     fast_gf, naive_gf = _gflops(fast), _gflops(naive)
     return {
         "naive_ms": round(naive_ms, 1),
@@ -86,6 +92,10 @@ def run(preset: str = "paper", envs: int = 1, repeats: int = 3, seed: int = 42) 
         "fast_gflops": round(fast_gf, 2),
         "flops_ratio": round(naive_gf / fast_gf, 2),
         "same_actions": bool(torch.equal(res_fast.plan, res_naive.plan)),
+        "naive_cpu_ms": round(naive_cpu, 1),
+        "fast_cpu_ms": round(fast_cpu, 1),
+        "speedup_cpu": round(naive_cpu / fast_cpu, 2),
+        "repeats": repeats,
         "predictor": which,
         "preset": preset,
         "n_envs": envs,
@@ -99,7 +109,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--json", action="store_true", help="print one JSON line")
     ap.add_argument("--preset", default="paper", help="planner preset: paper, cpu or tiny")
     ap.add_argument("--envs", type=int, default=1, help="environments planned in one batch")
-    ap.add_argument("--repeats", type=int, default=3, help="timed fast solves (naive: half, at least one)")
+    ap.add_argument("--repeats", type=int, default=3, help="timed solves of each path (interleaved; medians)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
     args = ap.parse_args(argv)
     if args.threads:

@@ -134,8 +134,12 @@ class CostMeter:
     def instrument(self, fn: Callable[[], Any]) -> Any:
         """Run one action selection under the FLOP counter and the memory probe (its latency is not
         recorded: the counter slows it)."""
-        import torch.utils.flop_counter  # noqa: F401  (imported before the probe: not part of the action)
+        from torch.utils.flop_counter import FlopCounterMode
 
+        # Entering the counter the first time imports much of torch (dynamo): do it before the probe,
+        # so the import's memory is not counted as the action's.
+        with FlopCounterMode(display=False):
+            pass
         with measure_peak_memory(self.device) as mem:
             result, gf = count_gflops(fn)
         self.gflops_per_action = gf

@@ -198,6 +198,14 @@ def geomamba_predictor(seed: int = 0, preset: str = "paper", perturb_zero_init: 
     return pred.eval()
 
 
+def goal_prior_query(job: Any):
+    """The local static-prior query (1024, 5) at the job's goal, from its map (A.2.6: z_goal fuses
+    the goal observation with the static-map point cloud centred at the goal)."""
+    from goinav_sim.prior import PriorQuery
+
+    return PriorQuery.from_boxes(job["map_boxes"]).query(float(job["goal_x"]), float(job["goal_z"]))
+
+
 class WorldModelPlanning(PredictorPlanningModel):
     """A ``geomamba`` world model (``GeoMambaWM`` or the ``DinoWM`` baseline, both with
     ``encode_obs``/``encode_goal``/``predictor``) as the closed-loop planner's model.
@@ -263,11 +271,8 @@ class WorldModelPlanning(PredictorPlanningModel):
 
     @torch.no_grad()
     def goal_item(self, key: Any, job: Any, obs: Any, info: Any) -> torch.Tensor:
-        from goinav_sim.prior import PriorQuery
-
-        gx, gz = float(job["goal_x"]), float(job["goal_z"])
-        goal_prior = PriorQuery.from_boxes(job["map_boxes"]).query(gx, gz)
         self._mem[key] = {"state": None, "a_prev": None}
+        goal_prior = goal_prior_query(job)
         return self.wm.encode_goal(self._images([obs["goal_rgb"]]), goal_prior=self._floats([goal_prior]))[0]
 
     def end_episode(self, key: Any) -> None:

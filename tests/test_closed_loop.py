@@ -336,3 +336,62 @@ def test_record_writes_readable_mcap(tmp_path):
     assert np.array_equal(ep.positions, np.asarray(row["positions"]))
     assert ep.n_steps == row["blocks"]
     assert ep.meta["job_id"] == row["job_id"]
+
+
+class PatchStub(torch.nn.Module):
+    """A frozen random stand-in for DINOv2 (no weights needed): 16 x 16 patches -> 256 tokens of 384."""
+
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(3)
+        self.proj = torch.nn.Conv2d(3, 384, 16, stride=16)
+
+    def forward(self, images):
+        x = images.permute(0, 3, 1, 2).float() / 255.0
+        return self.proj(x).flatten(2).transpose(1, 2)
+
+
+@pytest.mark.parametrize("model_kind", ["geomamba", "dino_wm"])
+def test_world_model_planner_in_the_loop(tmp_path, model_kind, monkeypatch):
+    """GeoMamba-WM and DINO-WM (tiny, random) through WorldModelPlanning in the runner: costs are
+    filled, and the fast and naive planners give the same rollouts."""
+    geomamba = pytest.importorskip("geomamba.baselines")
+    import eval.wm_adapter as wa
+
+    # The toy env has a blank prior; the map query at the goal (the first PriorQuery of a process
+    # builds the room's KD-tree, seconds) is replaced by the same blank query.
+    monkeypatch.setattr(wa, "goal_prior_query", lambda job: np.zeros((C.PRIOR_QUERY_POINTS, 5), np.float32))
+    from eval.closed_loop import evaluate_model
+    from geomamba.config import apply_overrides, tiny
+
+    cfg = (
+        tiny()
+        if model_kind == "geomamba"
+        else apply_overrides(tiny(), ["model=dino_wm", "corrector.enabled=false", "aux.enabled=false"])
+    )
+    torch.manual_seed(0)
+    wm = geomamba.build_model(cfg, vision=PatchStub())
+    job = dict(JOBS[0], max_blocks=3)
+    plan = get_preset("tiny")
+
+    def run(name, naive):
+        return evaluate_model(wm, plan, [job], [42], tmp_path / name, env_factory=ToyEnv, naive=naive,
+                              progress=False, clock=zero_clock)  # fmt: skip
+
+    fast, naive = run("fast", False), run("naive", True)
+    assert fast.rows[0]["blocks"] == 3
+    assert [r["positions"] for r in fast.rows] == [r["positions"] for r in naive.rows]
+    c = fast.run["costs"]
+    assert c["params_loaded"] == sum(p.numel() for p in wm.parameters())
+    assert c["gflops_per_action"] > 0 and c["model_evals_per_action"] == plan.model_evals_per_action
+    assert fast.run["model"] == model_kind and fast.run["planner"]["num_candidates"] == plan.num_candidates
+
+
+@pytest.mark.slow  # spawns two fresh Python processes
+def test_workers_give_the_same_rollouts(tmp_path):
+    one = _run(tmp_path, "w1", clock=zero_clock)
+    two = _run(tmp_path, "w2", clock=zero_clock, workers=2)
+    assert [(r["job_id"], r["seed"], r["positions"], r["success"]) for r in one.rows] == [
+        (r["job_id"], r["seed"], r["positions"], r["success"]) for r in two.rows
+    ]
+    assert "note" in two.run["costs"]
