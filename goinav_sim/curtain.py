@@ -21,11 +21,12 @@ pushes with at most 150 N. FACTS.md's light recipe (0.3 kg slats, stiffness 2, d
 agent through unslowed (every 0.4 m action still moves 0.400 m): nothing in the curtain resists more
 than a few newtons. The issue asks for a pass-through that is noticeably slowed and a curtain that
 swings back, so mass and damping were raised on a grid (mass 0.3-4 kg, damping 0.5-80, stiffness 2-10)
-with the agent driven straight through from z = -1.1 in 0.4 m blocks. Measured with the chosen
-parameters: the blocks in contact with the curtain move 0.24-0.26 m of the commanded 0.4 m (about
-38 % slower), the whole pass from z = -1.1 to z = +2.3 takes 10 blocks instead of 9, and 5 s after the
-agent has left the largest hinge angle has fallen from about 0.65 rad to below 0.1 rad. Heavier
-damping (80) stalls the agent for several blocks under the slats; lighter (< 30) barely slows it.
+with the agent driven straight through from z = -1.1 in 0.4 m blocks. Measured in GoinavEnv with the
+chosen parameters (tests/test_physics.py prints them): the five blocks in contact with the curtain
+move 0.23-0.25 m of the commanded 0.4 m (about 40 % slower), the pass from z = -1.1 to z >= 2.3 takes
+11 blocks instead of 9, the largest hinge angle peaks at about 0.9 rad (slats riding over the agent's
+0.8 m top), and 5.2 s after the agent has left it has fallen to about 0.07 rad. Heavier damping (80)
+stalls the agent for several blocks under the slats; lighter (< 30) barely slows it.
 The paper's cloth numbers (stretch, bend, drag) have no slat equivalent and are not used.
 """
 

@@ -17,7 +17,7 @@ What is built (:class:`GoinavScene`)
       [-4, 4]^2), painted a light blue-grey plaster colour.
     * ``physical_boxes`` of the job: ``rigid`` -> static box with a brick texture; ``deformable`` ->
       the hanging slat curtain of ``goinav_sim.curtain`` with the same brick look; ``dynamic`` ->
-      kinematic box (orange), moved by :meth:`GoinavScene.set_block_time`.
+      kinematic box (purple), moved by :meth:`GoinavScene.set_block_time`.
     * goal marker: visual only (no collider): a green disc of the success radius (0.35 m) on the floor
       and a green post (radius 0.04 m, 1.0 m) with a sphere on top.
     * ceiling: a visual-only plate at the wall height (2.5 m), so the egocentric camera never sees the
@@ -229,7 +229,7 @@ class Materials:
         self.floor = R.RenderMaterial(base_color=[1, 1, 1, 1], roughness=0.8)
         self.floor.base_color_texture = R.RenderTexture2D(floor_texture(), "R8G8B8A8Unorm", srgb=True)
         self.wall = R.RenderMaterial(base_color=[0.72, 0.78, 0.86, 1], roughness=0.9)
-        self.dynamic = R.RenderMaterial(base_color=[0.95, 0.55, 0.1, 1], roughness=0.6)
+        self.dynamic = R.RenderMaterial(base_color=[0.62, 0.2, 0.78, 1], roughness=0.6)
         self.goal = R.RenderMaterial(base_color=[0.1, 0.85, 0.2, 1], roughness=0.5)
         self.goal.emission = [0.05, 0.4, 0.1, 1]
         self.agent = R.RenderMaterial(base_color=[0.2, 0.35, 0.9, 1], roughness=0.5)
@@ -313,6 +313,7 @@ class GoinavScene:
         self._build_room(mats)
         self.curtains: list[Curtain] = []
         self.dynamic: list[tuple[object, dict]] = []
+        self._dynamic_bodies: list = []
         self.rigid_entities = []
         for i, box in enumerate(job["physical_boxes"]):
             self._build_box(i, box, mats)
@@ -366,6 +367,7 @@ class GoinavScene:
             shape = sapien.render.RenderShapeBox(half, mats.dynamic)
             e = _entity(self.scene, f"box{i}_dynamic", sapien.Pose(centre), [shape], body)
             self.dynamic.append((e, dict(box)))
+            self._dynamic_bodies.append(body)
         else:  # validate_job rules this out; keep a clear message for hand-made jobs
             raise ValueError(f"unknown box kind {kind!r}")
 
@@ -394,10 +396,9 @@ class GoinavScene:
         """
         import sapien
 
-        for entity, box in self.dynamic:
+        for (entity, box), body in zip(self.dynamic, self._dynamic_bodies, strict=True):
             x = box["cx"] + dynamic_obstacle_x_continuous(t) - dynamic_obstacle_x_continuous(0.0)
             pose = sapien.Pose([x, box["cz"], box["height"] / 2])
-            body = entity.find_component_by_type(sapien.physx.PhysxRigidDynamicComponent)
             if t == 0.0:
                 entity.set_pose(pose)
             body.kinematic_target = pose

@@ -181,3 +181,12 @@ def test_dynamic_obstacle_pushes_a_standing_agent(env):
     x_edge = C.dynamic_obstacle_x(3) + 0.55
     assert any(i["collided"] for i in infos)
     assert infos[-1]["position"][0] >= x_edge + C.AGENT_RADIUS - 0.02
+
+
+def test_goal_marker_is_not_a_collider(env):
+    """The goal marker (disc, post, sphere) is visual only: the agent drives straight through it."""
+    env.reset(seed=0, options={"job": job_with([FAR_BOX], start=(0.0, -1.5), goal=(0.0, -0.7))})
+    infos = drive(env, FREE, 4)
+    assert [i["collided"] for i in infos] == [False] * 4
+    assert infos[-1]["position"][1] == pytest.approx(-1.5 + 4 * C.MAX_ACTION, abs=2e-3)
+    assert infos[1]["distance"] < C.SUCCESS_RADIUS  # it passed through the marker's centre region
