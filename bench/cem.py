@@ -104,6 +104,52 @@ def run(preset: str = "paper", envs: int = 1, repeats: int = 3, seed: int = 42) 
     }
 
 
+def per_action(
+    model_preset: str = "cpu", planner_preset: str = "cpu", actions: int = 4, device: str = "cpu"
+) -> dict:
+    """Cost of one action of the whole GeoMamba-WM policy (A.2.7): DINOv2 (offline default weights),
+    geometry encoder, SSM corrector, fusion and CEM, from a rendered-size observation to an action;
+    the simulator is not involved (a fixed synthetic observation of a real job). Random init."""
+    import numpy as np
+
+    from eval.closed_loop import PlannerPolicy
+    from eval.costs import CostMeter, count_params
+    from eval.wm_adapter import WorldModelPlanning, goal_prior_query
+    from geomamba.baselines import build_model
+    from geomamba.config import preset as config_preset
+    from geomamba.vit import load_vision_encoder
+    from goinav_sim.jobs import make_job
+    from goinav_sim.prior import PriorQuery
+
+    cfg = config_preset(model_preset)
+    torch.manual_seed(0)
+    wm = build_model(cfg, vision=load_vision_encoder(device=device)).to(device)
+    plan = get_preset(planner_preset)
+    policy = PlannerPolicy(WorldModelPlanning(wm), plan)
+    job = make_job(0, "aligned-canonical")
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (256, 256, 3), dtype=np.uint8)
+    prior = PriorQuery.from_boxes(job["map_boxes"]).query(job["start_x"], job["start_z"])
+    goal_prior_query(job)  # builds the map's query structure once, outside the timing
+    obs = {"rgb": rgb, "prior": prior, "goal_rgb": rgb}
+    info = {"position": (job["start_x"], job["start_z"]), "goal": (job["goal_x"], job["goal_z"]), "block": 0}
+    key = (job["job_id"], 42)
+    policy.begin(key, job, obs, info)
+    meter = CostMeter(
+        params_loaded=count_params([wm]), model_evals_per_action=plan.model_evals_per_action, device=device
+    )
+    meter.instrument(lambda: policy.act([key], [obs], [info]))
+    cpu = []
+    for _ in range(actions):
+        c = time.process_time()
+        meter.timed(lambda: policy.act([key], [obs], [info]))
+        cpu.append((time.process_time() - c) * 1e3)
+    out = meter.summary()
+    out.update({"cpu_ms_median": round(statistics.median(cpu), 1), "model_preset": model_preset,
+                "planner_preset": planner_preset, "device": device, "threads": torch.get_num_threads()})  # fmt: skip
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print one JSON line")
@@ -111,10 +157,17 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--envs", type=int, default=1, help="environments planned in one batch")
     ap.add_argument("--repeats", type=int, default=3, help="timed solves of each path (interleaved; medians)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
+    ap.add_argument("--per-action", action="store_true",
+                    help="instead: the whole policy's cost per action (encoders + CEM), GeoMamba-WM random init")  # fmt: skip
+    ap.add_argument("--model-preset", default="cpu", help="with --per-action: geomamba config preset")
+    ap.add_argument("--device", default="cpu", help="with --per-action: torch device")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    out = run(args.preset, args.envs, args.repeats)
+    if args.per_action:
+        out = per_action(args.model_preset, args.preset, args.repeats, args.device)
+    else:
+        out = run(args.preset, args.envs, args.repeats)
     if args.json:
         print(json.dumps(out))
     else:

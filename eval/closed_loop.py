@@ -81,43 +81,81 @@ def _xz(info: Mapping) -> tuple[float, float]:
     return float(p[0]), float(p[1])
 
 
+ORACLE_STALL_EPS = 0.02  # m per block: moving less than this while commanding a step counts as stalled
+ORACLE_STALL_BLOCKS = 3
+
+
+@dataclass
+class _OracleEpisode:
+    job: dict
+    seed: int
+    act: Callable[[tuple[float, float], int], np.ndarray]
+    through_curtain: bool
+    last: tuple[float, float] | None = None
+    last_cmd: float = 0.0
+    stalled: int = 0
+
+
 class OraclePolicy:
     """Privileged shortest path on the PHYSICAL scene (A.1.5 oracle, A.1.7 geodesic): A* around the
     rigid boxes, followed closed-loop from the measured position. Unlike the data-collection detours
     (which keep the curtain blocked so that passing through it is left to the contact probes), the
     evaluation oracle treats the deformable curtain as passable, as the scorer's geodesic does; the
-    dynamic obstacle is ignored (no space-time planning). A sanity check of the whole pipeline."""
+    dynamic obstacle is ignored (no space-time planning). A sanity check of the whole pipeline.
+
+    The curtain is passable only where its slats can swing: with an obstacle right behind it the
+    slats jam. So when the route through the curtain stalls (less than ``ORACLE_STALL_EPS`` of motion
+    for ``ORACLE_STALL_BLOCKS`` blocks while commanding a step), the oracle falls back to the detour
+    with the curtain blocked (``goinav_sim.policies`` "shortest"), followed from where it stands.
+    """
 
     name = "oracle"
 
     def __init__(self, curtain_passable: bool = True) -> None:
         self.curtain_passable = curtain_passable
-        self._followers: dict[EpisodeKey, Any] = {}
+        self._eps: dict[EpisodeKey, _OracleEpisode] = {}
+
+    @staticmethod
+    def _blocked_detour(job: dict, seed: int):
+        from goinav_sim.policies import make_policy
+
+        return make_policy("shortest", job, seed).act
 
     def begin(self, key, job, obs, info):
         from goinav_sim.oracle import WaypointFollower, plan_route
-        from goinav_sim.policies import FOLLOW_TOLERANCE, make_policy
+        from goinav_sim.policies import FOLLOW_TOLERANCE
 
         job = dict(job)
-        if self.curtain_passable:
+        seed = int(key[1])
+        if self.curtain_passable and job.get("deformable"):
             try:
                 follower = WaypointFollower(
                     plan_route(job, "shortest", blocking=("rigid",)), tolerance=FOLLOW_TOLERANCE
                 )
-                self._followers[key] = lambda pos, block: follower.act(pos)
+                self._eps[key] = _OracleEpisode(job, seed, lambda pos, block: follower.act(pos), True)
                 return
-            except ValueError:  # no route with the curtain open: fall back to the blocked one
+            except ValueError:  # no route with the curtain open: take the blocked one
                 pass
-        self._followers[key] = make_policy("shortest", job, int(key[1])).act
+        self._eps[key] = _OracleEpisode(job, seed, self._blocked_detour(job, seed), False)
+
+    def _act_one(self, ep: _OracleEpisode, pos: tuple[float, float], block: int) -> np.ndarray:
+        if ep.through_curtain and ep.last is not None and ep.last_cmd > 0.1:
+            moved = math.hypot(pos[0] - ep.last[0], pos[1] - ep.last[1])
+            ep.stalled = ep.stalled + 1 if moved < ORACLE_STALL_EPS else 0
+            if ep.stalled >= ORACLE_STALL_BLOCKS:
+                ep.act, ep.through_curtain = self._blocked_detour(ep.job, ep.seed), False
+        a = np.asarray(ep.act(pos, block), dtype=np.float64)
+        ep.last, ep.last_cmd = pos, float(np.hypot(*a))
+        return a
 
     def act(self, keys, obs, infos):
         out = np.zeros((len(keys), 2))
         for i, (k, info) in enumerate(zip(keys, infos, strict=True)):
-            out[i] = self._followers[k](_xz(info), int(info.get("block", 0)))
+            out[i] = self._act_one(self._eps[k], _xz(info), int(info.get("block", 0)))
         return out
 
     def end(self, key):
-        self._followers.pop(key, None)
+        self._eps.pop(key, None)
 
     def describe(self):
         return {"policy": self.name, "curtain_passable": self.curtain_passable}

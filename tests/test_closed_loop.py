@@ -235,6 +235,36 @@ def test_oracle_curtain_passable():
     assert np.dot(a, goal) / (np.linalg.norm(a) * np.linalg.norm(goal)) > 0.99  # straight at the goal
 
 
+class JammedCurtainEnv(ToyEnv):
+    """The curtain does not open (as when an obstacle behind it jams the slats)."""
+
+    def _blocked(self, p):
+        if super()._blocked(p):
+            return True
+        b = self.job["physical_boxes"][0]
+        dx = max(abs(p[0] - b["cx"]) - b["size_x"] / 2, 0.0)
+        dz = max(abs(p[1] - b["cz"]) - b["size_z"] / 2, 0.0)
+        return math.hypot(dx, dz) < C.AGENT_RADIUS
+
+
+def test_oracle_falls_back_when_the_curtain_jams(tmp_path):
+    jobs = [make_job(5, "deformable")]
+    free = evaluate(
+        jobs, [42], ReferencePolicyFactory("oracle"), tmp_path / "a", env_factory=ToyEnv, progress=False
+    )
+    jam = evaluate(
+        jobs,
+        [42],
+        ReferencePolicyFactory("oracle"),
+        tmp_path / "b",
+        env_factory=JammedCurtainEnv,
+        progress=False,
+    )
+    assert free.rows[0]["success"] and free.rows[0]["collisions"] == 0
+    assert jam.rows[0]["success"]  # via the detour, after a few blocked pushes
+    assert jam.rows[0]["blocks"] > free.rows[0]["blocks"] and jam.rows[0]["collisions"] >= 1
+
+
 # --------------------------------------------------------------------------- the SAPIEN environment
 
 
