@@ -101,6 +101,21 @@ class InMemoryClips:
         return item
 
 
+class TransportOnly:
+    """The DataLoader's own limit: constant items of the image-clip shapes (no reading, no slicing work)."""
+
+    def __init__(self, ds: ClipDataset, features: bool) -> None:
+        it = ds[0]
+        self.item = {k: v for k, v in it.items() if k != ("rgb" if features else "features")}
+        self.n = len(ds)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, index: int) -> dict:
+        return {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in self.item.items()}
+
+
 def clips_per_second(
     dataset, indices: list[int], workers: int, batch_size: int, warmup: int, repeats: int
 ) -> float:
@@ -153,7 +168,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--split", default="train")
     ap.add_argument("--mix", default="aligned", help="aligned or variational-90-10")
     ap.add_argument("--clip-len", type=int, default=4)
-    ap.add_argument("--workers", type=int, default=2, help="DataLoader workers")
+    ap.add_argument("--workers", default="2", help="DataLoader workers, or a comma list (e.g. 0,2)")
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--clips", type=int, default=3072, help="clips per timed pass")
     ap.add_argument("--warmup", type=int, default=4, help="batches before timing")
@@ -169,7 +184,8 @@ def main(argv: list[str] | None = None) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    root = ensure_dataset(a.dataset, max(1, a.workers))
+    workers = [int(w) for w in str(a.workers).split(",")]
+    root = ensure_dataset(a.dataset, max(1, max(workers)))
     from goinav_data.cache import build_feature_cache
 
     build_feature_cache(root, a.encoder)  # no-op when an up-to-date cache exists
@@ -186,47 +202,56 @@ def main(argv: list[str] | None = None) -> dict:
         a_, b_ = img[probe], mem_img[probe]
         assert np.array_equal(a_["rgb"], b_["rgb"]) and np.array_equal(a_["prior"], b_["prior"])
         assert np.array_equal(feat[probe]["features"], mem_feat[probe]["features"])
-    loaders = {"image": img, "image_in_memory": mem_img, "feature": feat, "feature_in_memory": mem_feat}
-    rates = {k: 0.0 for k in loaders}
-    # Interleaved rounds, best of each: on a shared machine the load drifts during a run.
-    for _ in range(a.repeats):
-        for k, d in loaders.items():
-            rates[k] = max(rates[k], clips_per_second(d, idx, a.workers, a.batch_size, a.warmup, 1))
+    loaders = {
+        "image": img,
+        "image_in_memory": mem_img,
+        "image_transport": TransportOnly(img, features=False),
+        "feature": feat,
+        "feature_in_memory": mem_feat,
+        "feature_transport": TransportOnly(feat, features=True),
+    }
+    runs = []
+    for w in workers:
+        rates = {k: 0.0 for k in loaders}
+        # Interleaved rounds, best of each: on a shared machine the load drifts during a run.
+        for _ in range(a.repeats):
+            for k, d in loaders.items():
+                rates[k] = max(rates[k], clips_per_second(d, idx, w, a.batch_size, a.warmup, 1))
+        r = {"workers": w, "load_average": list(os.getloadavg())}
+        r.update({f"{k}_clips_per_s": v for k, v in rates.items()})
+        r["image_ratio"] = rates["image"] / rates["image_in_memory"]
+        r["feature_ratio"] = rates["feature"] / rates["feature_in_memory"]
+        r["image_target_met"] = bool(rates["image"] >= 400) if w == 2 else None
+        r["feature_target_met"] = bool(r["feature_ratio"] >= 0.5)
+        runs.append(r)
     res = {
         "dataset": str(root),
         "mix": a.mix,
         "split": a.split,
         "clip_len": a.clip_len,
-        "workers": a.workers,
         "batch_size": a.batch_size,
         "clips_timed": len(idx),
         "encoder": a.encoder,
         "token_shape": list(feat.features.token_shape),
         "token_dtype": str(feat.features.dtype),
         "cpu_count": os.cpu_count(),
-        "load_average": list(os.getloadavg()),
-        "image_clips_per_s": rates["image"],
-        "image_in_memory_clips_per_s": rates["image_in_memory"],
-        "feature_clips_per_s": rates["feature"],
-        "feature_in_memory_clips_per_s": rates["feature_in_memory"],
         "preload_seconds": preload_s,
+        "runs": runs,
     }
-    res["image_ratio"] = res["image_clips_per_s"] / res["image_in_memory_clips_per_s"]
-    res["feature_ratio"] = res["feature_clips_per_s"] / res["feature_in_memory_clips_per_s"]
-    res["image_target_met"] = bool(res["image_clips_per_s"] >= 400)
-    res["feature_target_met"] = bool(res["feature_ratio"] >= 0.5)
     if a.json:
         print(json.dumps(res, indent=1))
-    else:
-        print(f"{root} mix={a.mix} split={a.split} T={a.clip_len} workers={a.workers} batch={a.batch_size} "
-              f"clips={len(idx)} load={res['load_average'][0]:.1f}")  # fmt: skip
-        print(f"image clips    {res['image_clips_per_s']:8.0f} /s   in-memory limit "
-              f"{res['image_in_memory_clips_per_s']:8.0f} /s   ratio {res['image_ratio']:.2f}   (target >= 400/s: "
-              f"{'met' if res['image_target_met'] else 'NOT met'})")  # fmt: skip
-        print(f"feature clips  {res['feature_clips_per_s']:8.0f} /s   in-memory limit "
-              f"{res['feature_in_memory_clips_per_s']:8.0f} /s   ratio {res['feature_ratio']:.2f}   (target >= 0.50: "
-              f"{'met' if res['feature_target_met'] else 'NOT met'}; {a.encoder} tokens {tuple(res['token_shape'])} "
-              f"{res['token_dtype']})")  # fmt: skip
+        return res
+    print(f"{root} mix={a.mix} split={a.split} T={a.clip_len} batch={a.batch_size} clips={len(idx)} "
+          f"features={a.encoder} {tuple(res['token_shape'])} {res['token_dtype']}")  # fmt: skip
+    for r in runs:
+        w = r["workers"]
+        print(f"workers={w} (load average {r['load_average'][0]:.1f} on {os.cpu_count()} cores)")
+        for kind, target in (("image", "image clips >= 400/s with 2 workers"), ("feature", "ratio >= 0.50")):
+            met = r[f"{kind}_target_met"]
+            print(f"  {kind:7s} clips {r[f'{kind}_clips_per_s']:7.0f}/s   in-memory limit "
+                  f"{r[f'{kind}_in_memory_clips_per_s']:7.0f}/s   ratio {r[f'{kind}_ratio']:.2f}   "
+                  f"DataLoader transport limit {r[f'{kind}_transport_clips_per_s']:7.0f}/s   "
+                  f"({target}: {'n/a' if met is None else 'met' if met else 'NOT met'})")  # fmt: skip
     return res
 
 

@@ -127,13 +127,11 @@ class AlignedSampler(_MixSampler):
 
     def __init__(self, dataset: ClipDataset, **kw) -> None:
         m = _mix_table(Path(dataset.root), self.mix, dataset.split)
-        views = m["view_id"].to_list()
+        self._views = m["view_id"].to_list()
         self._conds = m["condition"].to_list()
         self._weights = m["weight"].to_numpy().astype(np.float64)
-        self._vpos = None
-        self._views = views
-        super().__init__(dataset, **kw)
-        self._vpos = self._positions(views)
+        super().__init__(dataset, **kw)  # sizes the epoch from self._views (_default_samples)
+        self._vpos = self._positions(self._views)
         cond_w: dict[str, float] = {}
         for c, w in zip(self._conds, self._weights, strict=True):
             cond_w[c] = cond_w.get(c, 0.0) + float(w)

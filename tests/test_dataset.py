@@ -335,3 +335,17 @@ def _actions(root: Path, episode_id: str) -> np.ndarray:
 
     s = pl.read_parquet(root / "steps.parquet").filter(pl.col("episode_id") == episode_id).sort("step")
     return s.select("action_x", "action_z").to_numpy()[:-1]
+
+
+def test_png_datasets_load_the_same_pixels(tmp_path):
+    """Lossless PNG storage (recipe ``[format] image_encoding = "png"``) decodes to the raw frames."""
+    from tests.data_factories import make_synthetic_dataset, tiny_recipe
+
+    raw_root = make_synthetic_dataset(tmp_path / "raw", tiny_recipe(image_encoding="raw"))
+    png_root = make_synthetic_dataset(tmp_path / "png", tiny_recipe(image_encoding="png"))
+    raw = ClipDataset(raw_root, "train", mix="variational-90-10")
+    png = ClipDataset(png_root, "train", mix="variational-90-10")
+    assert png.tables.episode(png.view_rows[0]["episode_id"]).encoding == "png"
+    assert len(raw) == len(png)
+    for i in range(len(raw)):
+        np.testing.assert_array_equal(raw[i]["rgb"], png[i]["rgb"])
