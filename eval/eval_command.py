@@ -22,23 +22,54 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be loaded (missing, malformed, or no loader in this build)."""
 
 
-def load_world_model(checkpoint: Path, device: str = "cpu"):
-    """The world model of a training run, through ``geomamba``'s trainer (issue 5) which owns the
-    checkpoint format. Raises :class:`CheckpointError` with a one-line reason."""
+def resolve_checkpoint(path: Path) -> Path:
+    """The checkpoint file a ``--checkpoint`` names: the file itself, or in a training run directory
+    the newest ``checkpoints/*_last.safetensors`` (by training step, then phase, epoch and batch: the
+    end of the final curriculum phase for a finished run, A.2.5)."""
+    import json
+
+    if path.is_file():
+        return path
+    ckpt_dir = path / "checkpoints"
+    files = sorted(ckpt_dir.glob("*_last.safetensors")) if ckpt_dir.is_dir() else []
+    if not files:
+        raise CheckpointError(
+            f"{path}: neither a checkpoint file nor a training run (no checkpoints/*_last.safetensors)"
+        )
+    from safetensors import safe_open
+
+    def position(p: Path) -> tuple:
+        try:
+            with safe_open(str(p), framework="pt") as f:
+                pos = json.loads((f.metadata() or {}).get("position", "{}"))
+        except (OSError, ValueError) as exc:
+            raise CheckpointError(f"{p}: not a readable checkpoint ({exc})") from exc
+        return tuple(int(pos.get(k, 0)) for k in ("step", "phase", "epoch", "batch"))
+
+    return max(files, key=position)
+
+
+def load_world_model(checkpoint: Path, device: str = "cpu", vision=None):
+    """(world model in eval mode, checkpoint file) of a training run or checkpoint file, through
+    ``geomamba``'s trainer, which owns the format; the frozen vision encoder is rebuilt from the
+    weights the run's config names (the offline default when none). Raises :class:`CheckpointError`
+    with a one-line reason."""
     if not checkpoint.exists():
         raise CheckpointError(f"no checkpoint at {checkpoint}")
     try:
-        from geomamba.train import load_checkpoint
+        from geomamba.train import load_model, read_checkpoint
+        from geomamba.vit import load_vision_encoder
     except ImportError as exc:
-        raise CheckpointError(
-            "loading a checkpoint needs geomamba's trainer (geomamba.train.load_checkpoint), "
-            "which this build does not have yet; use --policy oracle|random, or evaluate a loaded "
-            "model from Python with eval.closed_loop.evaluate_model"
-        ) from exc
+        raise CheckpointError(f"loading a checkpoint needs geomamba's trainer: {exc}") from exc
+    ckpt = resolve_checkpoint(checkpoint)
     try:
-        return load_checkpoint(checkpoint, device=device)
+        _, meta = read_checkpoint(ckpt)
+        if vision is None:
+            weights = (meta.get("config") or {}).get("vision", {}).get("weights")
+            vision = load_vision_encoder(weights, device=device)
+        return load_model(ckpt, vision=vision, device=device), ckpt
     except (OSError, ValueError, KeyError) as exc:
-        raise CheckpointError(f"cannot load {checkpoint}: {exc}") from exc
+        raise CheckpointError(f"cannot load {ckpt}: {exc}") from exc
 
 
 def _fail(msg: str) -> None:

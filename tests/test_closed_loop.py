@@ -425,3 +425,30 @@ def test_workers_give_the_same_rollouts(tmp_path):
         (r["job_id"], r["seed"], r["positions"], r["success"]) for r in two.rows
     ]
     assert "note" in two.run["costs"]
+
+
+def test_checkpoint_of_a_training_run_loads(tmp_path):
+    """--checkpoint RUN: the newest *_last checkpoint of the run, through geomamba's trainer."""
+    train = pytest.importorskip("geomamba.train")
+    from eval.eval_command import CheckpointError, load_world_model
+    from geomamba.baselines import build_model
+    from geomamba.config import tiny
+
+    cfg = tiny()
+    ck = tmp_path / "run" / "checkpoints"
+    ck.mkdir(parents=True)
+    models = []
+    for step, phase in ((10, "aligned"), (20, "variational")):
+        torch.manual_seed(step)
+        m = build_model(cfg, vision=PatchStub())
+        train.save_checkpoint(
+            ck / f"{phase}_last.safetensors", m, None, {"step": step, "phase": 0, "epoch": 0, "batch": 0}, cfg
+        )
+        models.append(m)
+    wm, path = load_world_model(tmp_path / "run", vision=PatchStub())
+    assert path.name == "variational_last.safetensors"
+    a, b = wm.predictor.state_dict(), models[1].predictor.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not wm.training
+    with pytest.raises(CheckpointError, match="no checkpoints"):
+        load_world_model(tmp_path, vision=PatchStub())
