@@ -11,9 +11,9 @@ and in our own Python (controller, contact checks, prior query, corruption, book
 and corruption shares are also shown on their own). All settings are measured in one process, one
 after the other, after a warm-up that pays SAPIEN's first-render cost (printed too).
 
-Settings (``goinav_sim.scene.RenderConfig``): ``default`` is GoinavEnv's default and the cheapest
-setting there is (SAPIEN's minimal forward shader, no shadows); ``quality`` is SAPIEN's deferred
-default shader with shadows (for pictures). The machine is shared: other processes' load lowers the
+Settings (``goinav_sim.scene.RenderConfig`` presets): ``default`` is GoinavEnv's default (SAPIEN's
+minimal forward shader, lit, no shadows); ``cheapest`` is SAPIEN's unlit one-pass ``trivial`` shader;
+``quality`` is SAPIEN's deferred default shader with shadows (for pictures). The machine is shared: other processes' load lowers the
 numbers, so the load average is printed alongside, and so is the CPU time per action (all threads
 of this process, lavapipe's included), which load changes far less than wall time.
 """
@@ -86,7 +86,9 @@ def bench(setting: str, n_actions: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--actions", type=int, default=300, help="action blocks per setting")
-    ap.add_argument("--settings", nargs="+", default=["default", "quality"], help="RenderConfig presets")
+    ap.add_argument(
+        "--settings", nargs="+", default=["default", "cheapest", "quality"], help="RenderConfig presets"
+    )
     args = ap.parse_args()
     print(
         f"cores: {os.cpu_count()}, LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS', '(unset)')}, "
@@ -105,7 +107,7 @@ def main() -> None:
         )
     print(f"load average after: {os.getloadavg()[0]:.2f} (other processes share these cores)")
     print(
-        "default = GoinavEnv's default and cheapest setting (minimal shader, no shadows); "
+        "default = GoinavEnv's default (minimal shader, lit, no shadows); cheapest = unlit trivial shader; "
         "quality = deferred shader with shadows"
     )
 

@@ -63,32 +63,46 @@ def from_sapien(p) -> np.ndarray:
 # ---- render settings ------------------------------------------------------------------------------
 
 
+SHADERS = ("trivial", "minimal", "default")
+
+
 @dataclass(frozen=True)
 class RenderConfig:
     """How the cameras render. ``default`` is what GoinavEnv uses unless told otherwise.
 
-    Presets (:meth:`preset`): ``default`` = SAPIEN's ``minimal`` forward shader without shadows (the
-    fastest setting, about 8 ms per 256 x 256 frame on lavapipe); ``quality`` = SAPIEN's ``default``
-    deferred shader with directional shadows (about 25 ms; for sheets and README pictures). The
-    observations of one job are deterministic under either, but differ between them.
+    Presets (:meth:`preset`), per-frame cost at 256 x 256 on lavapipe (2 cores, bench/sim.py):
+
+    * ``cheapest``: SAPIEN's ``trivial`` shader: unlit base colour and textures, one pass, no shadows
+      (about 3 ms per frame; flat-looking images, still textured);
+    * ``default``: SAPIEN's ``minimal`` forward shader with ambient and directional lighting, no
+      shadows (about 8 ms per frame);
+    * ``quality``: SAPIEN's deferred ``default`` shader with directional shadows (about 25 ms; for
+      sheets and README pictures).
+
+    Observations of a job are deterministic under each preset, and differ between presets: a dataset
+    and the evaluation that uses it must name the same one.
     """
 
     shader: str = "minimal"
-    """SAPIEN shader directory name: "minimal" (forward, cheap) or "default" (deferred)."""
+    """SAPIEN shader directory name: "trivial" (unlit), "minimal" (forward) or "default" (deferred)."""
     shadows: bool = False
     """Directional-light shadows (costly on CPU: about +10 ms per frame)."""
     overhead_size: int = 384
     """Side in pixels of the square overhead view returned by ``render()``."""
 
     def __post_init__(self) -> None:
-        if self.shader not in ("minimal", "default"):
-            raise ValueError(f"shader must be 'minimal' or 'default', got {self.shader!r}")
+        if self.shader not in SHADERS:
+            raise ValueError(f"shader must be one of {SHADERS}, got {self.shader!r}")
         if not (16 <= int(self.overhead_size) <= 2048):
             raise ValueError(f"overhead_size must be in [16, 2048], got {self.overhead_size}")
 
     @classmethod
     def preset(cls, name: str) -> RenderConfig:
-        presets = {"default": cls(), "quality": cls(shader="default", shadows=True)}
+        presets = {
+            "cheapest": cls(shader="trivial"),
+            "default": cls(),
+            "quality": cls(shader="default", shadows=True),
+        }
         if name not in presets:
             raise ValueError(f"unknown render preset {name!r}; choose one of {sorted(presets)}")
         return presets[name]

@@ -293,3 +293,22 @@ def test_show_writes_a_sheet_and_rejects_mistakes(env, tmp_path):
         args = ["sim", "show", "-o", str(tmp_path / "y.png"), *bad]
         res = runner.invoke(app, args)
         assert res.exit_code == 2 and "Traceback" not in res.output, bad
+
+
+@pytest.mark.slow
+def test_every_render_preset_renders_deterministically():
+    """Each RenderConfig preset gives a valid observation, the same bytes twice, and its own look."""
+    from goinav_sim.env import GoinavEnv
+
+    job = make_job(3, "deformable")
+    images = {}
+    for preset in ("cheapest", "default", "quality"):
+        e = GoinavEnv(render_config=preset)
+        first = rollout_digest(e, job, 0, ACTIONS[:2])
+        assert rollout_digest(e, job, 0, ACTIONS[:2]) == first
+        obs, _ = e.reset(seed=0, options={"job": job})
+        assert e.observation_space.contains(obs)
+        images[preset] = obs["rgb"].astype(int)
+        e.close()
+    assert np.abs(images["cheapest"] - images["default"]).mean() > 1.0
+    assert np.abs(images["quality"] - images["default"]).mean() > 1.0
