@@ -294,6 +294,19 @@ class FeatureCache:
         self._row = np.array([s["row"] for s in st], np.int64)
         self._frames = np.array([s["frames"] for s in st], np.int64)
         self._views: dict[str, int] = manifest["views"]
+        rows = np.array([sh["rows"] for sh in manifest["shards"]], np.int64)
+        if (
+            len(st) == 0
+            or self._shard.min() < 0
+            or self._shard.max() >= len(rows)
+            or (self._row < 0).any()
+            or (self._frames < 1).any()
+            or (self._row + self._frames > rows[self._shard]).any()
+            or any(not isinstance(i, int) or not 0 <= i < len(st) for i in self._views.values())
+        ):
+            raise FeatureCacheError(
+                f"{directory / CACHE_MANIFEST}: stream or view entries point outside the shards"
+            )
         self._maps: dict[int, np.ndarray] = {}
         self._pid = os.getpid()
 

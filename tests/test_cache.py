@@ -210,6 +210,13 @@ def test_tampered_caches_are_refused(synthetic_dataset, tmp_path):
     (d / CACHE_MANIFEST).write_text(json.dumps(m2))
     with pytest.raises(FeatureCacheError, match="content_sha256"):
         open_feature_cache(synthetic_dataset, "pixelpool", cache_root=tmp_path)
+    # a consistent manifest whose streams point past their shard (a crafted file must not read garbage)
+    m4 = json.loads(json.dumps(m))
+    m4["streams"][-1]["row"] = m4["shards"][-1]["rows"]
+    m4["content_sha256"] = _content_sha256(m4)
+    (d / CACHE_MANIFEST).write_text(json.dumps(m4))
+    with pytest.raises(FeatureCacheError, match="outside the shards"):
+        open_feature_cache(synthetic_dataset, "pixelpool", cache_root=tmp_path)
     # a consistent manifest whose corruption parameters are not what the code draws today
     m3 = json.loads(json.dumps(m))
     noisy = next(s for s in m3["streams"] if s["corruption"] and s["corruption"]["kind"] == "gaussian")
@@ -227,8 +234,12 @@ def test_up_to_date_cache_is_kept_and_a_failed_build_leaves_nothing(synthetic_da
     t0 = (d / CACHE_MANIFEST).stat().st_mtime_ns
     assert build_feature_cache(synthetic_dataset, "pixelpool", cache_root=tmp_path) == d
     assert (d / CACHE_MANIFEST).stat().st_mtime_ns == t0
-    build_feature_cache(synthetic_dataset, "pixelpool", cache_root=tmp_path, force=True)
+    m0 = json.loads((d / CACHE_MANIFEST).read_text())
+    # a rebuild, in other batch sizes, gives the same bytes (the manifest's hashes cover the shards)
+    build_feature_cache(synthetic_dataset, "pixelpool", cache_root=tmp_path, force=True, batch_size=3)
     assert (d / CACHE_MANIFEST).stat().st_mtime_ns != t0
+    m1 = json.loads((d / CACHE_MANIFEST).read_text())
+    assert m1["content_sha256"] == m0["content_sha256"] and m1["shards"] == m0["shards"]
 
     class Failing(ScaledPool):
         calls = 0
