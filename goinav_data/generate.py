@@ -281,8 +281,16 @@ def _clean_temporaries(root: Path) -> None:
             p.unlink()
 
 
-def _check_state(root: Path, recipe: Recipe, resume: bool) -> None:
+def _check_state(root: Path, recipe: Recipe, resume: bool, n_missing: Callable[[], int]) -> None:
+    """Refuse to overwrite or mix; record this invocation (commit, episodes missing) in the state file.
+
+    The simulator's code decides an episode's bytes, so each invocation's git commit is kept and the
+    manifest lists them (``generation_runs``): a dataset whose runs differ was made by mixed code.
+    """
+    from goinav_data.manifest import git_commit
+
     state = root / STATE_FILE
+    runs: list = []
     if root.exists() and any(root.iterdir()):
         if not resume:
             raise GenerateError(f"{root} is not empty: pass --resume to continue it, or choose a new --out")
@@ -302,8 +310,17 @@ def _check_state(root: Path, recipe: Recipe, resume: bool) -> None:
             raise GenerateError(
                 f"{root} holds format {old.get('format_version')!r}; this goinav writes {FORMAT_VERSION}"
             )
+        runs = list(old.get("runs", []))
     root.mkdir(parents=True, exist_ok=True)
-    body = {"recipe": recipe.name, "recipe_sha256": recipe.sha256(), "format_version": FORMAT_VERSION}
+    runs.append(
+        {"generator": generator_version(), "git_commit": git_commit(), "episodes_missing": n_missing()}
+    )
+    body = {
+        "recipe": recipe.name,
+        "recipe_sha256": recipe.sha256(),
+        "format_version": FORMAT_VERSION,
+        "runs": runs,
+    }
     write_atomic(state, (json.dumps(body, sort_keys=True, indent=1) + "\n").encode())
 
 
@@ -332,9 +349,9 @@ def generate(
         raise GenerateError("--workers must be >= 1")
     root = Path(out)
     t0 = time.perf_counter()
-    _check_state(root, recipe, resume)
-    _clean_temporaries(root)
     specs = episode_specs(recipe)
+    _check_state(root, recipe, resume, lambda: len(missing_episodes(root, specs)))
+    _clean_temporaries(root)
     todo = missing_episodes(root, specs)
     if limit is not None:
         todo = todo[:limit]
