@@ -39,7 +39,8 @@ Determinism: the same job, seed and actions give bit-identical observations, als
 ``env.timings`` accumulates seconds spent in physics, rendering, the prior query and corruption
 (bench/sim.py reads it).
 
-Registered as ``GoinavNav-v1``: ``gymnasium.make("GoinavNav-v1", render_config="quality")``.
+Registered as ``GoinavNav-v1`` when this module is imported (it imports no sapien itself), so
+``gymnasium.make("goinav_sim.env:GoinavNav-v1", render_config="quality")`` works from anywhere.
 """
 
 from __future__ import annotations

@@ -147,3 +147,28 @@ def test_agent_never_shows_in_its_own_camera(env):
     rows, cols = np.nonzero(blue)
     px = C.AGENT_RADIUS * top.shape[0] / (2 * OVERHEAD_HALF)
     assert np.all(np.hypot(cols + 0.5 - u, rows + 0.5 - v) <= px + 1.5)
+
+
+def test_frame_swap_and_box_mesh_are_consistent():
+    from goinav_sim.scene import box_mesh, brick_texture, from_sapien, to_sapien
+
+    p = np.array([[1.0, 2.0, 3.0], [-0.5, 0.72, 0.05]])
+    assert np.array_equal(to_sapien(p), [[1.0, 3.0, 2.0], [-0.5, 0.05, 0.72]])
+    assert np.array_equal(from_sapien(to_sapien(p)), p)
+    v, t, n, uv = box_mesh([0.5, 0.02, 1.0], uv_origin=[0.1, 0.0, 1.0])
+    assert v.shape == (24, 3) and t.shape == (12, 3) and uv.shape == (24, 2)
+    a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+    face_normals = np.cross(b - a, c - a)
+    # counter-clockwise seen from outside: the winding normal points along the stored outward normal
+    assert np.all(np.einsum("ij,ij->i", face_normals, n[t[:, 0]]) > 0)
+    assert np.all(np.einsum("ij,ij->i", (a + b + c) / 3, n[t[:, 0]]) > 0)
+    # UVs are world metres / 0.5 m: the front face spans 1.0 m wide and 2.0 m high -> 2 x 4 tiles
+    front = n[:, 1] < -0.5
+    span = uv[front].max(axis=0) - uv[front].min(axis=0)
+    assert np.allclose(span, [2.0, 4.0])
+    tex = brick_texture()
+    assert (
+        tex.shape == (256, 256, 4)
+        and tex.dtype == np.uint8
+        and np.array_equal(tex, brick_texture.__wrapped__())
+    )
