@@ -185,6 +185,10 @@ def card(m: dict[str, Any]) -> str:
 
 ## How to load
 
+With goinav installed, `goinav_data.dataset.ClipDataset(root, split="train", clip_len=4, mix="aligned")` gives
+training clips (RGB with the view's corruption applied, actions, priors, positions). Without it, the files
+are plain Parquet and MCAP:
+
 ```python
 import polars as pl
 root = "{m["name"]}"

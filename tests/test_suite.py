@@ -108,3 +108,34 @@ def test_v1_suite_file(tmp_path):
     assert df.height == 218
     assert df.filter(pl.col("group") == "inconsistent").height == 188
     assert (df["start_z"] < 0).all() and (df["goal_z"] > 0).all()
+
+
+def test_cli_writes_the_same_bytes_in_another_process(tmp_path):
+    pytest.importorskip("goinav_sim.jobs", reason="goinav_sim.jobs has not landed")
+    import subprocess
+    import sys
+
+    from goinav_data.suite import write_suite
+
+    here, there = tmp_path / "here.parquet", tmp_path / "there.parquet"
+    write_suite(MINI, here)
+    cmd = [
+        sys.executable,
+        "-c",
+        "from goinav_cli import app; app()",
+        "suite",
+        str(ROOT / "datasets" / "goinav-mini.toml"),
+        "-o",
+        str(there),
+    ]
+    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert out.returncode == 0 and "22 jobs" in out.stdout
+    assert here.read_bytes() == there.read_bytes()
+    bad = subprocess.run(
+        [*cmd[:4], str(tmp_path / "nope.toml"), "-o", str(there)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
+    )
+    assert bad.returncode == 2 and "no such recipe" in bad.stderr and "Traceback" not in bad.stderr
