@@ -42,7 +42,14 @@ def dataset_sha256(files: list[tuple[str, str]]) -> str:
 
 
 def git_commit() -> str | None:
-    """HEAD of the checkout this module lives in (None outside git); '+dirty' if it has local changes."""
+    """HEAD of the checkout this module lives in (None outside git); '+dirty' if it has local changes.
+
+    ``GOINAV_GIT_COMMIT`` overrides it for a source tree exported without ``.git`` (``git archive``).
+    """
+    import os
+
+    if os.environ.get("GOINAV_GIT_COMMIT"):
+        return os.environ["GOINAV_GIT_COMMIT"]
     here = Path(__file__).resolve().parent
     try:
         head = subprocess.run(
