@@ -41,9 +41,57 @@ FORMAT_VERSION = "1"
 
 
 def _device(device: str | torch.device | None) -> torch.device:
+    import os
+
     if device is not None:
         return torch.device(device)
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if torch.cuda.is_available():
+        return torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}")
+    return torch.device("cpu")
+
+
+class _Dist:
+    """Data parallelism under ``torchrun`` (any backend; gloo on CPU): gradients are averaged across
+    processes after every backward, so parameters stay identical; rank 0 alone writes files. Each
+    process's batch source sees ``phase["rank"]`` and ``phase["world_size"]`` and yields its shard."""
+
+    def __init__(self) -> None:
+        import torch.distributed as dist
+
+        self.dist = dist
+        self.on = dist.is_available() and dist.is_initialized()
+        self.rank = dist.get_rank() if self.on else 0
+        self.world = dist.get_world_size() if self.on else 1
+        self.main = self.rank == 0
+
+    def average_gradients(self, params: list[torch.nn.Parameter]) -> None:
+        if self.world == 1:
+            return
+        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+        flat = torch.cat([g.reshape(-1) for g in grads])
+        self.dist.all_reduce(flat)
+        flat /= self.world
+        offset = 0
+        for p, g in zip(params, grads, strict=True):
+            n = g.numel()
+            p.grad = flat[offset : offset + n].view_as(p).clone()
+            offset += n
+
+    def broadcast_module(self, module: torch.nn.Module) -> None:
+        if self.world > 1:
+            for t in module.state_dict().values():
+                self.dist.broadcast(t, 0)
+
+    def sum(self, values: list[float]) -> list[float]:
+        if self.world == 1:
+            return values
+        t = torch.tensor(values, dtype=torch.float64)
+        self.dist.all_reduce(t)
+        return t.tolist()
+
+    def barrier(self) -> None:
+        if self.world > 1:
+            self.dist.barrier()
 
 
 def _to(batch: dict, device: torch.device) -> dict:
@@ -147,6 +195,7 @@ def pretrain_geometry(
     out_dir: str | Path,
     device=None,
     log: Callable[[str], None] = print,
+    dist: _Dist | None = None,
 ) -> dict[str, torch.Tensor]:
     """Stage 0 (A.2.2, A.2.3): train the point autoencoder, save and return the encoder's weights.
     Skipped when ``geometry_encoder.safetensors`` already exists in ``out_dir`` (resume)."""
@@ -155,9 +204,11 @@ def pretrain_geometry(
     if path.exists():
         with safe_open(str(path), framework="pt") as f:
             return {k: f.get_tensor(k) for k in f.keys()}
+    dist = dist or _Dist()
     dev = _device(device)
     torch.manual_seed(cfg.train.seed)
     ae = PointAutoencoder(cfg).to(dev).train()
+    dist.broadcast_module(ae)
     g = cfg.geometry
     opt = torch.optim.AdamW(ae.parameters(), lr=g.pretrain_lr, weight_decay=g.pretrain_weight_decay)
     metrics = MetricsLog(out / "metrics.jsonl")
@@ -167,19 +218,25 @@ def pretrain_geometry(
             losses = ae(pts.to(dev))
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
+            dist.average_gradients(list(ae.parameters()))
             opt.step()
             step += 1
-            metrics.write(
-                {"stage": "geometry", "epoch": epoch, "step": 0, "geometry_step": step}
-                | {k: float(v) for k, v in losses.items() if k != "pred"}
-            )
+            if dist.main:
+                metrics.write(
+                    {"stage": "geometry", "epoch": epoch, "step": 0, "geometry_step": step}
+                    | {k: float(v) for k, v in losses.items() if k != "pred"}
+                )
         log(f"geometry epoch {epoch}: loss {float(losses['loss']):.4f}")
     state = {k: v.detach().cpu() for k, v in ae.encoder.state_dict().items()}
-    _atomic_save(state, path, {"format_version": FORMAT_VERSION, "config": cfg.to_json()})
+    if dist.main:
+        _atomic_save(state, path, {"format_version": FORMAT_VERSION, "config": cfg.to_json()})
+    dist.barrier()
     return state
 
 
-def _validate(model, val_batches: Batches | None, phase: dict, epoch: int, device) -> float | None:
+def _validate(
+    model, val_batches: Batches | None, phase: dict, epoch: int, device, dist: _Dist
+) -> float | None:
     if val_batches is None:
         return None
     model.eval()
@@ -190,6 +247,7 @@ def _validate(model, val_batches: Batches | None, phase: dict, epoch: int, devic
             total += float(model.compute_losses(_to(batch, device))["wm"]) * bs
             n += bs
     model.train()
+    total, n = dist.sum([total, float(n)])
     return total / n if n else None
 
 
@@ -211,6 +269,7 @@ def train(
     phase. ``checkpoint_every`` > 0 also checkpoints every that many updates; ``stop_after_steps``
     stops early (after checkpointing) to simulate an interruption. Returns a summary."""
     cfg.validate()
+    dist = _Dist()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     dev = _device(device)
@@ -228,9 +287,19 @@ def train(
     run_info = dict(run_info or {})
     if vision is not None:
         run_info.setdefault("encoder", vision.info)  # encoder id + weight hash of raw-RGB runs
-    config_path.write_text(
-        json.dumps({"config": json.loads(cfg.to_json()), "run_info": run_info}, indent=2) + "\n"
-    )
+    if dist.main:
+        config_path.write_text(
+            json.dumps({"config": json.loads(cfg.to_json()), "run_info": run_info}, indent=2) + "\n"
+        )
+
+    def save(name: str) -> None:
+        if dist.main:
+            save_checkpoint(ckpt_dir / f"{name}.safetensors", model, opt, position, cfg)
+        dist.barrier()  # other ranks may read it next (phase start, teacher)
+
+    def write_metrics(record: dict) -> None:
+        if dist.main:
+            metrics.write(record)
 
     torch.manual_seed(cfg.train.seed)
     model = build_model(cfg, vision).to(dev)
@@ -241,8 +310,9 @@ def train(
                 model.load_geometry_encoder({k: f.get_tensor(k) for k in f.keys()})
             geometry_source = cfg.geometry.weights
         elif point_batches is not None:
-            model.load_geometry_encoder(pretrain_geometry(cfg, point_batches, out, dev, log))
+            model.load_geometry_encoder(pretrain_geometry(cfg, point_batches, out, dev, log, dist))
             geometry_source = str(out / "geometry_encoder.safetensors")
+    dist.broadcast_module(model)
     model.train()
     phases = cfg.stages()
 
@@ -257,7 +327,9 @@ def train(
             model.load_checkpoint_state_dict(
                 {k[6:]: v for k, v in start_tensors.items() if k.startswith("model.")}
             )
-            metrics.truncate_after(position["step"])
+            if dist.main:
+                metrics.truncate_after(position["step"])
+            dist.barrier()
             torch.set_rng_state(start_tensors["rng.torch"])
             if "rng.cuda" in start_tensors and torch.cuda.is_available():
                 torch.cuda.set_rng_state(start_tensors["rng.cuda"])
@@ -290,9 +362,10 @@ def train(
         else:
             epoch0, skip, best = 0, 0, None
         start_tensors = None
+        phase_for_source = dict(phase, rank=dist.rank, world_size=dist.world)
         for epoch in range(epoch0, phase["epochs"]):
             t0 = time.perf_counter()
-            for bi, batch in enumerate(train_batches(phase, epoch)):
+            for bi, batch in enumerate(train_batches(phase_for_source, epoch)):
                 if bi < skip:
                     continue  # resume inside an epoch: the source is deterministic, replay to the same batch
                 batch = _to(batch, dev)
@@ -300,46 +373,48 @@ def train(
                     losses = model.compute_losses(batch, teacher=teacher)
                 opt.zero_grad(set_to_none=True)
                 losses["loss"].backward()
+                dist.average_gradients(model.trainable_parameters())
                 if cfg.train.grad_clip > 0:
                     torch.nn.utils.clip_grad_norm_(model.trainable_parameters(), cfg.train.grad_clip)
                 opt.step()
                 model.update_ema()
                 position["step"] += 1
-                metrics.write(
+                write_metrics(
                     {"stage": phase["name"], "epoch": epoch, "step": position["step"], "lr": phase["lr"]}
-                    | {k: float(v) for k, v in losses.items()}
+                    | {k: float(v.detach()) for k, v in losses.items()}
                 )
                 position.update(phase=pi, epoch=epoch, batch=bi + 1, best_val=best)
                 if checkpoint_every and position["step"] % checkpoint_every == 0:
-                    save_checkpoint(ckpt_dir / f"{phase['name']}_last.safetensors", model, opt, position, cfg)
+                    save(f"{phase['name']}_last")
                 if stop_after_steps is not None and position["step"] >= stop_after_steps:
-                    save_checkpoint(ckpt_dir / f"{phase['name']}_last.safetensors", model, opt, position, cfg)
+                    save(f"{phase['name']}_last")
                     stopped = True
                     break
             if stopped:
                 break
             skip = 0
-            val = _validate(model, val_batches, phase, epoch, dev)
-            metrics.write(
+            val = _validate(model, val_batches, phase_for_source, epoch, dev, dist)
+            write_metrics(
                 {"stage": phase["name"], "epoch": epoch, "step": position["step"], "split": "val", "wm": val}
             )
             improved = val is None or best is None or val < best
             if improved:
                 best = val
             position.update(phase=pi, epoch=epoch + 1, batch=0, best_val=best)
-            save_checkpoint(ckpt_dir / f"{phase['name']}_last.safetensors", model, opt, position, cfg)
+            save(f"{phase['name']}_last")
             if improved:
-                save_checkpoint(ckpt_dir / f"{phase['name']}_best.safetensors", model, opt, position, cfg)
+                save(f"{phase['name']}_best")
             log(f"{phase['name']} epoch {epoch}: val wm {val} ({time.perf_counter() - t0:.1f} s)")
         if stopped:
             break
         position.update(phase=pi + 1, epoch=0, batch=0, best_val=None)
-        save_checkpoint(ckpt_dir / f"{phase['name']}_last.safetensors", model, opt, position, cfg)
+        save(f"{phase['name']}_last")
         summary["phases"].append({"name": phase["name"], "best_val": best, "steps": position["step"]})
     summary["stopped"] = stopped
     summary["steps"] = position["step"]
     try:
-        plot_metrics(out)
+        if dist.main:
+            plot_metrics(out)
     except Exception as exc:  # a plot must never fail a finished run
         log(f"loss curve not written: {exc}")
     return summary

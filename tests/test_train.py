@@ -127,3 +127,69 @@ def test_dino_wm_trains_through_the_same_loop(tmp_path):
     assert summary["steps"] == 2
     model = load_model(tmp_path / "checkpoints" / "variational_last.safetensors")
     assert type(model).__name__ == "DinoWM"
+
+
+DDP_SCRIPT = """
+import hashlib, sys
+import torch, torch.distributed as dist
+sys.path.insert(0, {tests!r})
+from test_train import cfg_small, source
+from geomamba.train import train
+torch.set_num_threads(1)
+dist.init_process_group("gloo")
+rank = dist.get_rank()
+cfg = cfg_small("train.stage1_epochs=1")
+base = source(cfg)
+def shard(phase, epoch):
+    # each process sees its own clips: different data, so only gradient averaging keeps them equal
+    return base(dict(phase, name=phase["name"] + "x" * phase["rank"]), epoch)
+from geomamba.baselines import build_model
+import geomamba.train as T
+seen = []
+orig = T.build_model
+def spy(cfg, vision=None):
+    m = orig(cfg, vision)
+    seen.append(m)
+    return m
+T.build_model = spy
+train(cfg, {out!r}, shard, log=lambda s: None)
+h = hashlib.sha256()
+for k, v in sorted(seen[0].state_dict().items()):
+    h.update(k.encode()); h.update(v.detach().contiguous().numpy().tobytes())
+open({out!r} + f"/rank{{rank}}.sha", "w").write(h.hexdigest())
+dist.destroy_process_group()
+"""
+
+
+@pytest.mark.slow
+def test_two_cpu_processes_under_torchrun_stay_equal(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = tmp_path / "ddp_run.py"
+    out = tmp_path / "run"
+    out.mkdir()
+    script.write_text(DDP_SCRIPT.format(tests=str(Path(__file__).parent), out=str(out)))
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        str(script),
+    ]
+    res = subprocess.run(
+        cmd,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**__import__("os").environ, "OMP_NUM_THREADS": "1"},
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    a, b = (out / "rank0.sha").read_text(), (out / "rank1.sha").read_text()
+    assert a == b
+    assert (out / "checkpoints" / "variational_last.safetensors").is_file()
+    rows = _metric_lines(out)
+    assert len([r for r in rows if r.get("split") != "val"]) == 2 * 1 + 2 * 1  # rank 0 alone writes
