@@ -34,8 +34,13 @@ Two implementations share the sampling code and so draw the same noise in the sa
 Each environment owns a ``torch.Generator`` on the CPU (noise is drawn there and moved to the model's
 device), so a plan depends only on its own seed, never on which other environments share the batch,
 on the batch size or on the device. Costs are computed in float64 and elites are chosen by a stable
-sort, so the fp32 round-off between the fast and the naive rollout (about 1e-7 relative) can only
-change the choice at an exact-to-round-off tie of two candidates' costs.
+sort, so the fp32 round-off between the fast and the naive rollout can only change the choice when
+two candidates' costs tie to within that round-off. Measured with ``geomamba``'s paper-shape
+predictor (random init): latents agree to 4e-6 (|z| ~ 0.5), costs to 1e-4, while the 25th and 26th
+cheapest of 256 candidates are typically 0.05 apart; so a flip has a probability of order 1e-3 per
+round. The tests use fixed seeds (where the two agree bit for bit); a divergence over a long closed
+loop is round-off, not a bug. The KV cache itself is exact: in teacher forcing ``step`` reproduces
+the band-masked ``forward`` to the last bits.
 """
 
 from __future__ import annotations
