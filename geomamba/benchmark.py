@@ -1,6 +1,6 @@
 """Model-core measurements: parameter counts (A.2.7, A.2.8), ViT latency, predictor rollout latency.
 
-``python -m geomamba.benchmark [--preset paper] [--threads N] [--device cpu|cuda] [--skip-vit]``
+``python -m geomamba.benchmark [--preset paper] [--threads N] [--device cpu|cuda] [--skip-vit] [--train-step]``
 prints one JSON object. The rollout is the CEM inner loop (A.2.6): 256 candidates x horizon 8 from one
 encoded observation, with the KV cache and by recomputing the whole sequence at each step.
 """
@@ -40,7 +40,14 @@ def _time(fn, device, repeats: int, warmup: int = 1) -> float:
 
 
 @torch.no_grad()
-def measure(preset_name: str = "paper", device: str = "cpu", vit: bool = True, repeats: int = 5) -> dict:
+def measure(
+    preset_name: str = "paper",
+    device: str = "cpu",
+    vit: bool = True,
+    repeats: int = 5,
+    train_step: bool = False,
+    batch_size: int | None = None,
+) -> dict:
     dev = torch.device(device)
     cfg = preset(preset_name)
     torch.manual_seed(0)
@@ -75,7 +82,32 @@ def measure(preset_name: str = "paper", device: str = "cpu", vit: bool = True, r
     out["encode_obs_ms_raw_prior"] = _time(lambda: model.encode_obs(obs, prior=prior), dev, repeats)
     iters = p.iterations
     out["cem_model_ms_per_action_estimate"] = iters * out["rollout_ms_cache"] + out["encode_obs_ms_raw_prior"]
+    if train_step:
+        out.update(_train_step(cfg, dev, batch_size or cfg.train.batch_size, repeats))
     return out
+
+
+def _train_step(cfg, dev, batch_size: int, repeats: int) -> dict:
+    """One optimizer update on cached features (tokens + z_g), 4-frame clips, as the trainer does it."""
+    with torch.enable_grad():
+        torch.manual_seed(0)
+        model = GeoMambaWM(cfg).to(dev).train()
+        opt = torch.optim.AdamW(model.trainable_parameters(), lr=cfg.train.stage1_lr)
+        t = cfg.train.clip_frames
+        batch = {
+            "tokens": torch.randn(batch_size, t, 256, 384, device=dev),
+            "z_g": torch.randn(batch_size, t, cfg.geometry.tokens, cfg.dim, device=dev),
+            "actions": torch.randn(batch_size, t - 1, 2, device=dev) * 0.1,
+        }
+
+        def step():
+            losses = model.compute_losses(batch)
+            opt.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            opt.step()
+            model.update_ema()
+
+        return {"train_batch": batch_size, "train_step_ms": _time(step, dev, repeats)}
 
 
 def main() -> None:
@@ -85,10 +117,15 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
     ap.add_argument("--skip-vit", action="store_true", help="do not time the ViT")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--train-step", action="store_true", help="also time one optimizer update")
+    ap.add_argument("--batch-size", type=int, default=0, help="train-step batch (0 = the preset's)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    print(json.dumps(measure(args.preset, args.device, not args.skip_vit, args.repeats), indent=2))
+    res = measure(
+        args.preset, args.device, not args.skip_vit, args.repeats, args.train_step, args.batch_size or None
+    )
+    print(json.dumps(res, indent=2))
 
 
 if __name__ == "__main__":

@@ -224,7 +224,7 @@ def pretrain_geometry(
             if dist.main:
                 metrics.write(
                     {"stage": "geometry", "epoch": epoch, "step": 0, "geometry_step": step}
-                    | {k: float(v) for k, v in losses.items() if k != "pred"}
+                    | {k: float(v.detach()) for k, v in losses.items() if k != "pred"}
                 )
         log(f"geometry epoch {epoch}: loss {float(losses['loss']):.4f}")
     state = {k: v.detach().cpu() for k, v in ae.encoder.state_dict().items()}
