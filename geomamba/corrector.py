@@ -99,9 +99,9 @@ class GeometryCorrector(nn.Module):
         a_prev: torch.Tensor,
         return_gates: bool = False,
     ):
-        if z_g.shape != h_prev.shape or z_g.shape[-1] != self.dim:
+        if z_g.shape != h_prev.shape or tuple(z_g.shape[-2:]) != (self.tokens, self.dim):
             raise ValueError(
-                f"z_g {tuple(z_g.shape)} and h_prev {tuple(h_prev.shape)} must both be (B, K, {self.dim})"
+                f"z_g {tuple(z_g.shape)} and h_prev {tuple(h_prev.shape)} must both be (B, {self.tokens}, {self.dim})"
             )
         g = self.ln_g(z_g)
         e_o = self.observation_embedding(z_g, z_o)

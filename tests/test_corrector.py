@@ -35,6 +35,13 @@ def test_public_api_and_shapes():
     assert torch.isfinite(h).all() and torch.isfinite(z_hat).all()
 
 
+def test_rejects_wrong_token_count():
+    c = GeometryCorrector(dim=32, tokens=4, heads=4)
+    z_g, z_o, a = _inputs(d=32, k=5)
+    with pytest.raises(ValueError, match="4, 32"):
+        c(z_g, z_g, z_o, a)
+
+
 def test_paper_constants():
     c = GeometryCorrector()
     assert c.alpha.item() == pytest.approx(0.1)  # learned scalar, init 0.1

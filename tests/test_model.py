@@ -461,6 +461,9 @@ def test_config_overrides_and_errors():
     two = preset("paper").stages()
     assert [(s["epochs"], s["lr"], s["teacher"]) for s in two] == [(20, 3e-4, False), (2, 3e-5, True)]
     assert copy.deepcopy(cfg) == preset("paper")
+    cpu = preset("cpu")  # reduced schedule and tokens, the paper's widths (checkpoint shapes unchanged)
+    assert cpu.visual_tokens == 16 and cpu.dim == 384 and cpu.predictor == preset("paper").predictor
+    assert preset("tiny").visual_tokens == 16 and preset("paper").visual_tokens == 256
 
 
 def test_drift_offsets_bounded_and_deterministic():
