@@ -126,15 +126,25 @@ class _Camera:
 
     def picture(self, name: str = "Color") -> np.ndarray:
         """Render the scene now and return one picture buffer."""
-        self.scene.update_render()
-        self.component.take_picture()
+        self.submit()
         return self.component.get_picture(name)
 
-    def rgb(self) -> np.ndarray:
-        img = self.picture("Color")
+    def submit(self) -> None:
+        """Start rendering the scene as it is now. ``take_picture`` is asynchronous (FACTS.md): the
+        renderer's threads work while the caller does other things, until :meth:`collect_rgb`."""
+        self.scene.update_render()
+        self.component.take_picture()
+
+    def collect_rgb(self) -> np.ndarray:
+        """Wait for the picture started by :meth:`submit` and return it as uint8 (H, W, 3)."""
+        img = self.component.get_picture("Color")
         if img.dtype != np.uint8:  # another process-wide picture format; convert like SAPIEN's viewer
             img = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
         return np.ascontiguousarray(img[..., :3])
+
+    def rgb(self) -> np.ndarray:
+        self.submit()
+        return self.collect_rgb()
 
 
 class EgoCamera(_Camera):

@@ -249,15 +249,22 @@ class GoinavEnv(gym.Env):
         from goinav_sim.corruptions import apply_corruption
 
         x, z = self._agent.position
-        rgb = self._render_ego((x, z))
         t0 = time.perf_counter()
-        if self._corruption is not None:
-            rgb = apply_corruption(rgb, self._corruption, self._block)
+        self._agent.set_visible(False)
+        self._camera.place((x, z))
+        self._camera.submit()
         t1 = time.perf_counter()
+        # the prior query runs on this thread while the renderer's threads draw the frame
         prior = self._prior.query(x, z)
         t2 = time.perf_counter()
-        self.timings["corruption"] += t1 - t0
+        rgb = self._camera.collect_rgb()
+        t3 = time.perf_counter()
+        if self._corruption is not None:
+            rgb = apply_corruption(rgb, self._corruption, self._block)
+        t4 = time.perf_counter()
+        self.timings["render"] += (t1 - t0) + (t3 - t2)
         self.timings["prior"] += t2 - t1
+        self.timings["corruption"] += t4 - t3
         return {"rgb": rgb, "prior": prior, "goal_rgb": self._goal_rgb.copy()}
 
     def _info(self, collided: bool, clipped: bool) -> dict[str, Any]:
