@@ -172,6 +172,7 @@ class GoinavEnv(gym.Env):
             raise ValueError(f"unknown reset options {sorted(unknown)}; the only option is 'job'")
         job = options.get("job")
         job = default_job(int(seed)) if job is None else validate_job(dict(job))
+        _check_start_is_free(job)
         self.close()
         self._seed = int(seed)
         self._job = job
@@ -278,6 +279,19 @@ class GoinavEnv(gym.Env):
             "clipped": bool(clipped),
             "distance": float(math.hypot(x - gx, z - gz)),
         }
+
+
+def _check_start_is_free(job: dict) -> None:
+    """A start inside a physical box would be thrown out by PhysX's depenetration: refuse it."""
+    sx, sz = job["start_x"], job["start_z"]
+    for n, b in enumerate(job["physical_boxes"]):
+        dx = max(abs(sx - b["cx"]) - b["size_x"] / 2, 0.0)
+        dz = max(abs(sz - b["cz"]) - b["size_z"] / 2, 0.0)
+        if math.hypot(dx, dz) < C.AGENT_RADIUS:
+            raise ValueError(
+                f"the start ({sx:.3f}, {sz:.3f}) puts the agent (radius {C.AGENT_RADIUS} m) inside "
+                f"physical_boxes[{n}] ({b['kind']} at ({b['cx']:.3f}, {b['cz']:.3f}))"
+            )
 
 
 if ENV_ID not in gym.registry:

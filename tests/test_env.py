@@ -137,6 +137,11 @@ def test_reset_without_job_plays_default_job(env):
         env.reset(seed=0, options={"job": {"job_id": "x"}})
     with pytest.raises(ValueError):
         env.reset(seed=0, options={"jobs": None})
+    inside = make_job(0, "aligned-canonical")
+    b = inside["physical_boxes"][0]
+    inside["start_x"], inside["start_z"] = b["cx"], b["cz"] - b["size_z"] / 2 - C.AGENT_RADIUS + 0.01
+    with pytest.raises(ValueError, match="inside"):
+        env.reset(seed=0, options={"job": inside})
 
 
 def test_success_terminates_and_budget_truncates(env):
