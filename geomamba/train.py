@@ -312,6 +312,11 @@ def train(
         elif point_batches is not None:
             model.load_geometry_encoder(pretrain_geometry(cfg, point_batches, out, dev, log, dist))
             geometry_source = str(out / "geometry_encoder.safetensors")
+        else:
+            log(
+                "warning: frozen geometry encoder left at its random init (no geometry.weights, no point batches);"
+            )
+            log("         fine only when every batch carries cached z_g")
     dist.broadcast_module(model)
     model.train()
     phases = cfg.stages()
