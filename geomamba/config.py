@@ -272,13 +272,14 @@ class GeoMambaConfig:
                 }
             ]
         if t.curriculum == "direct_variational":
-            # A.10: trained on the inconsistent benchmark data directly, from scratch, with the stage-1 budget.
+            # A.10: the variational data (the stage-2 90/10 mixture, as "variational data" means in 6.1)
+            # from scratch, with the stage-1 budget and learning rate, no teacher.
             return [
                 {
                     "name": "variational",
                     "epochs": t.stage1_epochs,
                     "lr": t.stage1_lr,
-                    "variational_fraction": 1.0,
+                    "variational_fraction": t.variational_fraction,
                     "teacher": False,
                 }
             ]

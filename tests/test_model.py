@@ -458,6 +458,8 @@ def test_config_overrides_and_errors():
         (5, 0.2),
         (5, 0.3),
     ]
+    direct = preset("paper", ablation="direct_variational").stages()
+    assert [(s["epochs"], s["variational_fraction"], s["teacher"]) for s in direct] == [(20, 0.1, False)]
     two = preset("paper").stages()
     assert [(s["epochs"], s["lr"], s["teacher"]) for s in two] == [(20, 3e-4, False), (2, 3e-5, True)]
     assert copy.deepcopy(cfg) == preset("paper")
