@@ -8,8 +8,10 @@ obstacle with occlusion, dynamic obstacle with Gaussian noise), resetting every 
 actions/s over the step loop (resets excluded; their mean cost is printed apart) and the share of
 step time spent rendering (update_render + take_picture + get_picture), in PhysX (``scene.step``),
 and in our own Python (controller, contact checks, prior query, corruption, bookkeeping; the prior
-and corruption shares are also shown on their own). All settings are measured in one process, one
-after the other, after a warm-up that pays SAPIEN's first-render cost (printed too).
+and corruption shares are also shown on their own). All settings are measured in one process: each
+env is warmed up first (every job kind rendered once; the first one pays SAPIEN's first-render cost,
+printed), then the actions are split into ``--rounds`` rounds that visit the settings in turn, so a
+change in the machine's load hits every setting alike; ``best`` is the best round's actions/s.
 
 Settings (``goinav_sim.scene.RenderConfig`` presets): ``default`` is GoinavEnv's default (SAPIEN's
 minimal forward shader, lit, no shadows); ``cheapest`` is SAPIEN's unlit one-pass ``trivial`` shader;
@@ -35,57 +37,88 @@ JOBS = [
 BLOCKS_PER_EPISODE = 30
 
 
-def bench(setting: str, n_actions: int) -> dict:
-    from goinav_sim.env import GoinavEnv
-    from goinav_sim.jobs import make_job
+KEYS = ("physics", "render", "prior", "corruption", "step")
 
-    jobs = [make_job(layout, cond) for layout, cond in JOBS]
+
+def _warm(setting: str, jobs: list[dict]):
+    """An env for ``setting`` that has rendered every job kind once (lavapipe compiles lazily)."""
+    from goinav_sim.env import GoinavEnv
+
     env = GoinavEnv(render_config=setting)
     t0 = time.perf_counter()
-    env.reset(seed=0, options={"job": jobs[0]})
-    for _ in range(3):
-        env.step(np.array([0.0, 0.2]))
-    warm = time.perf_counter() - t0
-    rng = np.random.default_rng(0)
-    keys = ("physics", "render", "prior", "corruption", "step")
-    acc = dict.fromkeys(keys, 0.0)
-    resets, reset_time, done = 0, 0.0, 0
-    cpu_steps = 0.0
+    for n, job in enumerate(jobs):
+        env.reset(seed=n, options={"job": job})
+        for _ in range(3):
+            env.step(np.array([0.0, 0.2]))
+    return env, time.perf_counter() - t0
+
+
+def _round(env, jobs: list[dict], n_actions: int, rng: np.random.Generator, acc: dict) -> None:
+    """Run ``n_actions`` blocks in episodes of BLOCKS_PER_EPISODE, adding timings into ``acc``."""
+    done = 0
     while done < n_actions:
         t = time.perf_counter()
-        env.reset(seed=resets, options={"job": jobs[resets % len(jobs)]})
-        reset_time += time.perf_counter() - t
-        resets += 1
+        env.reset(seed=acc["resets"], options={"job": jobs[acc["resets"] % len(jobs)]})
+        acc["reset_time"] += time.perf_counter() - t
+        acc["resets"] += 1
         before = dict(env.timings)
         c0 = time.process_time()
         for _ in range(min(BLOCKS_PER_EPISODE, n_actions - done)):
             r, phi = 0.4 * np.sqrt(rng.uniform()), rng.uniform(0, 2 * np.pi)
             env.step(np.array([r * np.cos(phi), r * np.sin(phi)]))
             done += 1
-        cpu_steps += time.process_time() - c0
-        for k in keys:
+        acc["cpu"] += time.process_time() - c0
+        for k in KEYS:
             acc[k] += env.timings[k] - before[k]
-    env.close()
-    total = acc["step"]
-    python = total - acc["render"] - acc["physics"]
-    return {
-        "setting": setting,
-        "actions": done,
-        "actions_per_s": done / total,
-        "cpu_ms": 1000 * cpu_steps / done,
-        "render": acc["render"] / total,
-        "physics": acc["physics"] / total,
-        "python": python / total,
-        "prior": acc["prior"] / total,
-        "corruption": acc["corruption"] / total,
-        "reset_ms": 1000 * reset_time / resets,
-        "warmup_s": warm,
+    acc["actions"] += done
+
+
+def bench(settings: list[str], n_actions: int, rounds: int) -> list[dict]:
+    """Measure every setting in ``rounds`` interleaved rounds (so load changes hit all alike)."""
+    from goinav_sim.jobs import make_job
+
+    jobs = [make_job(layout, cond) for layout, cond in JOBS]
+    envs, warm = {}, {}
+    for s in settings:
+        envs[s], warm[s] = _warm(s, jobs)
+    accs = {
+        s: dict.fromkeys((*KEYS, "cpu", "reset_time"), 0.0) | {"resets": 0, "actions": 0} for s in settings
     }
+    per_round = {s: [] for s in settings}
+    rngs = {s: np.random.default_rng(0) for s in settings}
+    for _ in range(rounds):
+        for s in settings:
+            step0, n0 = accs[s]["step"], accs[s]["actions"]
+            _round(envs[s], jobs, max(1, n_actions // rounds), rngs[s], accs[s])
+            per_round[s].append((accs[s]["actions"] - n0) / (accs[s]["step"] - step0))
+    rows = []
+    for s in settings:
+        a = accs[s]
+        total = a["step"]
+        rows.append(
+            {
+                "setting": s,
+                "actions": a["actions"],
+                "actions_per_s": a["actions"] / total,
+                "best_round": max(per_round[s]),
+                "cpu_ms": 1000 * a["cpu"] / a["actions"],
+                "render": a["render"] / total,
+                "physics": a["physics"] / total,
+                "python": (total - a["render"] - a["physics"]) / total,
+                "prior": a["prior"] / total,
+                "corruption": a["corruption"] / total,
+                "reset_ms": 1000 * a["reset_time"] / a["resets"],
+                "warmup_s": warm[s],
+            }
+        )
+        envs[s].close()
+    return rows
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--actions", type=int, default=300, help="action blocks per setting")
+    ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds the actions are split into")
     ap.add_argument(
         "--settings", nargs="+", default=["default", "cheapest", "quality"], help="RenderConfig presets"
     )
@@ -94,14 +127,14 @@ def main() -> None:
         f"cores: {os.cpu_count()}, LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS', '(unset)')}, "
         f"load average before: {os.getloadavg()[0]:.2f}"
     )
-    rows = [bench(s, args.actions) for s in args.settings]
+    rows = bench(args.settings, args.actions, args.rounds)
     print(
-        f"{'setting':<10}{'actions/s':>10}{'render':>9}{'physics':>9}{'python':>9}"
+        f"{'setting':<10}{'actions/s':>10}{'best':>7}{'render':>9}{'physics':>9}{'python':>9}"
         f"{'(prior':>8}{'corrupt)':>10}{'cpu ms/a':>10}{'reset ms':>10}{'warm-up s':>11}"
     )
     for r in rows:
         print(
-            f"{r['setting']:<10}{r['actions_per_s']:>10.1f}{r['render']:>9.0%}{r['physics']:>9.0%}"
+            f"{r['setting']:<10}{r['actions_per_s']:>10.1f}{r['best_round']:>7.1f}{r['render']:>9.0%}{r['physics']:>9.0%}"
             f"{r['python']:>9.0%}{r['prior']:>8.0%}{r['corruption']:>10.0%}{r['cpu_ms']:>10.1f}{r['reset_ms']:>10.1f}"
             f"{r['warmup_s']:>11.1f}"
         )
