@@ -13,9 +13,10 @@ env is warmed up first (every job kind rendered once; the first one pays SAPIEN'
 printed), then the actions are split into ``--rounds`` rounds that visit the settings in turn, so a
 change in the machine's load hits every setting alike; ``best`` is the best round's actions/s.
 
-Settings (``goinav_sim.scene.RenderConfig`` presets): ``default`` is GoinavEnv's default (SAPIEN's
-minimal forward shader, lit, no shadows); ``cheapest`` is SAPIEN's unlit one-pass ``trivial`` shader;
-``quality`` is SAPIEN's deferred default shader with shadows (for pictures). The machine is shared: other processes' load lowers the
+Settings (``goinav_sim.scene.RenderConfig`` presets): ``default`` is GoinavEnv's default (goinav's
+one-pass ``lit`` shader, no shadows); ``cheapest`` is SAPIEN's unlit one-pass ``trivial`` shader;
+``minimal`` is SAPIEN's two-pass forward shader; ``quality`` is SAPIEN's deferred default shader with
+shadows (for pictures). The machine is shared: other processes' load lowers the
 numbers, so the load average is printed alongside, and so is the CPU time per action (all threads
 of this process, lavapipe's included), which load changes far less than wall time.
 """
@@ -120,7 +121,10 @@ def main() -> None:
     ap.add_argument("--actions", type=int, default=300, help="action blocks per setting")
     ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds the actions are split into")
     ap.add_argument(
-        "--settings", nargs="+", default=["default", "cheapest", "quality"], help="RenderConfig presets"
+        "--settings",
+        nargs="+",
+        default=["default", "cheapest", "minimal", "quality"],
+        help="RenderConfig presets",
     )
     args = ap.parse_args()
     print(
@@ -140,8 +144,8 @@ def main() -> None:
         )
     print(f"load average after: {os.getloadavg()[0]:.2f} (other processes share these cores)")
     print(
-        "default = GoinavEnv's default (minimal shader, lit, no shadows); cheapest = unlit trivial shader; "
-        "quality = deferred shader with shadows"
+        "default = GoinavEnv's default (goinav's one-pass lit shader); cheapest = SAPIEN's unlit trivial "
+        "shader; minimal = SAPIEN's forward shader; quality = SAPIEN's deferred shader with shadows"
     )
 
 

@@ -63,28 +63,32 @@ def from_sapien(p) -> np.ndarray:
 # ---- render settings ------------------------------------------------------------------------------
 
 
-SHADERS = ("trivial", "minimal", "default")
+SHADERS = ("trivial", "lit", "minimal", "default")
+_PACKAGE_SHADERS = ("lit",)  # shipped in goinav_sim/shaders/
 
 
 @dataclass(frozen=True)
 class RenderConfig:
     """How the cameras render. ``default`` is what GoinavEnv uses unless told otherwise.
 
-    Presets (:meth:`preset`), per-frame cost at 256 x 256 on lavapipe (2 cores, bench/sim.py):
+    Presets (:meth:`preset`), CPU time per 256 x 256 frame on lavapipe (bench/sim.py, loaded machine):
 
     * ``cheapest``: SAPIEN's ``trivial`` shader: unlit base colour and textures, one pass, no shadows
-      (about 3 ms per frame; flat-looking images, still textured);
-    * ``default``: SAPIEN's ``minimal`` forward shader with ambient and directional lighting, no
-      shadows (about 8 ms per frame);
-    * ``quality``: SAPIEN's deferred ``default`` shader with directional shadows (about 25 ms; for
+      (about 6 ms; flat-looking images, still textured);
+    * ``default``: goinav's ``lit`` shader (``goinav_sim/shaders/lit``): the trivial shader's single
+      pass plus Lambert lighting from the scene's ambient and directional lights (about 7 ms; looks
+      like SAPIEN's ``minimal`` shader at less than half its cost);
+    * ``minimal``: SAPIEN's ``minimal`` forward shader (two passes, PBR lighting; about 15 ms);
+    * ``quality``: SAPIEN's deferred ``default`` shader with directional shadows (about 40 ms; for
       sheets and README pictures).
 
     Observations of a job are deterministic under each preset, and differ between presets: a dataset
     and the evaluation that uses it must name the same one.
     """
 
-    shader: str = "minimal"
-    """SAPIEN shader directory name: "trivial" (unlit), "minimal" (forward) or "default" (deferred)."""
+    shader: str = "lit"
+    """Shader: "trivial" (unlit), "lit" (goinav's one-pass Lambert), "minimal" (SAPIEN forward) or
+    "default" (SAPIEN deferred)."""
     shadows: bool = False
     """Directional-light shadows (costly on CPU: about +10 ms per frame)."""
     overhead_size: int = 384
@@ -101,6 +105,7 @@ class RenderConfig:
         presets = {
             "cheapest": cls(shader="trivial"),
             "default": cls(),
+            "minimal": cls(shader="minimal"),
             "quality": cls(shader="default", shadows=True),
         }
         if name not in presets:
@@ -109,6 +114,8 @@ class RenderConfig:
 
     @property
     def shader_dir(self) -> str:
+        if self.shader in _PACKAGE_SHADERS:
+            return os.path.join(os.path.dirname(__file__), "shaders", self.shader)
         import sapien
 
         return os.path.join(os.path.dirname(sapien.__file__), "vulkan_shader", self.shader)

@@ -2,8 +2,8 @@
 
 Known world points (the goal marker's sphere, barrier corners) are projected with
 ``goinav_sim.camera.CameraModel`` (75 degree fov, (0, 0.72, 0.05) m from the base, 12 degrees down,
-facing +z) and looked up in what SAPIEN drew: the minimal shader's ``PositionSegmentation`` buffer
-holds, per pixel, the entity id and the camera-space position (OpenGL axes, millimetres).
+facing +z) and looked up in what SAPIEN drew: per pixel, the entity id (``Segmentation`` channel 1)
+and the camera-space position (``Position``, OpenGL axes, metres) of the default render setting.
 """
 
 import math
@@ -43,9 +43,11 @@ def env():
 def buffers(env):
     """(entity id (H, W) int, world points (H, W, 3) contract frame) of the last egocentric render."""
     ps = env.sim.scene  # noqa: F841  (the scene must stay alive while we read the camera)
-    raw = env._camera.component.get_picture("PositionSegmentation")
-    ids = raw[..., 3]
-    gl = raw[..., :3].astype(np.float64) / 1000.0  # camera space, OpenGL: x right, y up, z backward
+    cam = env._camera.component
+    ids = cam.get_picture("Segmentation")[..., 1].astype(np.int64)
+    gl = cam.get_picture("Position")[..., :3].astype(
+        np.float64
+    )  # camera space, OpenGL: x right, y up, z back
     cv = gl * np.array([1.0, -1.0, -1.0])  # -> (right, down, forward)
     model = CameraModel()
     R = model.rotation()

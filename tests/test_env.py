@@ -307,7 +307,7 @@ def test_every_render_preset_renders_deterministically():
 
     job = make_job(3, "deformable")
     images = {}
-    for preset in ("cheapest", "default", "quality"):
+    for preset in ("cheapest", "default", "minimal", "quality"):
         e = GoinavEnv(render_config=preset)
         first = rollout_digest(e, job, 0, ACTIONS[:2])
         assert rollout_digest(e, job, 0, ACTIONS[:2]) == first
@@ -317,3 +317,4 @@ def test_every_render_preset_renders_deterministically():
         e.close()
     assert np.abs(images["cheapest"] - images["default"]).mean() > 1.0
     assert np.abs(images["quality"] - images["default"]).mean() > 1.0
+    assert np.abs(images["minimal"] - images["default"]).mean() > 1.0
