@@ -337,6 +337,8 @@ def parse_recipe(data: dict[str, Any], origin: str = "<recipe>") -> Recipe:
         success_radius=float(su.get("success_radius", (int, float), 0.35)),
     )
     su.done()
+    if suite.aligned_layouts_per_variant < 0:
+        raise su.fail("aligned_layouts_per_variant", "must be >= 0")
     n_suite_layouts = len(splits[suite.split].layouts)
     if suite.layouts_per_condition > n_suite_layouts:
         raise su.fail(

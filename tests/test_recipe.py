@@ -94,6 +94,7 @@ def test_recipe_hash_is_stable_and_sensitive():
         (lambda d: d["suite"].update(conditions=["nonsense"]), "not one of the 47"),
         (lambda d: d["suite"].update(layouts_per_condition=31), "exceeds the 30 layouts"),
         (lambda d: d["format"].update(image_encoding="jpeg"), "image_encoding"),
+        (lambda d: d["suite"].update(aligned_layouts_per_variant=-1), "must be >= 0"),
         (lambda d: d.update(name="../escape"), "name"),
     ],
 )
