@@ -8,6 +8,10 @@ import importlib
 
 _EXPORTS = {
     "GoinavEnv": "goinav_sim.env",
+    "ENV_ID": "goinav_sim.env",
+    "RenderConfig": "goinav_sim.scene",
+    "CameraModel": "goinav_sim.camera",
+    "make_family_sheets": "goinav_sim.sheet",
     "Condition": "goinav_sim.condition",
     "aligned_conditions": "goinav_sim.condition",
     "inconsistent_conditions": "goinav_sim.condition",
