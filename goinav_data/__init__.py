@@ -9,6 +9,10 @@ import importlib
 _EXPORTS = {
     "Recipe": "goinav_data.recipe",
     "load_recipe": "goinav_data.recipe",
+    "RecipeError": "goinav_data.recipe",
+    "FORMAT_VERSION": "goinav_data.mcap_io",
+    "read_episode": "goinav_data.mcap_io",
+    "scan_episode": "goinav_data.mcap_io",
     "build_suite": "goinav_data.suite",
     "write_suite": "goinav_data.suite",
     "read_suite": "goinav_data.suite",

@@ -142,3 +142,9 @@ def info_cmd(
     for k, v in d["bytes_by_file"].items():
         t.add_row(k, f"{v:,}", d["index_sha256"].get(k, "")[:16])
     con.print(t)
+
+
+# `goinav encode` lives beside the feature cache's builder (goinav_data/encode_command.py).
+from goinav_data.encode_command import encode_command  # noqa: E402
+
+app.command("encode")(encode_command)
