@@ -153,6 +153,12 @@ def eval_command(
     name: str | None = typer.Option(
         None, "--name", help="Run name in run.json (default: OUT's folder name)."
     ),
+    threads: int = typer.Option(
+        0,
+        "--threads",
+        min=0,
+        help="Torch CPU threads (0 = torch's default; 1 is fastest on a busy shared machine).",
+    ),
     progress: bool = typer.Option(
         True, "--progress/--no-progress", help="Show the progress bar with the running SR."
     ),
@@ -186,6 +192,10 @@ def eval_command(
         dataset=dataset, suite=suite, limit=limit, resume=resume, record=record, batch_envs=batch_envs,
         name=name, progress=progress,
     )  # fmt: skip
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
     try:
         if policy is not None:
             res = evaluate(
