@@ -1,5 +1,361 @@
-"""Command-line verbs of `geomamba` (a typer sub-app composed by `goinav_cli`)."""
+"""Command-line verbs of `geomamba` (a typer sub-app composed by `goinav_cli`).
+
+``goinav train`` (paper 5.1, A.2.2, A.2.4, A.2.5): stage 0 (geometry autoencoder), stage 1 (aligned) and
+stage 2 (90/10 variational with the frozen stage-1 teacher) over a dataset root, through
+``geomamba.train.train`` and the batch sources of ``geomamba.data``. Heavy imports (torch) stay inside
+the command so ``goinav --help`` is fast. A user's mistake is one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
 
 import typer
 
 app = typer.Typer(no_args_is_help=True)
+
+STAGES = ("0", "1", "2", "all")
+RGB = "rgb"  # --features value: ignore caches, encode RGB on the fly
+
+
+def _fail(msg: str) -> None:
+    typer.echo(f"goinav train: {msg}", err=True)
+    raise typer.Exit(2)
+
+
+def _set_help() -> str:
+    return (
+        "Override a config field, key=value (repeatable), e.g. train.stage1_epochs=2, "
+        "fusion.kind=adaln; `--set help` lists every key."
+    )
+
+
+class _MetricsFollower:
+    """Follows ``metrics.jsonl`` (the trainer's per-update log) and moves a rich progress bar with the
+    latest losses. Called whenever the trainer asks for a batch, i.e. after each finished update."""
+
+    def __init__(self, path: Path, progress, totals: dict[str, int]) -> None:
+        self.path, self.progress, self.totals = path, progress, totals
+        self.offset = 0
+        self.tasks: dict[str, int] = {}
+        self.counts: dict[str, int] = {}
+        self.val: dict[str, float] = {}
+
+    def _task(self, stage: str) -> int:
+        if stage not in self.tasks:
+            self.tasks[stage] = self.progress.add_task(stage, total=self.totals.get(stage), losses="")
+        return self.tasks[stage]
+
+    def __call__(self) -> None:
+        if self.progress is None or not self.path.exists():
+            return
+        size = self.path.stat().st_size
+        if size < self.offset:  # truncated on resume: recount from the start
+            self.offset, self.counts = 0, {}
+        if size == self.offset:
+            return
+        with open(self.path, "rb") as f:
+            f.seek(self.offset)
+            chunk = f.read()
+        end = chunk.rfind(b"\n") + 1
+        self.offset += end
+        last: dict[str, dict] = {}
+        for line in chunk[:end].splitlines():
+            if not line:
+                continue
+            r = json.loads(line)
+            stage = r.get("stage", "?")
+            if r.get("split") == "val":
+                if r.get("wm") is not None:
+                    self.val[stage] = r["wm"]
+                continue
+            self.counts[stage] = self.counts.get(stage, 0) + 1
+            last[stage] = r
+        for stage, r in last.items():
+            keys = ("loss", "chamfer") if stage == "geometry" else ("loss", "wm", "teacher", "aux_enc")
+            text = " ".join(f"{k} {r[k]:.4f}" for k in keys if isinstance(r.get(k), int | float))
+            if stage in self.val:
+                text += f" | val wm {self.val[stage]:.4f}"
+            self.progress.update(self._task(stage), completed=self.counts[stage], losses=text)
+
+
+def _init_distributed(device: str):
+    """torch.distributed under torchrun (WORLD_SIZE > 1): NCCL on CUDA, gloo on CPU. Returns the device."""
+    import torch
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda":
+        if not torch.cuda.is_available():
+            _fail("--device cuda: no CUDA device is available (use --device auto or cpu)")
+        device = f"cuda:{local}"
+        torch.cuda.set_device(local)
+    if world > 1:
+        import torch.distributed as dist
+
+        if not dist.is_initialized():
+            dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    return torch.device(device)
+
+
+def _dinov2(cfg, device):
+    from geomamba.vit import FrozenDinoV2, load_vision_encoder
+
+    enc = load_vision_encoder(cfg.vision.weights, cfg.vision.image_size, cfg.vision.resize, device="cpu")
+    return FrozenDinoV2(enc)
+
+
+def _find_cache(dataset: Path, enc, cache_root: Path | None) -> bool:
+    """True when a cache directory for the encoder's id exists (current or stale: the loader decides)."""
+    from goinav_data.cache import CACHE_MANIFEST, cache_root_of
+
+    base = cache_root_of(dataset, cache_root)
+    return any((p / CACHE_MANIFEST).is_file() for p in base.glob(f"{enc.encoder_id}-*"))
+
+
+@app.command("train")
+def train_command(
+    dataset: Path = typer.Option(
+        ..., "--dataset", "-d", help="Dataset root (the directory holding dataset.json)."
+    ),
+    preset_name: str = typer.Option("cpu", "--preset", "-p", help="Config preset: paper, cpu or tiny."),
+    out: Path = typer.Option(..., "--out", "-o", help="Run directory (config.json, metrics, checkpoints)."),
+    stage: str = typer.Option(
+        "all",
+        "--stage",
+        help="0: geometry autoencoder only; 1: through the first curriculum phase (aligned); "
+        "2: the remaining phases from the stage-1 checkpoint in --out; all: everything.",
+    ),
+    resume: bool = typer.Option(
+        False, "--resume", help="Continue the run in --out exactly where it stopped."
+    ),
+    overrides: list[str] = typer.Option([], "--set", help=_set_help()),
+    features: str = typer.Option(
+        "dinov2",
+        "--features",
+        help="Frozen encoder whose feature cache (goinav encode) supplies the visual tokens; with dinov2 "
+        "and no cache, RGB is encoded on the fly by the frozen ViT (slow on CPU). 'rgb' ignores caches.",
+    ),
+    cache_root: Path | None = typer.Option(
+        None, "--cache-root", help="Where caches live (default: DATASET/.features)."
+    ),
+    ablation: str | None = typer.Option(
+        None, "--ablation", help="A named ablation of the paper's tables (see geomamba.config.ABLATIONS)."
+    ),
+    device_name: str = typer.Option(
+        "auto", "--device", help="auto (CUDA when available, else CPU), cpu or cuda."
+    ),
+    bf16: bool = typer.Option(False, "--bf16", help="bfloat16 autocast for the world model."),
+    epoch_clips: int | None = typer.Option(
+        None, "--epoch-clips", help="Clips per training epoch (default: the mix's clip count, A.2.5)."
+    ),
+    checkpoint_every: int = typer.Option(
+        0, "--checkpoint-every", help="Also checkpoint every N updates (0: at epoch ends only)."
+    ),
+    stop_after_steps: int | None = typer.Option(
+        None,
+        "--stop-after-steps",
+        help="Checkpoint and stop after this many updates (continue with --resume).",
+    ),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar."),
+    threads: int | None = typer.Option(
+        None, "--threads", help="torch CPU threads (default: torch's choice)."
+    ),
+) -> None:
+    """Train GeoMamba-WM (or a baseline / ablation) on a dataset: stage 0, stage 1, stage 2."""
+    from geomamba.config import ABLATIONS, describe_fields, preset
+
+    if overrides == ["help"]:
+        for key, doc in describe_fields().items():
+            typer.echo(f"{key}: {doc}" if doc else key)
+        return
+    if stage not in STAGES:
+        _fail(f"--stage {stage!r}: expected one of {', '.join(STAGES)}")
+    if device_name not in ("auto", "cpu", "cuda"):
+        _fail(f"--device {device_name!r}: expected auto, cpu or cuda")
+    if ablation is not None and ablation not in ABLATIONS:
+        _fail(f"unknown ablation {ablation!r}; choose from {', '.join(ABLATIONS)}")
+    if stop_after_steps is not None and stop_after_steps < 1:
+        _fail("--stop-after-steps must be >= 1")
+    if epoch_clips is not None and epoch_clips < 1:
+        _fail("--epoch-clips must be >= 1")
+    if not (dataset / "dataset.json").is_file():
+        _fail(f"{dataset}: not a dataset root (no dataset.json)")
+    try:
+        cfg = preset(preset_name, list(overrides) + (["train.bf16=true"] if bf16 else []), ablation=ablation)
+    except ValueError as e:
+        _fail(str(e))
+
+    phases = cfg.stages()
+    if stage == "2" and len(phases) < 2:
+        _fail(f"curriculum {cfg.train.curriculum} has one phase: there is no stage 2")
+    ckpt_dir = out / "checkpoints"
+    has_ckpt = ckpt_dir.is_dir() and any(ckpt_dir.glob("*.safetensors"))
+    config_path = out / "config.json"
+    if config_path.is_file():
+        try:
+            saved = json.loads(config_path.read_text())["config"]
+        except (OSError, ValueError, KeyError):
+            _fail(f"{config_path}: not a goinav training config")
+        if saved != json.loads(cfg.to_json()):
+            _fail(
+                f"{out} holds a run with a different config; use the same --preset/--set/--ablation or a new --out"
+            )
+    if stage == "2":
+        first = ckpt_dir / f"{phases[0]['name']}_best.safetensors"
+        if not first.is_file():
+            _fail(f"--stage 2 needs the stage-1 checkpoint {first}: run --stage 1 first")
+        resume = True
+    elif has_ckpt and not resume:
+        _fail(f"{out} already holds checkpoints: pass --resume or choose a new --out")
+
+    import torch
+
+    from geomamba.data import DataError, TrainData
+    from goinav_data.dataset import DatasetError, read_dataset_sha256
+    from goinav_data.encoders import EncoderError, load_encoder
+    from goinav_data.manifest import git_commit
+
+    if threads:
+        torch.set_num_threads(threads)
+    dev = _init_distributed(device_name)
+    import torch.distributed as dist
+
+    rank = dist.get_rank() if dist.is_initialized() else 0
+    world = dist.get_world_size() if dist.is_initialized() else 1
+    main = rank == 0
+
+    def say(msg: str) -> None:
+        if main:
+            (bar.console.print if bar is not None else typer.echo)(msg)
+
+    bar = None
+    # --- the visual input: a feature cache of the chosen encoder, else raw RGB for the frozen ViT
+    vision = None
+    enc = None
+    encoder_info: dict = {}
+    try:
+        if features != RGB:
+            enc = _dinov2(cfg, "cpu") if features == "dinov2" else load_encoder(features)
+            if not _find_cache(dataset, enc, cache_root):
+                if features != "dinov2":
+                    _fail(
+                        f"no feature cache for encoder {features} in {dataset}; run `goinav encode {dataset} --encoder {features}`"
+                    )
+                enc = None
+        if enc is None:
+            from geomamba.vit import load_vision_encoder
+
+            vision = load_vision_encoder(
+                cfg.vision.weights, cfg.vision.image_size, cfg.vision.resize, device=dev
+            )
+            encoder_info = dict(vision.info, source="encoded on the fly from RGB")
+        data = TrainData(dataset, cfg, features=enc, cache_root=cache_root, epoch_clips=epoch_clips)
+        if enc is not None:
+            fc = data.datasets["train"].features
+            encoder_info = {"encoder_id": enc.encoder_id, "weights_sha256": enc.weight_sha256(),
+                            "source": f"feature cache {fc.dir}"}  # fmt: skip
+            if features == "dinov2":
+                encoder_info.update({k: v for k, v in enc.info.items() if k not in encoder_info})
+        dataset_sha = read_dataset_sha256(dataset)
+    except (DataError, DatasetError, EncoderError) as e:
+        _fail(str(e))
+    except (OSError, ValueError) as e:  # weights file named in the config
+        _fail(f"vision encoder: {e}")
+    if vision is not None and dev.type == "cpu":
+        say("note: no feature cache for dinov2: encoding RGB on the fly with the frozen ViT, slow on CPU "
+            f"(run `goinav encode {dataset} --encoder dinov2` once to train from cached tokens)")  # fmt: skip
+    say(f"visual tokens: {encoder_info.get('encoder_id')} weights {str(encoder_info.get('weights_sha256'))[:12]} "
+        f"({encoder_info.get('source')}); device {dev}" + (f", {world} processes" if world > 1 else ""))  # fmt: skip
+
+    run_info = {
+        "dataset": str(dataset.resolve()),
+        "dataset_sha256": dataset_sha,
+        "encoder": encoder_info,
+        "git_commit": git_commit(),
+        "preset": preset_name,
+        "ablation": ablation,
+        "overrides": list(overrides),
+        "stage": stage,
+        "world_size": world,
+        "epoch_clips": epoch_clips,
+    }
+    # --- what runs: --stage 1 stops after the first curriculum phase, --stage 0 after the autoencoder
+    if stage == "1":
+        # train() walks cfg.stages(); an instance attribute hides the later phases from this call without
+        # changing the config (to_json is the dataclass fields), so a later --stage 2 resumes the same run.
+        cfg.stages = lambda: phases[:1]  # type: ignore[method-assign]
+    totals = {"geometry": cfg.geometry.pretrain_epochs * data.point_batches_per_epoch(world)}
+    run_phases = phases[1:] if stage == "2" else phases[:1] if stage == "1" else phases
+    for ph in run_phases:
+        totals[ph["name"]] = ph["epochs"] * data.batches_per_epoch("train", ph["variational_fraction"], world)
+
+    if progress and main:
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        bar = Progress(TextColumn("[bold]{task.description:<11}"), BarColumn(bar_width=16), MofNCompleteColumn(),
+                       TimeElapsedColumn(), TimeRemainingColumn(compact=True), TextColumn("{task.fields[losses]}"))  # fmt: skip
+    follower = _MetricsFollower(out / "metrics.jsonl", bar, totals)
+    data.on_batch = follower
+    summary: dict = {}
+    t0 = time.perf_counter()
+    from geomamba.train import pretrain_geometry, train
+
+    try:
+        if bar is not None:
+            bar.start()
+        point_batches = (
+            data.point_source(rank, world)
+            if cfg.model == "geomamba" and cfg.geometry.frozen and not cfg.geometry.weights
+            else None
+        )
+        if stage == "0":
+            if point_batches is None:
+                _fail("stage 0 trains the frozen geometry encoder; this config has none to pretrain")
+            if main:
+                out.mkdir(parents=True, exist_ok=True)
+                config_path.write_text(
+                    json.dumps({"config": json.loads(cfg.to_json()), "run_info": run_info}, indent=2) + "\n"
+                )
+            pretrain_geometry(cfg, point_batches, out, dev, say)
+        else:
+            summary = train(cfg, out, data.train_batches, data.val_batches if data.has_val else None,
+                            point_batches, resume=resume, run_info=run_info, device=dev, vision=vision,
+                            checkpoint_every=checkpoint_every, stop_after_steps=stop_after_steps, log=say)  # fmt: skip
+        follower()
+    except (DataError, DatasetError) as e:
+        if bar is not None:
+            bar.stop()
+        _fail(str(e))
+    except FileExistsError as e:
+        if bar is not None:
+            bar.stop()
+        _fail(str(e))
+    finally:
+        if bar is not None:
+            bar.stop()
+        data.close()
+    wall = time.perf_counter() - t0
+    share = data.stats.wait_s / wall if wall > 0 else 0.0
+    if main:
+        for ph in summary.get("phases", []):
+            typer.echo(f"{ph['name']}: best val wm {ph['best_val']}, {ph['steps']} updates so far")
+        typer.echo(
+            f"{out}: {wall:.1f} s, data wait {data.stats.wait_s:.1f} s ({100 * share:.1f}% of wall time)"
+        )
+    if dist.is_initialized():
+        dist.destroy_process_group()
+    sys.stdout.flush()

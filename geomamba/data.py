@@ -1,0 +1,371 @@
+"""Batch sources of ``geomamba.train`` over a GOI-NAV dataset root (paper A.2.2, A.2.4, A.2.5).
+
+The trainer knows no files; this module is the glue between it and ``goinav_data``:
+
+- :class:`TrainData` opens one :class:`goinav_data.ClipDataset` per split over the views of both mixes
+  of ``mixes.parquet`` (aligned and ``variational-90-10``), reading either a feature cache (``features``:
+  a frozen encoder whose cache ``goinav encode`` built; a stale cache is refused by the cache module) or
+  raw RGB for the model's own frozen ViT.
+- ``train_batches(phase, epoch)`` realises the phase's condition mix (A.2.4): ``variational_fraction``
+  0 is the aligned sampler (the three aligned conditions uniformly, clips with repeats); the share the
+  stored cycle was built with (0.1: the 90/10 cycle) walks that deterministic cycle; any other share
+  (the A.10 ladder's 0.2, 0.3) draws exactly ``round(f N)`` of an epoch's N clips from the cycle's
+  inconsistent entries (walked in cycle order across epochs) and the rest from the aligned sampler, at
+  positions shuffled per epoch. ``phase["rank"]`` / ``phase["world_size"]`` pick the rank's shard and
+  each rank's batch is ``batch_size // world_size`` clips, so the global batch is the config's.
+- ``val_batches(phase, epoch)``: the same mix on the ``val`` split, always its epoch-0 draw, so every
+  epoch is scored on the same clips (the best-checkpoint rule of A.2.5 compares like with like).
+- ``point_batches(epoch)``: stage 0 (A.2.2): every stored local query of the training views (distinct
+  episode, map variant and frame) once per epoch, shuffled per epoch.
+
+Every source is a pure function of (config seed, phase, epoch): the trainer's exact resume replays it.
+Local queries hold 1024 points (A.1.1); a config with fewer ``geometry.points`` (the tiny preset) gets a
+subset drawn without replacement per clip frame from ``default_rng([seed, SALT_POINTS, epoch, clip])``.
+Batches are assembled by one background thread (numpy reads release the GIL) two batches ahead;
+:attr:`TrainData.stats` counts the seconds the training loop waited for them.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from geomamba.config import GeoMambaConfig
+
+SALT_POINTS = 0x50545331  # "PTS1"
+SALT_MIXED = 0x4D495831  # "MIX1"
+SALT_STAGE0 = 0x53543031  # "ST01"
+PREFETCH = 2  # batches assembled ahead of the training step
+
+
+class DataError(ValueError):
+    """A dataset, split or setting the training loader cannot use (one-line message)."""
+
+
+@dataclass
+class DataStats:
+    """Seconds the consumer spent blocked on the next batch, and how many batches it took."""
+
+    wait_s: float = 0.0
+    batches: int = 0
+
+    def reset(self) -> None:
+        self.wait_s, self.batches = 0.0, 0
+
+
+def shard(indices: np.ndarray, rank: int, world_size: int) -> np.ndarray:
+    """Rank ``rank``'s share of an epoch's global index list, padded by wrapping to a multiple of
+    ``world_size`` (as ``torch.utils.data.DistributedSampler``): disjoint shards of equal length."""
+    n = -(-len(indices) // world_size) * world_size
+    if n > len(indices):
+        indices = np.resize(indices, n)
+    return indices[rank::world_size]
+
+
+class MixedSampler:
+    """A condition mix of inconsistent share ``fraction`` other than the stored cycle's (A.10 ladder).
+
+    Of an epoch's ``num_samples`` draws exactly ``round(fraction * num_samples)`` are inconsistent: the
+    cycle's inconsistent entries in cycle order, continuing across epochs (start frame uniform over the
+    view's clips); the others are the aligned sampler's draws of that epoch; which positions are which
+    is a permutation from ``default_rng([seed, SALT_MIXED, epoch])``.
+    """
+
+    def __init__(self, aligned, cycle, fraction: float, seed: int, num_samples: int) -> None:
+        if not 0.0 < fraction <= 1.0:
+            raise DataError(f"variational fraction {fraction} must be in (0, 1]")
+        self.aligned, self.fraction, self.seed = aligned, float(fraction), int(seed)
+        self.num_samples = int(num_samples)
+        groups = cycle.dataset.view_rows
+        inc = np.array([groups[v]["group"] != "aligned" for v in cycle._vpos], bool)
+        if not inc.any():
+            raise DataError("the variational-90-10 mix holds no inconsistent clips in this split")
+        self._first = cycle._first[inc]
+        self._nclips = cycle._nclips[inc]
+
+    def epoch_indices(self, epoch: int) -> np.ndarray:
+        n = self.num_samples
+        k = int(round(self.fraction * n))
+        rng = np.random.default_rng([self.seed, SALT_MIXED, int(epoch)])
+        slot = np.zeros(n, bool)
+        slot[rng.permutation(n)[:k]] = True
+        out = np.empty(n, np.int64)
+        out[~slot] = self.aligned.epoch_indices(epoch)[: n - k]
+        e = (int(epoch) * k + np.arange(k, dtype=np.int64)) % len(self._first)
+        u = rng.random(k)
+        out[slot] = self._first[e] + np.minimum((u * self._nclips[e]).astype(np.int64), self._nclips[e] - 1)
+        return out
+
+
+def _prefetch(
+    make: Callable[[Any], Any], jobs: list[Any], stats: DataStats, on_next: Callable[[], None] | None
+) -> Iterator[Any]:
+    """Yield ``make(job)`` for each job, computed by a background thread up to PREFETCH ahead.
+    The time between asking for an item and getting it is added to ``stats.wait_s``; ``on_next`` runs
+    each time the consumer asks for the next item (a training step has just finished)."""
+    q: queue.Queue = queue.Queue(maxsize=PREFETCH)
+    stop = threading.Event()
+    done = object()
+
+    def worker() -> None:
+        try:
+            for job in jobs:
+                if stop.is_set():
+                    return
+                item = make(job)
+                while not stop.is_set():
+                    try:
+                        q.put((True, item), timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+            q.put((True, done))
+        except BaseException as exc:  # re-raised in the consumer's thread
+            q.put((False, exc))
+
+    thread = threading.Thread(target=worker, name="goinav-batches", daemon=True)
+    thread.start()
+    try:
+        while True:
+            if on_next is not None:
+                on_next()
+            t0 = time.perf_counter()
+            ok, item = q.get()
+            stats.wait_s += time.perf_counter() - t0
+            if not ok:
+                raise item
+            if item is done:
+                return
+            stats.batches += 1
+            yield item
+    finally:
+        stop.set()
+        while thread.is_alive():  # unblock a worker waiting on a full queue
+            try:
+                q.get_nowait()
+            except queue.Empty:
+                pass
+            thread.join(timeout=0.05)
+
+
+class TrainData:
+    """The three batch sources of ``geomamba.train.train`` for one dataset root (module docstring).
+
+    ``features``: None (raw RGB for the model's vision encoder) or a ``goinav_data`` frozen encoder
+    (name or object) whose feature cache supplies 384-wide tokens. ``epoch_clips``: clips per training
+    epoch (default: the mixes' own sizes, A.2.5). ``on_batch``: called whenever the trainer asks for
+    the next batch (progress display).
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        cfg: GeoMambaConfig,
+        features: Any = None,
+        cache_root: str | Path | None = None,
+        epoch_clips: int | None = None,
+        on_batch: Callable[[], None] | None = None,
+    ) -> None:
+        from goinav_data.dataset import DatasetError, mix_views
+
+        self.root, self.cfg = Path(root), cfg
+        self.seed = int(cfg.train.seed)
+        self.epoch_clips = epoch_clips
+        self.on_batch = on_batch
+        self.stats = DataStats()
+        if cfg.geometry.input != "local":
+            raise DataError(
+                f"geometry.input={cfg.geometry.input}: the dataset loader feeds the stored local queries only"
+            )
+        if cfg.odometry.train_radius > 0:
+            raise DataError(
+                "odometry.train_radius > 0: drifted prior queries are not produced by the dataset loader"
+            )
+        try:
+            views = {
+                s: sorted(
+                    set(mix_views(self.root, "aligned", s))
+                    | set(mix_views(self.root, "variational-90-10", s))
+                )
+                for s in ("train", "val")
+            }
+        except DatasetError as e:
+            raise DataError(str(e)) from None
+        if not views["train"]:
+            raise DataError(f"{self.root}: the mixes list no training views")
+        self.datasets = {}
+        for split, ids in views.items():
+            if ids:
+                self.datasets[split] = self._open(split, ids, features, cache_root)
+        ds = self.datasets["train"]
+        if ds.features is not None and ds.features.token_shape[-1] != 384:
+            raise DataError(
+                f"feature cache {ds.features.dir.name} holds {ds.features.token_shape[-1]}-wide tokens; "
+                "the model reads 384-wide DINOv2 tokens (use dinov2 or pixelpool-384)"
+            )
+        if ds.features is not None and ds.features.token_shape[0] != 256:
+            raise DataError(
+                f"feature cache {ds.features.dir.name} holds {ds.features.token_shape[0]} tokens, not 256"
+            )
+        self._samplers: dict[tuple, Any] = {}
+
+    def _open(self, split, ids, features, cache_root):
+        from goinav_data.dataset import ClipDataset, DatasetError
+
+        try:
+            return ClipDataset(
+                self.root, split, clip_len=self.cfg.train.clip_frames, views=ids, features=features,
+                cache_root=cache_root,
+            )  # fmt: skip
+        except DatasetError as e:
+            raise DataError(str(e)) from None
+
+    @property
+    def uses_features(self) -> bool:
+        return self.datasets["train"].features is not None
+
+    # ---- samplers
+
+    def cycle_fraction(self, split: str = "train") -> float:
+        """The inconsistent share of the stored ``variational-90-10`` cycle of a split."""
+        cyc = self._sampler(split, "cycle", 0, 1)
+        rows = cyc.dataset.view_rows
+        return float(np.mean([rows[v]["group"] != "aligned" for v in cyc._vpos]))
+
+    def _sampler(self, split: str, kind: str, rank: int, world: int):
+        from goinav_data.sampler import AlignedSampler, CycleSampler
+
+        key = (split, kind, rank, world)
+        if key not in self._samplers:
+            ds = self.datasets[split]
+            n = self.epoch_clips if split == "train" else None
+            cls = AlignedSampler if kind == "aligned" else CycleSampler
+            try:
+                self._samplers[key] = cls(ds, seed=self.seed, num_samples=n, rank=rank, world_size=world)
+            except Exception as e:  # DatasetError or a malformed mix table
+                raise DataError(f"{split} split, {cls.mix} mix: {e}") from None
+        return self._samplers[key]
+
+    def epoch_indices(self, split: str, fraction: float, epoch: int) -> np.ndarray:
+        """Global clip indices of one epoch of the mix with inconsistent share ``fraction``."""
+        aligned = self._sampler(split, "aligned", 0, 1)
+        if fraction <= 0.0:
+            return aligned.epoch_indices(epoch)
+        cycle = self._sampler(split, "cycle", 0, 1)
+        if abs(fraction - self.cycle_fraction(split)) < 0.5 / cycle.cycle_length + 1e-9:
+            return cycle.epoch_indices(epoch)  # the paper's fixed 90/10 cycle (A.2.4)
+        key = (split, "mixed", fraction)
+        if key not in self._samplers:
+            self._samplers[key] = MixedSampler(aligned, cycle, fraction, self.seed, cycle.num_samples)
+        return self._samplers[key].epoch_indices(epoch)
+
+    def batches_per_epoch(self, split: str, fraction: float, world_size: int = 1) -> int:
+        n = len(shard(self.epoch_indices(split, fraction, 0), 0, world_size))
+        b = self.rank_batch(world_size)
+        return -(-n // b)
+
+    def rank_batch(self, world_size: int) -> int:
+        return max(1, self.cfg.train.batch_size // world_size)
+
+    # ---- batches
+
+    def _collate(self, split: str, job: tuple[int, np.ndarray]) -> dict[str, torch.Tensor]:
+        epoch, idx = job
+        ds = self.datasets[split]
+        items = [ds[int(i)] for i in idx]
+        batch: dict[str, torch.Tensor] = {}
+        if ds.features is not None:
+            batch["tokens"] = torch.from_numpy(np.stack([it["features"] for it in items]))
+        else:
+            batch["rgb"] = torch.from_numpy(np.stack([it["rgb"] for it in items]))
+        prior = np.stack([it["prior"] for it in items])
+        batch["prior"] = torch.from_numpy(self._subsample(prior, epoch, idx))
+        batch["actions"] = torch.from_numpy(np.stack([it["actions"] for it in items]).astype(np.float32))
+        batch["aligned"] = torch.tensor([bool(it["aligned"]) for it in items], dtype=torch.bool)
+        return batch
+
+    def _subsample(self, prior: np.ndarray, epoch: int, keys: np.ndarray) -> np.ndarray:
+        """(B, T, 1024, 5) -> (B, T, geometry.points, 5) (module docstring); unchanged at 1024."""
+        p = self.cfg.geometry.points
+        b, t, n, _ = prior.shape
+        if p >= n:
+            return prior
+        sel = np.empty((b, t, p), np.int64)
+        for i, key in enumerate(keys):  # one generator per clip: a pure function of (epoch, clip)
+            rng = np.random.default_rng([self.seed, SALT_POINTS, int(epoch), int(key)])
+            sel[i] = np.argsort(rng.random((t, n)), axis=1)[:, :p]
+        return np.take_along_axis(prior, sel[..., None], axis=2)
+
+    def _batches(self, split: str, phase: dict, epoch: int, draw_epoch: int) -> Iterator[dict]:
+        rank, world = int(phase.get("rank", 0)), int(phase.get("world_size", 1))
+        idx = shard(self.epoch_indices(split, float(phase["variational_fraction"]), draw_epoch), rank, world)
+        b = self.rank_batch(world)
+        jobs = [(epoch, idx[i : i + b]) for i in range(0, len(idx), b)]
+        return _prefetch(lambda job: self._collate(split, job), jobs, self.stats, self.on_batch)
+
+    def train_batches(self, phase: dict, epoch: int) -> Iterator[dict]:
+        return self._batches("train", phase, epoch, epoch)
+
+    def val_batches(self, phase: dict, epoch: int) -> Iterator[dict]:
+        # The epoch-0 draw every time: each validation scores the same clips.
+        return self._batches("val", phase, 0, 0)
+
+    @property
+    def has_val(self) -> bool:
+        return "val" in self.datasets
+
+    # ---- stage 0
+
+    def prior_frames(self) -> np.ndarray:
+        """(n, 2) int64 (train view position, frame) of every distinct stored local query of the
+        training views: one representative view per (episode, map variant)."""
+        ds = self.datasets["train"]
+        seen: dict[tuple[str, str], int] = {}
+        for vi, r in enumerate(ds.view_rows):
+            seen.setdefault((r["episode_id"], r["map_variant"]), vi)
+        vis = np.array(sorted(seen.values()), np.int64)
+        counts = ds.view_frames[vis]
+        return np.stack([np.repeat(vis, counts), np.concatenate([np.arange(c) for c in counts])], 1)
+
+    def point_batches_per_epoch(self, world_size: int = 1) -> int:
+        n = len(shard(np.arange(len(self.prior_frames())), 0, world_size))
+        return -(-n // max(1, self.cfg.geometry.pretrain_batch // world_size))
+
+    def point_source(self, rank: int = 0, world_size: int = 1) -> Callable[[int], Iterator[torch.Tensor]]:
+        """``point_batches(epoch)`` for stage 0 on rank ``rank`` of ``world_size``."""
+        frames = self.prior_frames()
+        ds = self.datasets["train"]
+        b = max(1, self.cfg.geometry.pretrain_batch // world_size)
+
+        def load(job):
+            epoch, sel = job
+            rows = frames[sel]
+            pts = np.stack(
+                [
+                    ds.tables.read_prior(
+                        ds.view_rows[v]["episode_id"], ds.view_rows[v]["map_variant"], int(f), 1
+                    )[0]
+                    for v, f in rows
+                ]
+            )
+            return torch.from_numpy(self._subsample(pts[:, None], epoch, sel)[:, 0])
+
+        def batches(epoch: int) -> Iterator[torch.Tensor]:
+            order = np.random.default_rng([self.seed, SALT_STAGE0, int(epoch)]).permutation(len(frames))
+            mine = shard(order, rank, world_size)
+            jobs = [(epoch, mine[i : i + b]) for i in range(0, len(mine), b)]
+            return _prefetch(load, jobs, self.stats, self.on_batch)
+
+        return batches
+
+    def close(self) -> None:
+        for ds in self.datasets.values():
+            ds.close()

@@ -1,0 +1,170 @@
+"""`goinav train` end to end on the simulated tiny dataset (paper 5.1, A.2.4, A.2.5; issue 5).
+
+The tiny preset trains from a pixelpool-384 feature cache (DINOv2's token shape, no weights) built in a
+temporary cache root beside the read-only fixture. Checked: the run lowers the world-model loss and
+writes config.json (resolved config, dataset hash, encoder id and hash, git commit), metrics.jsonl,
+loss_curve.png and safetensors checkpoints; an interrupted run resumed with --resume ends with the
+same bytes as a straight run; user mistakes are one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from goinav_cli import app
+from tests.data_factories import synthetic_dataset, tiny_dataset  # noqa: F401  (session fixtures)
+
+torch.set_num_threads(1)
+ENCODER = "pixelpool-384"
+
+
+@pytest.fixture(scope="module")
+def cache_root(tiny_dataset, tmp_path_factory):  # noqa: F811
+    from goinav_data.cache import build_feature_cache
+
+    root = tmp_path_factory.mktemp("features")
+    build_feature_cache(tiny_dataset, ENCODER, cache_root=root)
+    return root
+
+
+def run(*args: str):
+    return CliRunner().invoke(app, ["train", *map(str, args)], catch_exceptions=False)
+
+
+def base_args(dataset, cache_root, out, *sets: str) -> list[str]:
+    args = ["--dataset", dataset, "--preset", "tiny", "--out", out, "--features", ENCODER,
+            "--cache-root", cache_root, "--threads", "1", "--no-progress", "--epoch-clips", "4"]  # fmt: skip
+    for s in ("train.batch_size=2", *sets):  # 4 clips drawn per epoch: 2 updates
+        args += ["--set", s]
+    return args
+
+
+def lines(path):
+    return [json.loads(ln) for ln in path.read_text().splitlines() if ln]
+
+
+def model_tensors(out):
+    from geomamba.train import read_checkpoint
+
+    tensors, meta = read_checkpoint(out / "checkpoints" / "variational_last.safetensors")
+    return {k: v for k, v in tensors.items() if k.startswith("model.")}, meta["position"]
+
+
+def test_train_lowers_loss_and_writes_the_run(tiny_dataset, cache_root, tmp_path):  # noqa: F811
+    out = tmp_path / "run"
+    res = run(*base_args(tiny_dataset, cache_root, out, "train.stage1_epochs=6", "train.stage2_epochs=1"))
+    assert res.exit_code == 0, res.output
+    rows = lines(out / "metrics.jsonl")
+    wm = [r["wm"] for r in rows if r.get("stage") == "aligned" and r.get("split") != "val"]
+    assert len(wm) == 12
+    assert np.mean(wm[-3:]) < np.mean(wm[:3])  # training lowers the world-model loss
+    assert any(r.get("stage") == "geometry" for r in rows)
+    stage2 = [r for r in rows if r.get("stage") == "variational" and r.get("split") != "val"]
+    assert stage2 and all("teacher" in r for r in stage2)  # stage 2 runs with the frozen teacher
+
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["config"]["name"] == "tiny" and cfg["config"]["train"]["stage1_epochs"] == 6
+    info = cfg["run_info"]
+    manifest = json.loads((tiny_dataset / "dataset.json").read_text())
+    assert info["dataset_sha256"] == manifest["dataset_sha256"]
+    from goinav_data.encoders import load_encoder
+
+    assert info["encoder"]["encoder_id"] == ENCODER
+    assert info["encoder"]["weights_sha256"] == load_encoder(ENCODER).weight_sha256()
+    assert "git_commit" in info
+    assert (out / "loss_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "geometry_encoder.safetensors").is_file()
+    names = {p.name for p in (out / "checkpoints").glob("*.safetensors")}
+    assert {"aligned_best.safetensors", "aligned_last.safetensors", "variational_last.safetensors"} <= names
+
+    # goinav eval --checkpoint RUN loads the run's newest checkpoint through the trainer.
+    from eval.eval_command import resolve_checkpoint
+    from geomamba.train import load_model
+
+    ckpt = resolve_checkpoint(out)
+    assert ckpt.name == "variational_last.safetensors"
+    model = load_model(ckpt)
+    assert not model.training
+
+
+def test_resume_continues_exactly(tiny_dataset, cache_root, tmp_path):  # noqa: F811
+    sets = ("train.stage1_epochs=2", "train.stage2_epochs=1")
+    straight = tmp_path / "straight"
+    assert run(*base_args(tiny_dataset, cache_root, straight, *sets)).exit_code == 0
+    split = tmp_path / "split"
+    args = base_args(tiny_dataset, cache_root, split, *sets)
+    first = run(*args, "--stop-after-steps", "2")  # the updates of epoch 0, before its validation
+    assert first.exit_code == 0, first.output
+    assert not (split / "checkpoints" / "variational_last.safetensors").exists()
+    again = run(*args)
+    assert again.exit_code == 2 and "--resume" in again.stderr  # never silently restarts
+    middle = run(*args, "--resume", "--stop-after-steps", "3")  # stops inside epoch 1
+    assert middle.exit_code == 0, middle.output
+    resumed = run(*args, "--resume")
+    assert resumed.exit_code == 0, resumed.output
+    a, pos_a = model_tensors(straight)
+    b, pos_b = model_tensors(split)
+    assert pos_a == pos_b and a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    strip = lambda rs: [r for r in rs if r.get("stage") != "geometry"]  # noqa: E731
+    assert strip(lines(straight / "metrics.jsonl")) == strip(lines(split / "metrics.jsonl"))
+
+
+def test_stages_run_separately(tiny_dataset, cache_root, tmp_path):  # noqa: F811
+    out = tmp_path / "staged"
+    args = base_args(tiny_dataset, cache_root, out)
+    early = run(*args, "--stage", "2")
+    assert early.exit_code == 2 and "--stage 1" in early.stderr
+    assert run(*args, "--stage", "0").exit_code == 0
+    assert (out / "geometry_encoder.safetensors").is_file() and not (out / "checkpoints").exists()
+    assert run(*args, "--stage", "1").exit_code == 0
+    assert (out / "checkpoints" / "aligned_best.safetensors").is_file()
+    assert not (out / "checkpoints" / "variational_last.safetensors").exists()
+    assert run(*args, "--stage", "2").exit_code == 0
+    _, pos = model_tensors(out)
+    assert pos["phase"] == 2
+
+
+def _one_line_exit_2(res, needle: str) -> None:
+    assert res.exit_code == 2, res.output
+    err = res.stderr.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], res.stderr
+    assert "Traceback" not in res.output
+
+
+def test_user_mistakes_are_one_line(tiny_dataset, synthetic_dataset, cache_root, tmp_path):  # noqa: F811
+    out = tmp_path / "bad"
+    good = base_args(tiny_dataset, cache_root, out)
+
+    def with_(flag, value):
+        args = list(good)
+        args[args.index(flag) + 1] = str(value)
+        return args
+
+    _one_line_exit_2(run(*with_("--dataset", tmp_path / "nowhere")), "not a dataset root")
+    _one_line_exit_2(run(*with_("--preset", "huge")), "unknown preset")
+    _one_line_exit_2(run(*good, "--set", "train.nope=1"), "unknown config key")
+    _one_line_exit_2(run(*good, "--set", "train.batch_size=many"), "many")
+    _one_line_exit_2(run(*good, "--stage", "3"), "--stage")
+    _one_line_exit_2(run(*good, "--ablation", "no_such"), "unknown ablation")
+    _one_line_exit_2(run(*good, "--device", "tpu"), "--device")
+    _one_line_exit_2(run(*with_("--cache-root", tmp_path / "empty")), "goinav encode")
+    _one_line_exit_2(run(*with_("--features", "no-such-encoder")), "unknown encoder")
+    _one_line_exit_2(run(*good, "--set", "geometry.input=full_world"), "geometry.input")
+    # a cache built for another dataset is stale: refused with one line
+    stale = tmp_path / "stale"
+    from goinav_data.cache import build_feature_cache
+
+    build_feature_cache(synthetic_dataset, ENCODER, cache_root=stale)
+    _one_line_exit_2(run(*with_("--cache-root", stale)), "stale feature cache")
+    # a 48-wide cache cannot feed the 384-wide model
+    narrow = tmp_path / "narrow"
+    build_feature_cache(tiny_dataset, "pixelpool", cache_root=narrow)
+    _one_line_exit_2(run(*with_("--cache-root", narrow), "--features", "pixelpool"), "384")
+    assert not (out / "checkpoints").exists()
