@@ -37,8 +37,13 @@ test-all: setup
 lint: setup
 	$(VENV)/bin/ruff check .
 
+# Each benchmark prints ratios measured in one run (fast path vs naive path, loader vs in-memory).
 bench: setup
 	$(PY) bench/sim.py
+	$(PY) bench/score.py
+	$(PY) bench/loader.py --workers 0,2
+	$(PY) bench/cem.py --json --threads 1
+	$(PY) bench/train.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache demo_out

@@ -96,7 +96,10 @@ def test_foxglove_schemas_topics_and_counts(episode_bytes, tmp_path):
     with open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
         summary = reader.get_summary()
-        schemas = {summary.channels[c].topic: summary.schemas[summary.channels[c].schema_id].name for c in summary.channels}
+        schemas = {
+            summary.channels[c].topic: summary.schemas[summary.channels[c].schema_id].name
+            for c in summary.channels
+        }
         counts = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
     assert schemas[TOPIC_RGB] == "foxglove.RawImage"
@@ -183,6 +186,8 @@ def test_bad_episode_data_is_refused():
 
 
 def test_display_prior_keeps_one_original_point_per_voxel():
-    pts = np.array([[0.01, 0, 0.01, 1, 0], [0.02, 0, 0.03, 1, 0], [0.5, 0, 0.5, 0, 1], [0.11, 0, 0.0, 1, 0]], np.float32)
+    pts = np.array(
+        [[0.01, 0, 0.01, 1, 0], [0.02, 0, 0.03, 1, 0], [0.5, 0, 0.5, 0, 1], [0.11, 0, 0.0, 1, 0]], np.float32
+    )
     out = display_prior(pts, voxel=0.1)
     assert np.array_equal(out, pts[[0, 2, 3]])
