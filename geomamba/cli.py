@@ -256,7 +256,8 @@ def train_command(
                 cfg.vision.weights, cfg.vision.image_size, cfg.vision.resize, device=dev
             )
             encoder_info = dict(vision.info, source="encoded on the fly from RGB")
-        data = TrainData(dataset, cfg, features=enc, cache_root=cache_root, epoch_clips=epoch_clips)
+        data = TrainData(dataset, cfg, features=enc, cache_root=cache_root, epoch_clips=epoch_clips,
+                         run_dir=out, device=dev, log=say)  # fmt: skip
         if enc is not None:
             fc = data.datasets["train"].features
             encoder_info = {"encoder_id": enc.encoder_id, "weights_sha256": enc.weight_sha256(),
@@ -353,6 +354,10 @@ def train_command(
     if main:
         for ph in summary.get("phases", []):
             typer.echo(f"{ph['name']}: best val wm {ph['best_val']}, {ph['steps']} updates so far")
+        if data.zg_seconds:
+            typer.echo(
+                f"geometry tokens: {len(data._zg)} stored query sequences encoded in {data.zg_seconds:.1f} s"
+            )
         typer.echo(
             f"{out}: {wall:.1f} s, data wait {data.stats.wait_s:.1f} s ({100 * share:.1f}% of wall time)"
         )

@@ -18,6 +18,15 @@ The trainer knows no files; this module is the glue between it and ``goinav_data
 - ``point_batches(epoch)``: stage 0 (A.2.2): every stored local query of the training views (distinct
   episode, map variant and frame) once per epoch, shuffled per epoch.
 
+Cached geometry tokens: the geometry encoder is frozen after stage 0 (A.2.2), so Z_g of a stored local
+query never changes during stages 1 and 2. When the config feeds all 1024 points to a frozen encoder,
+the loader computes Z_g with the stage-0 weights (``geometry.weights`` or the run's
+``geometry_encoder.safetensors``) the first time a clip of an (episode, map variant) is drawn, for all
+of that pair's frames at once, keeps it, and batches carry ``z_g`` (B, T, K, d) instead of ``prior``
+(the model contract's cached form). It replaces re-encoding every frame of every clip of every epoch
+(for the paper preset, 256 point clouds of 1024 points per update) by one pass per stored query,
+done in the loader thread beside the training step.
+
 Every source is a pure function of (config seed, phase, epoch): the trainer's exact resume replays it.
 Local queries hold 1024 points (A.1.1); a config with fewer ``geometry.points`` (the tiny preset) gets a
 subset drawn without replacement per clip frame from ``default_rng([seed, SALT_POINTS, epoch, clip])``.
@@ -39,6 +48,7 @@ import numpy as np
 import torch
 
 from geomamba.config import GeoMambaConfig
+from goinav_sim import constants as C
 
 SALT_POINTS = 0x50545331  # "PTS1"
 SALT_MIXED = 0x4D495831  # "MIX1"
@@ -162,7 +172,8 @@ class TrainData:
     ``features``: None (raw RGB for the model's vision encoder) or a ``goinav_data`` frozen encoder
     (name or object) whose feature cache supplies 384-wide tokens. ``epoch_clips``: clips per training
     epoch (default: the mixes' own sizes, A.2.5). ``on_batch``: called whenever the trainer asks for
-    the next batch (progress display).
+    the next batch (progress display). ``run_dir``: the training run (where stage 0 leaves the frozen
+    geometry encoder, for the cached geometry tokens); ``device``: where to compute them.
     """
 
     def __init__(
@@ -173,6 +184,9 @@ class TrainData:
         cache_root: str | Path | None = None,
         epoch_clips: int | None = None,
         on_batch: Callable[[], None] | None = None,
+        run_dir: str | Path | None = None,
+        device: str | torch.device | None = None,
+        log: Callable[[str], None] | None = None,
     ) -> None:
         from goinav_data.dataset import DatasetError, mix_views
 
@@ -181,6 +195,20 @@ class TrainData:
         self.epoch_clips = epoch_clips
         self.on_batch = on_batch
         self.stats = DataStats()
+        self.run_dir = Path(run_dir) if run_dir is not None else None
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.log = log or (lambda msg: None)
+        g = cfg.geometry
+        self.cache_z_g = (
+            cfg.model == "geomamba"
+            and g.frozen
+            and not cfg.corrector.observation_only
+            and g.points >= C.PRIOR_QUERY_POINTS
+        )
+        self._geo = None  # the frozen geometry encoder, once stage 0 has written it
+        self._zg: dict[tuple[str, str], torch.Tensor] = {}
+        self._zg_lock = threading.Lock()
+        self.zg_seconds = 0.0
         if cfg.geometry.input != "local":
             raise DataError(
                 f"geometry.input={cfg.geometry.input}: the dataset loader feeds the stored local queries only"
@@ -286,8 +314,13 @@ class TrainData:
             batch["tokens"] = torch.from_numpy(np.stack([it["features"] for it in items]))
         else:
             batch["rgb"] = torch.from_numpy(np.stack([it["rgb"] for it in items]))
-        prior = np.stack([it["prior"] for it in items])
-        batch["prior"] = torch.from_numpy(self._subsample(prior, epoch, idx))
+        if self._geo is not None:
+            batch["z_g"] = torch.stack(
+                [self.z_g(ds.tables, it["episode_id"], it["map_variant"])[it["frames"]] for it in items]
+            )
+        else:
+            prior = np.stack([it["prior"] for it in items])
+            batch["prior"] = torch.from_numpy(self._subsample(prior, epoch, idx))
         batch["actions"] = torch.from_numpy(np.stack([it["actions"] for it in items]).astype(np.float32))
         batch["aligned"] = torch.tensor([bool(it["aligned"]) for it in items], dtype=torch.bool)
         return batch
@@ -304,7 +337,55 @@ class TrainData:
             sel[i] = np.argsort(rng.random((t, n)), axis=1)[:, :p]
         return np.take_along_axis(prior, sel[..., None], axis=2)
 
+    def geometry_weights(self) -> Path | None:
+        if self.cfg.geometry.weights:
+            return Path(self.cfg.geometry.weights)
+        return None if self.run_dir is None else self.run_dir / "geometry_encoder.safetensors"
+
+    def prepare_geometry(self) -> bool:
+        """Load the frozen stage-0 geometry encoder for the cached geometry tokens (module docstring)
+        if the config allows and its weights exist; True when batches carry ``z_g``. Idempotent."""
+        if self._geo is not None:
+            return True
+        path = self.geometry_weights()
+        if not self.cache_z_g or path is None or not path.is_file():
+            return False
+        from safetensors import safe_open
+
+        from geomamba.pointenc import GeometryEncoder
+
+        g, cfg = self.cfg.geometry, self.cfg
+        enc = GeometryEncoder(
+            cfg.dim, g.tokens, g.layers, g.heads, g.mlp_ratio, g.features, g.deformable_label
+        )
+        with safe_open(str(path), framework="pt") as f:
+            state = {
+                k.removeprefix("encoder."): f.get_tensor(k) for k in f.keys() if not k.startswith("decoder.")
+            }
+        enc.load_state_dict(state, strict=True)
+        self._geo = enc.to(self.device).eval().requires_grad_(False)
+        return True
+
+    def z_g(self, tables, episode_id: str, map_variant: str) -> torch.Tensor:
+        """Z_g (n_frames, K, d) float32 of every stored local query of (episode, map variant), computed
+        once, from that pair's frames alone (so the bytes never depend on which batch asked first)."""
+        key = (episode_id, map_variant)
+        with self._zg_lock:
+            hit = self._zg.get(key)
+        if hit is not None:
+            return hit
+        t0 = time.perf_counter()
+        n = tables.episode(episode_id).n_frames
+        pts = torch.from_numpy(tables.read_prior(episode_id, map_variant, 0, n)).to(self.device)
+        with torch.no_grad():
+            zg = self._geo(pts).float().cpu()
+        with self._zg_lock:
+            self._zg[key] = zg
+            self.zg_seconds += time.perf_counter() - t0
+        return zg
+
     def _batches(self, split: str, phase: dict, epoch: int, draw_epoch: int) -> Iterator[dict]:
+        self.prepare_geometry()
         rank, world = int(phase.get("rank", 0)), int(phase.get("world_size", 1))
         idx = shard(self.epoch_indices(split, float(phase["variational_fraction"]), draw_epoch), rank, world)
         b = self.rank_batch(world)

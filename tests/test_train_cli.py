@@ -168,3 +168,30 @@ def test_user_mistakes_are_one_line(tiny_dataset, synthetic_dataset, cache_root,
     build_feature_cache(tiny_dataset, "pixelpool", cache_root=narrow)
     _one_line_exit_2(run(*with_("--cache-root", narrow), "--features", "pixelpool"), "384")
     assert not (out / "checkpoints").exists()
+
+
+def test_cached_geometry_tokens_match_the_frozen_encoder(tiny_dataset, cache_root, tmp_path):  # noqa: F811
+    """With all 1024 points, batches carry Z_g from the frozen stage-0 encoder instead of the points;
+    they equal what the trained model's own encoder makes of the same clips' local queries."""
+    from eval.eval_command import resolve_checkpoint
+    from geomamba.config import preset
+    from geomamba.data import TrainData
+    from geomamba.train import load_model
+
+    out = tmp_path / "zg"
+    sets = ("geometry.points=1024", "train.stage1_epochs=1", "train.stage2_epochs=1")
+    res = run(*base_args(tiny_dataset, cache_root, out, *sets))
+    assert res.exit_code == 0, res.output
+    assert "geometry tokens:" in res.output
+    cfg = preset("tiny", ["train.batch_size=2", *sets])
+    phase = cfg.stages()[0]
+    cached = TrainData(tiny_dataset, cfg, features=ENCODER, cache_root=cache_root, epoch_clips=4, run_dir=out)
+    raw = TrainData(tiny_dataset, cfg, features=ENCODER, cache_root=cache_root, epoch_clips=4)
+    a, b = next(iter(cached.train_batches(phase, 0))), next(iter(raw.train_batches(phase, 0)))
+    assert "z_g" in a and "prior" not in a and "prior" in b and "z_g" not in b
+    assert torch.equal(a["tokens"], b["tokens"]) and torch.equal(a["actions"], b["actions"])
+    model = load_model(resolve_checkpoint(out))
+    with torch.no_grad():
+        expect = model.geometry(b["prior"])
+    assert a["z_g"].shape == expect.shape
+    assert torch.allclose(a["z_g"], expect, atol=1e-5)
