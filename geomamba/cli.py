@@ -44,6 +44,7 @@ class _MetricsFollower:
         self.tasks: dict[str, int] = {}
         self.counts: dict[str, int] = {}
         self.val: dict[str, float] = {}
+        self.latest: dict[str, dict] = {}
 
     def _task(self, stage: str) -> int:
         if stage not in self.tasks:
@@ -72,15 +73,16 @@ class _MetricsFollower:
             if r.get("split") == "val":
                 if r.get("wm") is not None:
                     self.val[stage] = r["wm"]
+                last.setdefault(stage, self.latest.get(stage, {}))
                 continue
             self.counts[stage] = self.counts.get(stage, 0) + 1
-            last[stage] = r
+            last[stage] = self.latest[stage] = r
         for stage, r in last.items():
-            keys = ("loss", "chamfer") if stage == "geometry" else ("loss", "wm", "teacher", "aux_enc")
+            keys = ("loss", "chamfer") if stage == "geometry" else ("wm", "loss", "teacher")
             text = " ".join(f"{k} {r[k]:.4f}" for k in keys if isinstance(r.get(k), int | float))
             if stage in self.val:
-                text += f" | val wm {self.val[stage]:.4f}"
-            self.progress.update(self._task(stage), completed=self.counts[stage], losses=text)
+                text += f" val {self.val[stage]:.4f}"
+            self.progress.update(self._task(stage), completed=self.counts.get(stage, 0), losses=text)
 
 
 def _init_distributed(device: str):
@@ -270,7 +272,8 @@ def train_command(
     except (OSError, ValueError) as e:  # weights file named in the config
         _fail(f"vision encoder: {e}")
     if vision is not None and dev.type == "cpu":
-        say("note: no feature cache for dinov2: encoding RGB on the fly with the frozen ViT, slow on CPU "
+        why = "--features rgb" if features == RGB else "no feature cache for dinov2"
+        say(f"note: {why}: encoding RGB on the fly with the frozen ViT, slow on CPU "
             f"(run `goinav encode {dataset} --encoder dinov2` once to train from cached tokens)")  # fmt: skip
     say(f"visual tokens: {encoder_info.get('encoder_id')} weights {str(encoder_info.get('weights_sha256'))[:12]} "
         f"({encoder_info.get('source')}); device {dev}" + (f", {world} processes" if world > 1 else ""))  # fmt: skip
@@ -298,17 +301,10 @@ def train_command(
         totals[ph["name"]] = ph["epochs"] * data.batches_per_epoch("train", ph["variational_fraction"], world)
 
     if progress and main:
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-        bar = Progress(TextColumn("[bold]{task.description:<11}"), BarColumn(bar_width=16), MofNCompleteColumn(),
-                       TimeElapsedColumn(), TimeRemainingColumn(compact=True), TextColumn("{task.fields[losses]}"))  # fmt: skip
+        bar = Progress(TextColumn("[bold]{task.description:<11}"), BarColumn(bar_width=12),
+                       MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("{task.fields[losses]}"))  # fmt: skip
     follower = _MetricsFollower(out / "metrics.jsonl", bar, totals)
     data.on_batch = follower
     summary: dict = {}

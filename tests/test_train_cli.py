@@ -195,3 +195,29 @@ def test_cached_geometry_tokens_match_the_frozen_encoder(tiny_dataset, cache_roo
         expect = model.geometry(b["prior"])
     assert a["z_g"].shape == expect.shape
     assert torch.allclose(a["z_g"], expect, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_torchrun_two_gloo_processes(tiny_dataset, cache_root, tmp_path):  # noqa: F811
+    """`torchrun --nproc_per_node 2 goinav_cli.py train ...` on CPU (gloo): rank 0 writes the run,
+    each rank takes half of the global batch."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = tmp_path / "ddp"
+    repo = Path(__file__).resolve().parents[1]
+    torchrun = Path(sys.executable).with_name("torchrun")
+    cmd = [str(torchrun), "--nproc_per_node", "2", str(repo / "goinav_cli.py"), "train",
+           *map(str, base_args(tiny_dataset, cache_root, out, "train.stage1_epochs=1"))]  # fmt: skip
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    res = subprocess.run(cmd, cwd=repo, env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "2 processes" in res.stdout
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["run_info"]["world_size"] == 2
+    rows = [
+        r for r in lines(out / "metrics.jsonl") if r.get("stage") == "aligned" and r.get("split") != "val"
+    ]
+    assert len(rows) == 2  # 4 clips per epoch, global batch 2: two updates, written once (rank 0)
