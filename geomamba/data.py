@@ -18,7 +18,8 @@ The trainer knows no files; this module is the glue between it and ``goinav_data
 - ``point_batches(epoch)``: stage 0 (A.2.2): every stored local query of the training views (distinct
   episode, map variant and frame) once per epoch, shuffled per epoch.
 
-Cached geometry tokens: the geometry encoder is frozen after stage 0 (A.2.2), so Z_g of a stored local
+Cached geometry tokens (A.2.4: "training clips are sampled offline from the cached observation, geometry,
+and action sequences"): the geometry encoder is frozen after stage 0 (A.2.2), so Z_g of a stored local
 query never changes during stages 1 and 2. When the config feeds all 1024 points to a frozen encoder,
 the loader computes Z_g with the stage-0 weights (``geometry.weights`` or the run's
 ``geometry_encoder.safetensors``) the first time a clip of an (episode, map variant) is drawn, for all
