@@ -65,11 +65,37 @@ def load_world_model(checkpoint: Path, device: str = "cpu", vision=None):
     try:
         _, meta = read_checkpoint(ckpt)
         if vision is None:
+            vision = _registry_vision(ckpt)
+        if vision is None:
             weights = (meta.get("config") or {}).get("vision", {}).get("weights")
             vision = load_vision_encoder(weights, device=device)
         return load_model(ckpt, vision=vision, device=device), ckpt
     except (OSError, ValueError, KeyError) as exc:
         raise CheckpointError(f"cannot load {ckpt}: {exc}") from exc
+
+
+def _registry_vision(ckpt: Path):
+    """The frozen encoder a run was trained on, when it is not DINOv2 (a feature cache from another
+    registered encoder, e.g. the demo's weight-free ``pixelpool-384``): planning must see the same
+    tokens as training. Read from the run's ``config.json`` (RUN/checkpoints/x.safetensors); its
+    recorded weight hash must match. None means: the run used DINOv2 (or records no encoder)."""
+    import json
+
+    config = ckpt.parent.parent / "config.json"
+    if not config.is_file():
+        return None
+    enc = (json.loads(config.read_text()).get("run_info") or {}).get("encoder") or {}
+    name = enc.get("encoder_id")
+    if not isinstance(name, str) or name.startswith("dinov2"):
+        return None
+    from eval.wm_adapter import RegistryVision
+
+    vision = RegistryVision(name)
+    recorded = enc.get("weights_sha256")
+    if recorded and recorded != vision.weight_sha256:
+        raise CheckpointError(f"{config}: encoder {name} now has weights {vision.weight_sha256[:12]}, "
+                              f"the run was trained with {str(recorded)[:12]}")  # fmt: skip
+    return vision
 
 
 def _fail(msg: str) -> None:
@@ -203,7 +229,7 @@ def eval_command(
             )
         else:
             dev = _device(device)
-            wm = load_world_model(checkpoint, dev)
+            wm, _ = load_world_model(checkpoint, dev)
             res = evaluate_model(
                 wm, get_preset(planner_preset), suite_file, seed_list, out, checkpoint=checkpoint, **common
             )

@@ -16,6 +16,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -277,3 +278,22 @@ class WorldModelPlanning(PredictorPlanningModel):
 
     def end_episode(self, key: Any) -> None:
         self._mem.pop(key, None)
+
+
+class RegistryVision(nn.Module):
+    """A frozen encoder from goinav_data's registry (``goinav.encoders``) as the model's vision
+    module: uint8 (B, 256, 256, 3) -> float32 tokens (B, N, D). Lets a run trained on another
+    registered encoder's feature cache plan with exactly the tokens it was trained on."""
+
+    def __init__(self, name: str) -> None:
+        super().__init__()
+        from goinav_data.encoders import load_encoder
+
+        self.encoder = load_encoder(name)
+        self.encoder_id = self.encoder.encoder_id
+        self.weight_sha256 = self.encoder.weight_sha256()
+
+    @torch.no_grad()
+    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
+        tokens = self.encoder.encode(rgb.detach().cpu().numpy())
+        return torch.as_tensor(np.asarray(tokens, dtype=np.float32), device=rgb.device)

@@ -1,0 +1,68 @@
+"""`goinav eval --checkpoint RUN` plans with the encoder the run was trained on (issue 6, A.2.6).
+
+A run trained on a registered encoder's feature cache (here the weight-free ``pixelpool-384``) must
+see the same tokens at planning time; a run whose recorded encoder hash no longer matches is refused.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pyarrow.parquet as pq
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from goinav_cli import app
+from tests.data_factories import tiny_dataset  # noqa: F401  (session fixture)
+
+torch.set_num_threads(1)
+ENCODER = "pixelpool-384"
+
+
+@pytest.fixture(scope="module")
+def trained_run(tiny_dataset, tmp_path_factory):  # noqa: F811
+    from goinav_data.cache import build_feature_cache
+
+    cache = tmp_path_factory.mktemp("features")
+    build_feature_cache(tiny_dataset, ENCODER, cache_root=cache)
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    args = ["train", "--dataset", tiny_dataset, "--preset", "tiny", "--out", out, "--features", ENCODER,
+            "--cache-root", cache, "--threads", "1", "--no-progress", "--epoch-clips", "2",
+            "--set", "train.batch_size=2", "--set", "train.stage1_epochs=1", "--set", "train.stage2_epochs=1"]  # fmt: skip
+    res = CliRunner().invoke(app, [str(a) for a in args], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    return out
+
+
+def test_checkpoint_plans_with_its_training_encoder(trained_run, tiny_dataset, tmp_path):  # noqa: F811
+    from eval.eval_command import load_world_model
+
+    wm, ckpt = load_world_model(trained_run, "cpu")
+    assert ckpt.parent == trained_run / "checkpoints"
+    assert wm.vision.encoder_id == ENCODER
+
+    out = tmp_path / "results" / "tiny"
+    args = ["eval", "--checkpoint", trained_run, "--dataset", tiny_dataset, "--limit", "1", "--seeds", "42",
+            "--planner-preset", "tiny", "--threads", "1", "--no-progress", "--out", out]  # fmt: skip
+    res = CliRunner().invoke(app, [str(a) for a in args], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    rows = pq.read_table(out / "rollouts.parquet").to_pylist()
+    assert len(rows) == 1 and rows[0]["seed"] == 42
+    assert len(rows[0]["positions"]) >= 2  # the start and at least one executed block
+    run = json.loads((out / "run.json").read_text())
+    assert run["seeds"] == [42]
+
+
+def test_changed_encoder_weights_are_refused(trained_run, tmp_path):
+    import shutil
+
+    from eval.eval_command import CheckpointError, load_world_model
+
+    copy = tmp_path / "run"
+    shutil.copytree(trained_run, copy)
+    cfg = json.loads((copy / "config.json").read_text())
+    cfg["run_info"]["encoder"]["weights_sha256"] = "0" * 64
+    (copy / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match="trained with 000000000000"):
+        load_world_model(copy, "cpu")
