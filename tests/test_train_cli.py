@@ -221,3 +221,30 @@ def test_torchrun_two_gloo_processes(tiny_dataset, cache_root, tmp_path):  # noq
         r for r in lines(out / "metrics.jsonl") if r.get("stage") == "aligned" and r.get("split") != "val"
     ]
     assert len(rows) == 2  # 4 clips per epoch, global batch 2: two updates, written once (rank 0)
+
+
+def test_phase_mixes_follow_the_variational_fraction(tiny_dataset, cache_root):  # noqa: F811
+    """A.2.4 / A.10: fraction 0 draws aligned clips only; the stored cycle's share walks the 90/10
+    cycle; another share (the ladder's 0.3) has exactly round(0.3 N) inconsistent clips; all
+    deterministic per epoch and sharded disjointly across ranks."""
+    from geomamba.config import preset
+    from geomamba.data import TrainData
+
+    cfg = preset("tiny")
+    data = TrainData(tiny_dataset, cfg, features=ENCODER, cache_root=cache_root, epoch_clips=20)
+    ds = data.datasets["train"]
+
+    def inconsistent(idx):
+        return sum(ds.view_rows[ds.locate(int(i))[0]]["group"] != "aligned" for i in idx)
+
+    assert inconsistent(data.epoch_indices("train", 0.0, 0)) == 0
+    mixed = data.epoch_indices("train", 0.3, 1)
+    assert len(mixed) == 20 and inconsistent(mixed) == 6
+    assert np.array_equal(mixed, data.epoch_indices("train", 0.3, 1))
+    cyc = data.epoch_indices("train", data.cycle_fraction(), 0)
+    from goinav_data.sampler import CycleSampler
+
+    assert np.array_equal(cyc, CycleSampler(ds, seed=cfg.train.seed, num_samples=20).epoch_indices(0))
+    phase = {"variational_fraction": 0.3, "rank": 1, "world_size": 2}
+    r1 = list(data.train_batches(phase, 1))
+    assert sum(len(b["actions"]) for b in r1) == 10 and all(len(b["actions"]) == 4 for b in r1[:-1])
