@@ -226,7 +226,7 @@ def pretrain_geometry(
                     {"stage": "geometry", "epoch": epoch, "step": 0, "geometry_step": step}
                     | {k: float(v.detach()) for k, v in losses.items() if k != "pred"}
                 )
-        log(f"geometry epoch {epoch}: loss {float(losses['loss']):.4f}")
+        log(f"geometry epoch {epoch}: loss {float(losses['loss'].detach()):.4f}")
     state = {k: v.detach().cpu() for k, v in ae.encoder.state_dict().items()}
     if dist.main:
         _atomic_save(state, path, {"format_version": FORMAT_VERSION, "config": cfg.to_json()})
