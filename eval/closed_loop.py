@@ -47,6 +47,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from goinav_data.generate import write_atomic
 from goinav_sim import constants as C
 
 FORMAT = "goinav-rollouts/1"
@@ -377,15 +378,6 @@ def _validate_row(row: Any) -> dict:
     return row
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def write_rollouts(path: Path, rows: Sequence[dict]) -> None:
     """rollouts.parquet, atomically (write to a temporary file, then rename)."""
     import io
@@ -396,7 +388,7 @@ def write_rollouts(path: Path, rows: Sequence[dict]) -> None:
     table = pa.Table.from_pylist(list(rows), schema=_rollouts_schema())
     buf = io.BytesIO()
     pq.write_table(table, buf, compression="zstd", compression_level=3)
-    _atomic_write_bytes(path, buf.getvalue())
+    write_atomic(path, buf.getvalue())
 
 
 def read_rollouts(path: Path) -> list[dict]:
@@ -477,7 +469,7 @@ def _write_recording(out_dir: Path, slot: _Slot, policy_desc: Mapping) -> None:
     )
     d = out_dir / "episodes"
     d.mkdir(exist_ok=True)
-    _atomic_write_bytes(d / f"{ro.job_id}__seed{ro.seed}.mcap", encode_episode(ep))
+    write_atomic(d / f"{ro.job_id}__seed{ro.seed}.mcap", encode_episode(ep))
 
 
 def run_episodes(
@@ -743,7 +735,7 @@ def evaluate(
             rows_by_key[(r["job_id"], r["seed"])] = r
     # Write run.json first (with no costs yet) so an interrupted run can be resumed consistently.
     if not run_path.exists():
-        _atomic_write_bytes(
+        write_atomic(
             run_path, (json.dumps({**run, "costs": None, "summary": None}, indent=2) + "\n").encode()
         )
 
@@ -815,7 +807,7 @@ def evaluate(
         "sr_reported_by_simulator": per_seed,
         "collisions": int(sum(r["collisions"] for r in rows)),
     }
-    _atomic_write_bytes(run_path, (json.dumps(run, indent=2) + "\n").encode())
+    write_atomic(run_path, (json.dumps(run, indent=2) + "\n").encode())
     side_path.unlink(missing_ok=True)
     return RunResult(out_dir=out_dir, rows=rows, skipped=skipped, ran=len(todo), run=run)
 
