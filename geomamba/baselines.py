@@ -14,15 +14,13 @@ Same method names as ``GeoMambaWM`` (``compute_losses``, ``update_ema``, ``make_
 
 from __future__ import annotations
 
-import copy
-
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from geomamba.config import ABLATIONS, VISION_DIM, GeoMambaConfig, apply_overrides
 from geomamba.layers import count_parameters
-from geomamba.model import GeoMambaWM, teacher_loss
+from geomamba.model import GeoMambaWM, frozen_copy, teacher_loss
 from geomamba.predictor import Predictor
 from geomamba.vit import VisionEncoder, pool_patch_tokens
 
@@ -113,14 +111,7 @@ class DinoWM(nn.Module):
         """No EMA targets: the frozen encoder is the target (A.3.3)."""
 
     def make_teacher(self) -> DinoWM:
-        vision, self.vision = self.vision, None
-        try:
-            teacher = copy.deepcopy(self)
-        finally:
-            self.vision = vision
-        teacher.vision = vision
-        teacher.requires_grad_(False)
-        return teacher.eval()
+        return frozen_copy(self)
 
     def checkpoint_state_dict(self) -> dict[str, torch.Tensor]:
         return {k: v for k, v in self.state_dict().items() if not k.startswith("vision.")}

@@ -261,14 +261,7 @@ class GeoMambaWM(nn.Module):
 
     def make_teacher(self) -> GeoMambaWM:
         """A frozen copy (eval mode, no gradients) for stage 2 (5.1); the vision encoder is shared."""
-        vision, self.vision = self.vision, None
-        try:
-            teacher = copy.deepcopy(self)
-        finally:
-            self.vision = vision
-        teacher.vision = vision
-        teacher.requires_grad_(False)
-        return teacher.eval()
+        return frozen_copy(self)
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         return [p for p in self.parameters() if p.requires_grad]
@@ -347,3 +340,16 @@ class GeoMambaWM(nn.Module):
 
 
 __all__ = ["GeoMambaWM", "KVCache", "masked_mean", "teacher_loss"]
+
+
+def frozen_copy(model: nn.Module) -> nn.Module:
+    """A frozen copy (eval mode, no gradients) of a world model that shares, rather than copies, its
+    frozen vision encoder: the stage-2 teacher (5.1, A.2.5)."""
+    vision, model.vision = model.vision, None
+    try:
+        teacher = copy.deepcopy(model)
+    finally:
+        model.vision = vision
+    teacher.vision = vision
+    teacher.requires_grad_(False)
+    return teacher.eval()
