@@ -47,6 +47,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from eval.score import sha256_file  # the suite hash the scorer checks, computed by the scorer's own code
 from goinav_data.generate import write_atomic
 from goinav_sim import constants as C
 
@@ -257,14 +258,6 @@ class ReferencePolicyFactory:
 
 
 # ------------------------------------------------------------------------------------------- suite
-
-
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 SUITES = ("aligned", "inconsistent", "all")

@@ -54,6 +54,7 @@ import numpy as np
 
 from goinav_data.dataset import DatasetError, DatasetTables, corruption_of, read_dataset_sha256
 from goinav_data.encoders import check_encoder, encode_batch, load_encoder
+from goinav_data.manifest import file_sha256
 
 CACHE_FORMAT_VERSION = "1.0.0"
 CACHE_MANIFEST = "cache.json"
@@ -86,14 +87,6 @@ def _canonical(obj: Any) -> bytes:
 def _content_sha256(manifest: dict[str, Any]) -> str:
     body = {k: v for k, v in manifest.items() if k not in ("content_sha256", "created_with")}
     return hashlib.sha256(_canonical(body)).hexdigest()
-
-
-def _file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _params_json(params: Any) -> dict | None:
@@ -251,7 +244,7 @@ def build_feature_cache(
                 {
                     "file": f"shard-{i:05d}.npy",
                     "rows": rows,
-                    "sha256": _file_sha256(tmp / f"shard-{i:05d}.npy"),
+                    "sha256": file_sha256(tmp / f"shard-{i:05d}.npy"),
                 }
                 for i, rows in enumerate(shards)
             ],
@@ -442,6 +435,6 @@ def verify_feature_cache(directory: str | Path) -> list[str]:
         p = directory / sh["file"]
         if not p.is_file():
             problems.append(f"{p}: missing")
-        elif _file_sha256(p) != sh["sha256"]:
+        elif file_sha256(p) != sh["sha256"]:
             problems.append(f"{p}: sha256 differs from {CACHE_MANIFEST} (the tokens changed)")
     return problems
