@@ -32,7 +32,7 @@ import polars as pl
 from goinav_data.episodes import EpisodeSpec, ViewSpec, mix_rows, view_specs
 from goinav_data.mcap_io import EpisodeScan, scan_episode, sha256_bytes
 from goinav_data.recipe import Recipe
-from goinav_data.suite import BOX_STRUCT, _box, write_parquet_atomic
+from goinav_data.suite import BOX_STRUCT, _box, scene_columns, write_parquet_atomic
 from goinav_sim.condition import Condition
 
 INDEX_FILES = {
@@ -63,12 +63,7 @@ def _episode_row(spec: EpisodeSpec, s: EpisodeScan, sha: str, size: int) -> dict
         "terminated": bool(s.meta["terminated"]),
         "truncated": bool(s.meta["truncated"]),
         "image_encoding": s.image_encoding,
-        "start_x": float(job["start_x"]),
-        "start_z": float(job["start_z"]),
-        "goal_x": float(job["goal_x"]),
-        "goal_z": float(job["goal_z"]),
-        "physical_boxes": [_box(b) for b in job["physical_boxes"]],
-        "map_boxes": [_box(b) for b in job["map_boxes"]],
+        **scene_columns(job),
         "map_variants": list(spec.map_variants),
         "job_json": json.dumps(job, sort_keys=True),
     }

@@ -87,6 +87,18 @@ def _box(b: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def scene_columns(job: dict[str, Any]) -> dict:
+    """A job's scene as typed columns: start, goal and both box lists (CONTRACTS.md job table)."""
+    return {
+        "start_x": float(job["start_x"]),
+        "start_z": float(job["start_z"]),
+        "goal_x": float(job["goal_x"]),
+        "goal_z": float(job["goal_z"]),
+        "physical_boxes": [_box(b) for b in job["physical_boxes"]],
+        "map_boxes": [_box(b) for b in job["map_boxes"]],
+    }
+
+
 def job_row(
     job: dict[str, Any], condition: Condition, jid: str, max_blocks: int, success_radius: float
 ) -> dict:
@@ -100,12 +112,7 @@ def job_row(
         "deformable": bool(condition.deformable),
         "noise": condition.noise,
         "layout_id": int(job["layout_id"]),
-        "start_x": float(job["start_x"]),
-        "start_z": float(job["start_z"]),
-        "goal_x": float(job["goal_x"]),
-        "goal_z": float(job["goal_z"]),
-        "physical_boxes": [_box(b) for b in job["physical_boxes"]],
-        "map_boxes": [_box(b) for b in job["map_boxes"]],
+        **scene_columns(job),
         "max_blocks": int(max_blocks),
         "success_radius": float(success_radius),
     }
