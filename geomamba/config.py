@@ -55,6 +55,9 @@ class GeometryConfig:
     pretrain_lr: float = 3e-4
     pretrain_weight_decay: float = 1e-4
     pretrain_batch: int = 64
+    pretrain_clouds: int = (
+        0  #: distinct local queries per stage-0 epoch; 0 = all (the paper), else a fixed subset
+    )
     frozen: bool = True  #: False = jointly trained, randomly initialised encoder (A.5.2)
     input: str = "local"  #: "local" (1 m query), "full_world" (full map, world frame), "full_agent" (full map, agent-centred) (A.5.3)
     deformable_label: bool = True  #: False zeroes the deformability column (A.5.5)
@@ -334,14 +337,20 @@ def cpu() -> GeoMambaConfig:
     """Reduced schedule for the 2-core CPU machines.
 
     What it reduces, and why: the patch grid is pooled 4 x 4 -> 16 visual tokens (fusion and the
-    corrector's cross-attention cost scale with the token count); batch 32; stage 1 runs 6 epochs and
-    stage 2 one; the geometry autoencoder is pretrained for 5 epochs. Widths, depths, heads and every
-    loss weight stay at the paper's values, so checkpoints keep the paper's shapes.
+    corrector's cross-attention cost scale with the token count); the geometry encoder reads a fixed
+    256 of the query's 1024 points (its cost is linear in the points and dominated them: at 1024
+    points one 64-cloud autoencoder step took 33.5 s on one core, and the one pass that caches Z_g
+    for goinav-v1 took 17 minutes); the autoencoder is pretrained for 3 epochs on 2048 of the stored
+    queries (the paper: 20 epochs on all); batch 32; stage 1 runs 6 epochs and stage 2 one. Widths,
+    depths, heads and every loss weight stay at the paper's values, so checkpoints keep the paper's
+    shapes and load into the paper preset's modules.
     """
     cfg = paper()
     cfg.name = "cpu"
     cfg.vision.patch_pool = 4
-    cfg.geometry.pretrain_epochs = 5
+    cfg.geometry.points = 256
+    cfg.geometry.pretrain_epochs = 3
+    cfg.geometry.pretrain_clouds = 2048
     cfg.train.batch_size = 32
     cfg.train.stage1_epochs = 6
     cfg.train.stage2_epochs = 1

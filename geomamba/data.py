@@ -20,17 +20,21 @@ The trainer knows no files; this module is the glue between it and ``goinav_data
 
 Cached geometry tokens (A.2.4: "training clips are sampled offline from the cached observation, geometry,
 and action sequences"): the geometry encoder is frozen after stage 0 (A.2.2), so Z_g of a stored local
-query never changes during stages 1 and 2. When the config feeds all 1024 points to a frozen encoder,
-the loader computes Z_g with the stage-0 weights (``geometry.weights`` or the run's
-``geometry_encoder.safetensors``) the first time a clip of an (episode, map variant) is drawn, for all
-of that pair's frames at once, keeps it, and batches carry ``z_g`` (B, T, K, d) instead of ``prior``
-(the model contract's cached form). It replaces re-encoding every frame of every clip of every epoch
-(for the paper preset, 256 point clouds of 1024 points per update) by one pass per stored query,
-done in the loader thread beside the training step.
+query never changes during stages 1 and 2. When the config feeds a frozen encoder, the loader computes
+Z_g with the stage-0 weights (``geometry.weights`` or the run's ``geometry_encoder.safetensors``) once
+for every (episode, map variant) of the splits, all of a pair's frames in one call, in sorted order
+and in the training process's own thread before the first batch (a background thread would share
+torch's thread pool with the training step and could round differently, breaking exact resume);
+batches then carry ``z_g`` (B, T, K, d) instead of ``prior`` (the model contract's cached form). It
+replaces re-encoding every frame of every clip of every epoch (for the paper preset, 256 point clouds
+of 1024 points per update) by one pass per stored query.
 
 Every source is a pure function of (config seed, phase, epoch): the trainer's exact resume replays it.
-Local queries hold 1024 points (A.1.1); a config with fewer ``geometry.points`` (the tiny preset) gets a
-subset drawn without replacement per clip frame from ``default_rng([seed, SALT_POINTS, epoch, clip])``.
+Local queries hold 1024 points (A.1.1). A config with fewer ``geometry.points`` (the cpu and tiny
+presets) feeds a frozen encoder ``geomamba.pointenc.select_points``' fixed subset (the points planning
+feeds it too), so Z_g stays cacheable; a trained encoder (stage 0, the jointly trained ablation) gets a
+fresh subset per clip frame from ``default_rng([seed, SALT_POINTS, epoch, clip])``. Stage 0 reads
+``geometry.pretrain_clouds`` distinct queries per epoch (0 = all of them), a subset drawn once.
 Batches are assembled by one background thread (numpy reads release the GIL) two batches ahead;
 :attr:`TrainData.stats` counts the seconds the training loop waited for them.
 """
@@ -49,7 +53,7 @@ import numpy as np
 import torch
 
 from geomamba.config import GeoMambaConfig
-from goinav_sim import constants as C
+from geomamba.pointenc import select_points
 
 SALT_POINTS = 0x50545331  # "PTS1"
 SALT_MIXED = 0x4D495831  # "MIX1"
@@ -200,12 +204,7 @@ class TrainData:
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.log = log or (lambda msg: None)
         g = cfg.geometry
-        self.cache_z_g = (
-            cfg.model == "geomamba"
-            and g.frozen
-            and not cfg.corrector.observation_only
-            and g.points >= C.PRIOR_QUERY_POINTS
-        )
+        self.cache_z_g = cfg.model == "geomamba" and g.frozen and not cfg.corrector.observation_only
         self._geo = None  # the frozen geometry encoder, once stage 0 has written it
         self._zg: dict[tuple[str, str], torch.Tensor] = {}
         self._zg_lock = threading.Lock()
@@ -321,7 +320,11 @@ class TrainData:
             )
         else:
             prior = np.stack([it["prior"] for it in items])
-            batch["prior"] = torch.from_numpy(self._subsample(prior, epoch, idx))
+            if self.cfg.geometry.frozen:
+                prior = np.ascontiguousarray(select_points(prior, self.cfg.geometry.points))
+            else:
+                prior = self._subsample(prior, epoch, idx)
+            batch["prior"] = torch.from_numpy(prior)
         batch["actions"] = torch.from_numpy(np.stack([it["actions"] for it in items]).astype(np.float32))
         batch["aligned"] = torch.tensor([bool(it["aligned"]) for it in items], dtype=torch.bool)
         return batch
@@ -356,15 +359,26 @@ class TrainData:
         from geomamba.pointenc import GeometryEncoder
 
         g, cfg = self.cfg.geometry, self.cfg
-        enc = GeometryEncoder(
-            cfg.dim, g.tokens, g.layers, g.heads, g.mlp_ratio, g.features, g.deformable_label
-        )
+        with torch.random.fork_rng(devices=[]):  # its throw-away init must not shift the training RNG
+            enc = GeometryEncoder(
+                cfg.dim, g.tokens, g.layers, g.heads, g.mlp_ratio, g.features, g.deformable_label
+            )
         with safe_open(str(path), framework="pt") as f:
             state = {
                 k.removeprefix("encoder."): f.get_tensor(k) for k in f.keys() if not k.startswith("decoder.")
             }
         enc.load_state_dict(state, strict=True)
         self._geo = enc.to(self.device).eval().requires_grad_(False)
+        pairs = sorted(
+            {
+                (r["episode_id"], r["map_variant"]): ds.tables
+                for ds in self.datasets.values()
+                for r in ds.view_rows
+            }.items()
+        )
+        self.log(f"geometry tokens: encoding the {len(pairs)} stored query sequences once")
+        for (episode_id, map_variant), tables in pairs:
+            self.z_g(tables, episode_id, map_variant)
         return True
 
     def z_g(self, tables, episode_id: str, map_variant: str) -> torch.Tensor:
@@ -377,7 +391,8 @@ class TrainData:
             return hit
         t0 = time.perf_counter()
         n = tables.episode(episode_id).n_frames
-        pts = torch.from_numpy(tables.read_prior(episode_id, map_variant, 0, n)).to(self.device)
+        pts = select_points(tables.read_prior(episode_id, map_variant, 0, n), self.cfg.geometry.points)
+        pts = torch.from_numpy(np.ascontiguousarray(pts)).to(self.device)
         with torch.no_grad():
             zg = self._geo(pts).float().cpu()
         with self._zg_lock:
@@ -408,14 +423,21 @@ class TrainData:
 
     def prior_frames(self) -> np.ndarray:
         """(n, 2) int64 (train view position, frame) of every distinct stored local query of the
-        training views: one representative view per (episode, map variant)."""
+        training views (one representative view per (episode, map variant)), or of
+        ``geometry.pretrain_clouds`` of them."""
         ds = self.datasets["train"]
         seen: dict[tuple[str, str], int] = {}
         for vi, r in enumerate(ds.view_rows):
             seen.setdefault((r["episode_id"], r["map_variant"]), vi)
         vis = np.array(sorted(seen.values()), np.int64)
         counts = ds.view_frames[vis]
-        return np.stack([np.repeat(vis, counts), np.concatenate([np.arange(c) for c in counts])], 1)
+        frames = np.stack([np.repeat(vis, counts), np.concatenate([np.arange(c) for c in counts])], 1)
+        k = int(self.cfg.geometry.pretrain_clouds)
+        if 0 < k < len(frames):  # one draw for all epochs, in stored order
+            frames = frames[
+                np.sort(np.random.default_rng([self.seed, SALT_STAGE0]).permutation(len(frames))[:k])
+            ]
+        return frames
 
     def point_batches_per_epoch(self, world_size: int = 1) -> int:
         n = len(shard(np.arange(len(self.prior_frames())), 0, world_size))

@@ -34,7 +34,7 @@ from geomamba.corrector import GeometryCorrector
 from geomamba.ema import EMA
 from geomamba.fusion import build_fusion, pool
 from geomamba.layers import count_parameters
-from geomamba.pointenc import GeometryEncoder
+from geomamba.pointenc import GeometryEncoder, select_points
 from geomamba.predictor import KVCache, Predictor
 from geomamba.vit import VisionEncoder, pool_patch_tokens
 
@@ -165,6 +165,8 @@ class GeoMambaWM(nn.Module):
             return z_g.float()
         if prior is None:
             raise ValueError("geometry input missing: give prior points or cached z_g")
+        # A full 1024-point query (planning) meets the subset the data side trained on (pointenc).
+        prior = select_points(prior, self.cfg.geometry.points)
         if self.cfg.geometry.frozen:
             with torch.no_grad():
                 return self.geometry(prior)

@@ -13,6 +13,10 @@ x, y, z, plus 0.1 BCE(walkable) + 0.01 BCE(deformable), where each BCE compares 
 Chamfer nearest-neighbour pairs in both directions (each predicted point against its nearest input
 point's label, each input point's label against its nearest predicted point's logit).
 
+Fewer points than stored (``geometry.points`` < 1024, the ``cpu`` and ``tiny`` presets): a frozen
+encoder always sees the same points of a query, ``select_points``' fixed subset of the stored order,
+in training (the cached Z_g) and at planning time alike, so the two never differ.
+
 ``deformable_label=False`` (A.5.5) zeroes the deformability column before encoding. Inputs other than
 the 1 m local query (A.5.3, ``geometry.input``) change only what the data side feeds in;
 ``full_map_input`` builds them from a full static map.
@@ -26,6 +30,25 @@ import torch.nn.functional as F
 from torch import nn
 
 from geomamba.layers import CrossAttentionBlock, FeedForward, MultiHeadAttention, SelfAttentionBlock
+
+SUBSET_SEED = 0x53554231  # "SUB1": the fixed point subset (module docstring)
+
+
+def subset_index(stored: int, n: int) -> np.ndarray:
+    """Sorted positions of the ``n`` points a frozen encoder reads out of ``stored`` (fixed for ever)."""
+    return np.sort(np.random.default_rng(SUBSET_SEED).permutation(stored)[:n])
+
+
+def select_points(points, n: int):
+    """points (..., P, 5) -> (..., n, 5): the fixed subset ``subset_index(P, n)``; unchanged if P <= n.
+    Works on numpy arrays and torch tensors alike."""
+    stored = points.shape[-2]
+    if stored <= n:
+        return points
+    idx = subset_index(stored, n)
+    if isinstance(points, torch.Tensor):
+        return points.index_select(-2, torch.from_numpy(idx).to(points.device))
+    return points[..., idx, :]
 
 
 class GeometryEncoder(nn.Module):

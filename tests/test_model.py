@@ -283,6 +283,32 @@ def test_cached_z_g_equals_raw_prior():
     torch.testing.assert_close(a["z_f"], b["z_f"])
 
 
+def test_fixed_point_subset_is_what_planning_and_training_feed():
+    """A frozen encoder with fewer points than the stored 1024 reads one fixed subset (cpu, tiny presets):
+    a planning-time 1024-point query encodes exactly as the loader's pre-selected points."""
+    from geomamba.pointenc import select_points, subset_index
+
+    idx = subset_index(1024, 256)
+    assert len(np.unique(idx)) == 256 and np.all(np.diff(idx) > 0) and idx.max() < 1024
+    assert np.array_equal(idx, subset_index(1024, 256))  # fixed for ever, no seed involved
+    pts = np.random.default_rng(3).standard_normal((2, 3, 1024, 5)).astype(np.float32)
+    sub = select_points(pts, 256)
+    assert sub.shape == (2, 3, 256, 5) and np.array_equal(sub, pts[..., idx, :])
+    assert torch.equal(select_points(torch.from_numpy(pts), 256), torch.from_numpy(sub))
+    assert select_points(pts, 1024) is pts
+    m = tiny_model().eval()  # tiny: 64 points
+    full = make_batch(m.cfg, b=2)
+    full["prior"] = torch.from_numpy(
+        np.random.default_rng(4).standard_normal((2, 4, 1024, 5)).astype(np.float32)
+    )
+    picked = dict(full, prior=select_points(full["prior"], m.cfg.geometry.points))
+    with torch.no_grad():
+        torch.testing.assert_close(m(full)["z_g"], m(picked)["z_g"], rtol=0, atol=0)
+        z_full, _ = m.encode_obs(full["tokens"][:, 0], prior=full["prior"][:, 0])
+        z_pick, _ = m.encode_obs(full["tokens"][:, 0], prior=picked["prior"][:, 0])
+    assert torch.equal(z_full, z_pick)
+
+
 def _train(m, steps=30, lr=3e-3, seed=0):
     batches = [make_batch(m.cfg, b=8, seed=seed + i) for i in range(4)]
     # A learnable signal: the next frame's tokens are the current ones shifted by the action.

@@ -248,3 +248,21 @@ def test_phase_mixes_follow_the_variational_fraction(tiny_dataset, cache_root): 
     phase = {"variational_fraction": 0.3, "rank": 1, "world_size": 2}
     r1 = list(data.train_batches(phase, 1))
     assert sum(len(b["actions"]) for b in r1) == 10 and all(len(b["actions"]) == 4 for b in r1[:-1])
+
+
+def test_stage0_reads_a_fixed_subset_of_the_stored_queries(tiny_dataset, cache_root):  # noqa: F811
+    """geometry.pretrain_clouds (the cpu preset's cheaper stage 0): that many distinct stored queries,
+    a subset of all of them drawn once, the same in every epoch and every process."""
+    from geomamba.config import preset
+    from geomamba.data import TrainData
+
+    def frames(*sets):
+        cfg = preset("tiny", ["train.batch_size=2", *sets])
+        return TrainData(tiny_dataset, cfg, features=ENCODER, cache_root=cache_root).prior_frames()
+
+    every = frames()
+    some = frames("geometry.pretrain_clouds=5")
+    assert len(every) > 5 and len(some) == 5
+    assert {tuple(r) for r in some} <= {tuple(r) for r in every}
+    assert np.array_equal(some, frames("geometry.pretrain_clouds=5"))
+    assert np.array_equal(frames(f"geometry.pretrain_clouds={len(every) + 3}"), every)
