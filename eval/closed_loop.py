@@ -263,9 +263,12 @@ class ReferencePolicyFactory:
 SUITES = ("aligned", "inconsistent", "all")
 
 
-def load_suite(path: str | Path, suite: str = "all", limit: int | None = None) -> list[dict]:
+def load_suite(
+    path: str | Path, suite: str = "all", limit: int | None = None, per_condition: int | None = None
+) -> list[dict]:
     """Jobs of ``suite.parquet`` (CONTRACTS.md job table) in file order: the ``aligned`` or
-    ``inconsistent`` group or ``all``; the first ``limit`` of them."""
+    ``inconsistent`` group or ``all``; with ``per_condition`` only the first that many jobs of each
+    condition (a stratified sample that keeps every condition); then the first ``limit`` of them."""
     import pyarrow.parquet as pq
 
     if suite not in SUITES:
@@ -284,6 +287,17 @@ def load_suite(path: str | Path, suite: str = "all", limit: int | None = None) -
     ids = [r["job_id"] for r in rows]
     if len(set(ids)) != len(ids):
         raise ValueError(f"{path}: duplicate job ids")
+    if per_condition is not None:
+        if per_condition < 1:
+            raise ValueError("per_condition must be >= 1")
+        taken: dict[tuple, int] = {}
+        picked = []
+        for r in rows:  # a condition = the contract's condition columns (CONTRACTS.md job table)
+            c = tuple(r.get(k) for k in ("group", "aligned_variant", "geometry", "deformable", "noise"))
+            if taken.get(c, 0) < per_condition:
+                taken[c] = taken.get(c, 0) + 1
+                picked.append(r)
+        rows = picked
     return rows[:limit] if limit is not None else rows
 
 
@@ -640,6 +654,7 @@ def evaluate(
     dataset: str | Path | None = None,
     suite: str = "all",
     limit: int | None = None,
+    per_condition: int | None = None,
     resume: bool = False,
     record: bool = False,
     workers: int = 1,
@@ -656,7 +671,7 @@ def evaluate(
 
     ``jobs``: job dicts, or the path of a ``suite.parquet`` (then ``suite`` picks the group). Pass
     the policy either as ``policy_factory`` (needed for ``workers`` > 1; must be picklable then) or
-    as ``policy``. ``limit``: only the first ``limit`` jobs. ``meta``: free fields for run.json
+    as ``policy``. ``limit``, ``per_condition``: see :func:`load_suite`. ``meta``: free fields for run.json
     (model, checkpoint, ...). ``params_loaded`` and ``model_evals_per_action`` go into ``costs``
     (a planner policy fills them itself). ``clock`` is injectable so tests get exact timings.
     """
@@ -665,8 +680,10 @@ def evaluate(
     out_dir = Path(out_dir)
     if isinstance(jobs, str | Path):
         suite_path = Path(jobs)
-        jobs = load_suite(suite_path, suite, limit)
+        jobs = load_suite(suite_path, suite, limit, per_condition)
     else:
+        if per_condition is not None:
+            raise ValueError("per_condition needs the suite.parquet path as jobs")
         jobs = [dict(j) for j in jobs][:limit] if limit is not None else [dict(j) for j in jobs]
     if suite_path is None and dataset is not None:
         suite_path = dataset_suite_path(dataset)
@@ -693,6 +710,7 @@ def evaluate(
         {
             "suite_group": suite,
             "limit": limit,
+            "per_condition": per_condition,
             "seeds": seeds,
             "policy": desc.get("policy", getattr(pol, "name", "policy")),
             "model": None,
@@ -702,7 +720,7 @@ def evaluate(
     )
     run.update({k: v for k, v in desc.items() if k not in ("policy", "planner")})
     run.update(dict(meta or {}))
-    identity = ("suite_sha256", "seeds", "policy", "planner", "model", "checkpoint")
+    identity = ("suite_sha256", "per_condition", "seeds", "policy", "planner", "model", "checkpoint")
 
     out_dir.mkdir(parents=True, exist_ok=True)
     run_path, ro_path, side_path = out_dir / "run.json", out_dir / "rollouts.parquet", out_dir / SIDE_CAR

@@ -155,6 +155,12 @@ def eval_command(
     limit: int | None = typer.Option(
         None, "--limit", min=1, help="Only the first N jobs of the chosen suite."
     ),
+    per_condition: int | None = typer.Option(
+        None,
+        "--per-condition",
+        min=1,
+        help="Only the first N jobs of each condition: a stratified sample that keeps every condition.",
+    ),
     seeds: list[int] | None = typer.Option(
         None, "--seeds", help="Evaluation seeds, e.g. --seeds 42 43 44 (the default, A.1.6)."
     ),
@@ -215,7 +221,7 @@ def eval_command(
     if workers > 1 and checkpoint is not None:
         _fail("--workers > 1 is for reference policies; plan many jobs at once with --batch-envs")
     common = dict(
-        dataset=dataset, suite=suite, limit=limit, resume=resume, record=record, batch_envs=batch_envs,
+        dataset=dataset, suite=suite, limit=limit, per_condition=per_condition, resume=resume, record=record, batch_envs=batch_envs,
         name=name, progress=progress,
     )  # fmt: skip
     if threads:

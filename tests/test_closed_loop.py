@@ -188,6 +188,30 @@ def test_limit_then_resume_completes(tmp_path):
     ).read_bytes()
 
 
+def test_per_condition_sample_keeps_every_condition(tmp_path):
+    """--per-condition N: the first N jobs of each condition in suite order (the stratified sample)."""
+    import pyarrow as pa
+
+    from eval.closed_loop import load_suite
+
+    jobs = [make_job(i, c) for i, c in enumerate(["deformable", "distortion", "deformable", "aligned-canonical",
+                                                     "distortion", "deformable"])]  # fmt: skip
+    path = tmp_path / "suite.parquet"
+    pq.write_table(pa.Table.from_pylist([dict(j) for j in jobs]), path)
+    assert [j["job_id"] for j in load_suite(path, "all", per_condition=1)] == [
+        jobs[0]["job_id"], jobs[1]["job_id"], jobs[3]["job_id"]
+    ]  # fmt: skip
+    picked = load_suite(path, "inconsistent", per_condition=2)
+    assert [j["job_id"] for j in picked] == [jobs[i]["job_id"] for i in (0, 1, 2, 4)]
+    assert len(load_suite(path, "inconsistent", limit=3, per_condition=2)) == 3
+    res = evaluate(path, [42], ReferencePolicyFactory("random"), tmp_path / "r", suite="inconsistent",
+                   per_condition=1, env_factory=ToyEnv, progress=False)  # fmt: skip
+    run = json.loads((tmp_path / "r" / "run.json").read_text())
+    assert res.ran == 2 and run["per_condition"] == 1
+    with pytest.raises(ValueError, match="per_condition"):
+        _run(tmp_path, "bad", per_condition=0, jobs=path)
+
+
 def test_random_policy_seeded_and_in_disk(tmp_path):
     a = _run(tmp_path, "r1", policy="random", jobs=JOBS[:2], clock=zero_clock)
     b = _run(tmp_path, "r2", policy="random", jobs=JOBS[:2], clock=zero_clock)
