@@ -9,6 +9,9 @@
   blocks, four heads, expansion four, AdaLN action conditioning, 256 -> 384) with that interface. It
   exists so the planner can be tested and benchmarked without ``geomamba``; evaluation of a trained
   model uses ``geomamba``'s predictor through the same adapter.
+- :class:`WorldModelPlanning` runs a trained ``geomamba`` world model in the loop; it also realises the
+  checkpoint config's geometry-input ablations at planning time (A.5.3 full map, A.5.4 odometry drift,
+  see the class docstring).
 """
 
 from __future__ import annotations
@@ -216,12 +219,35 @@ class WorldModelPlanning(PredictorPlanningModel):
     encoder, the corrector and the fusion run in :meth:`observation_items` (batched over the
     episodes of a block); the CEM then plans from the fused latent. The goal latent fuses the goal
     image with the static-map query at the goal position (A.2.6).
+
+    Geometry input (the model's ``cfg``, i.e. the checkpoint's config). Default (``geometry.input =
+    local``, ``odometry.infer_radius = 0``): the simulator's own observation ``obs["prior"]`` and the
+    goal query :func:`goal_prior_query`, nothing else. Otherwise the adapter builds the input itself
+    from the job's map (``job["map_boxes"]``) with ``geomamba.data.prior_inputs``, the very function
+    the training loader uses: at the observation after b blocks it takes the agent position
+    ``info["position"]`` plus the drift offset delta_b of ``geomamba.drift.rollout_drift(seed, job,
+    max_blocks + 1, infer_radius, sigma)`` (A.5.4; seeded from the rollout's (seed, layout id, job
+    id), so a (job, seed) gives the same bytes in every run and whatever the batching) and queries the
+    1 m local prior there, or the full map in the world or agent frame (A.5.3, the agent frame
+    centred on the drifted position). The goal input is never drifted (odometry drift is an error
+    of the agent's own position estimate; the goal position is given): the local query or the full
+    map at the true goal.
     """
 
     def __init__(self, wm: nn.Module) -> None:
         super().__init__(wm.predictor)
         self.wm = wm.eval()
         self._mem: dict[Any, dict] = {}
+        cfg = getattr(wm, "cfg", None)
+        geo = getattr(cfg, "geometry", None)
+        odo = getattr(cfg, "odometry", None)
+        self.geometry_input = str(getattr(geo, "input", "local"))
+        self.drift_radius = float(getattr(odo, "infer_radius", 0.0))
+        self.drift_sigma = float(getattr(odo, "sigma", 0.0))
+        # only a model that reads geometry gets the built inputs (DINO-WM ignores them)
+        self.builds_geometry = getattr(cfg, "model", "geomamba") == "geomamba" and (
+            self.geometry_input != "local" or self.drift_radius > 0.0
+        )
 
     def modules(self) -> list[nn.Module]:
         return [self.wm]
@@ -249,7 +275,7 @@ class WorldModelPlanning(PredictorPlanningModel):
             if not group:
                 continue
             rgb = self._images([obs[i]["rgb"] for i in group])
-            prior = self._floats([obs[i]["prior"] for i in group])
+            prior = self._floats([self.observation_prior(keys[i], obs[i], infos[i]) for i in group])
             state = a_prev = None
             if group is going:
                 mems = [self._mem[keys[i]] for i in group]
@@ -262,6 +288,22 @@ class WorldModelPlanning(PredictorPlanningModel):
                 out[i] = z[j]
         return out
 
+    def observation_prior(self, key: Any, obs: Any, info: Any) -> np.ndarray:
+        """The geometry input (1024, 5) the encoder gets for this observation (class docstring)."""
+        if not self.builds_geometry:
+            return obs["prior"]
+        mem = self._mem.get(key)
+        if mem is None or "map_boxes" not in mem:
+            raise RuntimeError(f"episode {key!r}: observation before goal_item (no job map)")
+        block = int(info["block"])
+        offsets = mem["drift"]
+        if not 0 <= block < len(offsets):
+            raise ValueError(f"episode {key!r}: block {block} beyond the drift walk of {len(offsets)} steps")
+        pos = np.asarray(info["position"], dtype=np.float64) + offsets[block]
+        from geomamba.data import prior_inputs
+
+        return prior_inputs(mem["map_boxes"], pos[None], self.geometry_input)[0]
+
     def observation_item(self, key: Any, obs: Any, info: Any) -> torch.Tensor:
         return self.observation_items([key], [obs], [info])[0]
 
@@ -273,7 +315,21 @@ class WorldModelPlanning(PredictorPlanningModel):
     @torch.no_grad()
     def goal_item(self, key: Any, job: Any, obs: Any, info: Any) -> torch.Tensor:
         self._mem[key] = {"state": None, "a_prev": None}
-        goal_prior = goal_prior_query(job)
+        if self.builds_geometry:
+            from geomamba.data import prior_inputs
+            from geomamba.drift import rollout_drift
+            from goinav_sim.constants import MAX_BLOCKS
+
+            steps = int(job.get("max_blocks", MAX_BLOCKS)) + 1  # reset + one observation per block
+            self._mem[key]["map_boxes"] = list(job["map_boxes"])
+            self._mem[key]["drift"] = rollout_drift(
+                int(key[1]), job, steps, self.drift_radius, self.drift_sigma
+            )
+        if self.builds_geometry and self.geometry_input != "local":
+            goal = [[float(job["goal_x"]), float(job["goal_z"])]]
+            goal_prior = prior_inputs(job["map_boxes"], goal, self.geometry_input)[0]
+        else:
+            goal_prior = goal_prior_query(job)  # undrifted (class docstring)
         return self.wm.encode_goal(self._images([obs["goal_rgb"]]), goal_prior=self._floats([goal_prior]))[0]
 
     def end_episode(self, key: Any) -> None:

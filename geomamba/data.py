@@ -35,12 +35,29 @@ presets) feeds a frozen encoder ``geomamba.pointenc.select_points``' fixed subse
 feeds it too), so Z_g stays cacheable; a trained encoder (stage 0, the jointly trained ablation) gets a
 fresh subset per clip frame from ``default_rng([seed, SALT_POINTS, epoch, clip])``. Stage 0 reads
 ``geometry.pretrain_clouds`` distinct queries per epoch (0 = all of them), a subset drawn once.
+
 Batches are assembled by one background thread (numpy reads release the GIL) two batches ahead;
 :attr:`TrainData.stats` counts the seconds the training loop waited for them.
+
+Other geometry inputs (A.5.3 ``geometry.input``, A.5.4 ``odometry.train_radius``): when the config asks
+for the full map (``full_world``, ``full_agent``) or for drifted queries, the stored local queries are
+replaced, everywhere they are read (the cached Z_g, the raw ``prior`` of batches, stage 0), by
+:func:`prior_inputs` of the pair's map (``views.map_boxes``, the view's map variant) at the frame's
+position (``steps.x``, ``steps.z``) plus, with drift, ``geomamba.drift.episode_drift``'s offset of that
+frame: ``PriorQuery.from_boxes(map).query`` for the local input (with zero drift it reproduces the
+stored bytes exactly: the same function the generator stored them with), else
+``geomamba.pointenc.full_map_input`` of the map's fixed voxel subsample. Decision: the drift walk of an
+episode is drawn once from (train seed, episode) and is the same in every epoch (A.5.4 "drift applied
+to the training data" read as a drifted copy of the data), so each input is a pure function of (seed,
+episode, map variant, frame) and the frozen encoder's Z_g stays one eager pass per pair, exactly as for
+the stored queries; stage 0 (the paper trains a new geometry encoder per A.5.3 input) reads the same
+inputs. The default (local input, no drift) reads the stored queries and nothing of this runs.
 """
 
 from __future__ import annotations
 
+import functools
+import json
 import queue
 import threading
 import time
@@ -53,12 +70,50 @@ import numpy as np
 import torch
 
 from geomamba.config import GeoMambaConfig
-from geomamba.pointenc import select_points
+from geomamba.drift import episode_drift
+from geomamba.pointenc import full_map_input, full_map_sample, select_points
+from goinav_sim.constants import PRIOR_QUERY_POINTS
 
 SALT_POINTS = 0x50545331  # "PTS1"
 SALT_MIXED = 0x4D495831  # "MIX1"
 SALT_STAGE0 = 0x53543031  # "ST01"
 PREFETCH = 2  # batches assembled ahead of the training step
+
+
+def _boxes_key(map_boxes) -> str:
+    """Canonical JSON of a map's boxes (CONTRACTS box structs): the cache key of its full-map sample."""
+    keys = ("kind", "cx", "cz", "size_x", "size_z", "height")
+    return json.dumps([{k: b[k] for k in keys} for b in map_boxes], sort_keys=True)
+
+
+@functools.lru_cache(maxsize=64)
+def _full_map_sample(boxes_key: str) -> np.ndarray:
+    from goinav_sim.prior import build_prior
+
+    pts = full_map_sample(build_prior(json.loads(boxes_key)), PRIOR_QUERY_POINTS)
+    pts.setflags(write=False)
+    return pts
+
+
+def prior_inputs(map_boxes, positions, geometry_input: str = "local") -> np.ndarray:
+    """The geometry encoder's 1024-point input at each (x, z) row of ``positions`` (T, 2) of the map
+    ``map_boxes``: float32 (T, 1024, 5). ``local``: the 1 m prior query ``PriorQuery.query`` (A.1.1);
+    ``full_world`` / ``full_agent``: ``full_map_input`` of the map's fixed voxel subsample (A.5.3).
+    Shared by the training loader and the closed-loop adapter (``eval.wm_adapter``), so both feed the
+    encoder the same function of (map, position); fewer ``geometry.points`` are taken later, by
+    ``select_points`` (model and loader alike)."""
+    pos = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
+    if geometry_input == "local":
+        from goinav_sim.prior import PriorQuery
+
+        return PriorQuery.from_boxes(map_boxes).query_many(pos)
+    if geometry_input not in ("full_world", "full_agent"):
+        raise ValueError(f"geometry input {geometry_input!r}: expected local, full_world or full_agent")
+    sample = _full_map_sample(_boxes_key(map_boxes))
+    out = np.empty((len(pos), *sample.shape), dtype=np.float32)
+    for t, p in enumerate(pos):  # one cheap translation per frame
+        out[t] = full_map_input(sample, p, geometry_input, len(sample), sample=sample)
+    return out
 
 
 class DataError(ValueError):
@@ -209,14 +264,12 @@ class TrainData:
         self._zg: dict[tuple[str, str], torch.Tensor] = {}
         self._zg_lock = threading.Lock()
         self.zg_seconds = 0.0
-        if cfg.geometry.input != "local":
-            raise DataError(
-                f"geometry.input={cfg.geometry.input}: the dataset loader feeds the stored local queries only"
-            )
-        if cfg.odometry.train_radius > 0:
-            raise DataError(
-                "odometry.train_radius > 0: drifted prior queries are not produced by the dataset loader"
-            )
+        self.geometry_input = g.input
+        self.drift_radius = float(cfg.odometry.train_radius)
+        # local input without drift: the stored queries serve (module docstring); else prior_inputs
+        self.stored_queries = g.input == "local" and self.drift_radius <= 0.0
+        self._maps: dict[tuple[str, str], list] = {}
+        self._drift: dict[str, np.ndarray] = {}
         try:
             views = {
                 s: sorted(
@@ -243,6 +296,11 @@ class TrainData:
             raise DataError(
                 f"feature cache {ds.features.dir.name} holds {ds.features.token_shape[0]} tokens, not 256"
             )
+        if not self.stored_queries:
+            for d in self.datasets.values():
+                maps = d.tables.views.select("episode_id", "map_variant", "map_boxes")
+                for r in maps.iter_rows(named=True):
+                    self._maps.setdefault((r["episode_id"], r["map_variant"]), r["map_boxes"])
         self._samplers: dict[tuple, Any] = {}
 
     def _open(self, split, ids, features, cache_root):
@@ -319,7 +377,15 @@ class TrainData:
                 [self.z_g(ds.tables, it["episode_id"], it["map_variant"])[it["frames"]] for it in items]
             )
         else:
-            prior = np.stack([it["prior"] for it in items])
+            if self.stored_queries:
+                prior = np.stack([it["prior"] for it in items])
+            else:
+                prior = np.stack(
+                    [
+                        self.queries(ds.tables, it["episode_id"], it["map_variant"], it["frames"])
+                        for it in items
+                    ]
+                )
             if self.cfg.geometry.frozen:
                 prior = np.ascontiguousarray(select_points(prior, self.cfg.geometry.points))
             else:
@@ -328,6 +394,35 @@ class TrainData:
         batch["actions"] = torch.from_numpy(np.stack([it["actions"] for it in items]).astype(np.float32))
         batch["aligned"] = torch.tensor([bool(it["aligned"]) for it in items], dtype=torch.bool)
         return batch
+
+    def queries(self, tables, episode_id: str, map_variant: str, frames) -> np.ndarray:
+        """The geometry inputs (len(frames), 1024, 5) float32 of (episode, map variant) at ``frames``:
+        the stored local queries, or :func:`prior_inputs` of the pair's map at the (drifted) frame
+        positions (module docstring)."""
+        frames = np.asarray(frames, dtype=np.int64).reshape(-1)
+        e = tables.episode(episode_id)
+        if len(frames) and (frames.min() < 0 or frames.max() >= e.n_frames):
+            raise DataError(f"{episode_id}: frames outside 0..{e.n_frames - 1}")
+        if self.stored_queries:
+            return np.stack([tables.read_prior(episode_id, map_variant, int(f), 1)[0] for f in frames])
+        try:
+            boxes = self._maps[(episode_id, map_variant)]
+        except KeyError:
+            raise DataError(f"{episode_id}: no map boxes for map variant {map_variant!r}") from None
+        rows = e.step0 + frames
+        pos = np.stack([tables.x[rows], tables.z[rows]], axis=1)
+        if self.drift_radius > 0.0:
+            pos = pos + self.drift(episode_id, e.n_frames)[frames]
+        return prior_inputs(boxes, pos, self.geometry_input)
+
+    def drift(self, episode_id: str, n_frames: int) -> np.ndarray:
+        """The episode's fixed training drift walk (n_frames, 2) (``geomamba.drift.episode_drift``)."""
+        hit = self._drift.get(episode_id)
+        if hit is None or len(hit) != n_frames:
+            o = self.cfg.odometry
+            hit = episode_drift(self.seed, episode_id, n_frames, self.drift_radius, o.sigma)
+            self._drift[episode_id] = hit  # a pure function of its key: a racing thread writes the same
+        return hit
 
     def _subsample(self, prior: np.ndarray, epoch: int, keys: np.ndarray) -> np.ndarray:
         """(B, T, 1024, 5) -> (B, T, geometry.points, 5) (module docstring); unchanged at 1024."""
@@ -376,14 +471,19 @@ class TrainData:
                 for r in ds.view_rows
             }.items()
         )
-        self.log(f"geometry tokens: encoding the {len(pairs)} stored query sequences once")
+        what = "stored"
+        if not self.stored_queries:
+            drift = f", drifted r = {self.drift_radius} m" if self.drift_radius > 0 else ""
+            what = f"{self.geometry_input}{drift}"
+        self.log(f"geometry tokens: encoding the {len(pairs)} {what} query sequences once")
         for (episode_id, map_variant), tables in pairs:
             self.z_g(tables, episode_id, map_variant)
         return True
 
     def z_g(self, tables, episode_id: str, map_variant: str) -> torch.Tensor:
-        """Z_g (n_frames, K, d) float32 of every stored local query of (episode, map variant), computed
-        once, from that pair's frames alone (so the bytes never depend on which batch asked first)."""
+        """Z_g (n_frames, K, d) float32 of every stored local query (or configured geometry input,
+        module docstring) of (episode, map variant), computed once, from that pair's frames alone (so
+        the bytes never depend on which batch asked first)."""
         key = (episode_id, map_variant)
         with self._zg_lock:
             hit = self._zg.get(key)
@@ -391,7 +491,11 @@ class TrainData:
             return hit
         t0 = time.perf_counter()
         n = tables.episode(episode_id).n_frames
-        pts = select_points(tables.read_prior(episode_id, map_variant, 0, n), self.cfg.geometry.points)
+        if self.stored_queries:
+            raw = tables.read_prior(episode_id, map_variant, 0, n)
+        else:
+            raw = self.queries(tables, episode_id, map_variant, np.arange(n))
+        pts = select_points(raw, self.cfg.geometry.points)
         pts = torch.from_numpy(np.ascontiguousarray(pts)).to(self.device)
         with torch.no_grad():
             zg = self._geo(pts).float().cpu()
@@ -452,13 +556,13 @@ class TrainData:
         def load(job):
             epoch, sel = job
             rows = frames[sel]
+            read = (
+                (lambda e, m, f: ds.tables.read_prior(e, m, f, 1)[0])
+                if self.stored_queries
+                else (lambda e, m, f: self.queries(ds.tables, e, m, [f])[0])
+            )
             pts = np.stack(
-                [
-                    ds.tables.read_prior(
-                        ds.view_rows[v]["episode_id"], ds.view_rows[v]["map_variant"], int(f), 1
-                    )[0]
-                    for v, f in rows
-                ]
+                [read(ds.view_rows[v]["episode_id"], ds.view_rows[v]["map_variant"], int(f)) for v, f in rows]
             )
             return torch.from_numpy(self._subsample(pts[:, None], epoch, sel)[:, 0])
 

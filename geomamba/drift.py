@@ -6,11 +6,28 @@
 ``odometry.train_radius``) and the environment loop (inference, ``odometry.infer_radius``) query the
 static prior at p_bar instead of p; the model never sees positions. Deterministic: a seed in, the same
 offsets out.
+
+Seeds (explicit integers, never Python's salted ``hash``):
+
+- training, :func:`episode_drift`: ``default_rng([train.seed, SALT_TRAIN, name_key(episode_id)])``, one
+  walk delta_0..delta_{n-1} over the episode's frames. It is drawn once and is the same in every epoch
+  ("drift applied to the training data", A.5.4, read as a fixed drifted copy of the data set: this also
+  keeps the frozen encoder's Z_g cacheable, ``geomamba.data``). The map variants of an episode share
+  the walk: the drift is an error of the agent's odometry along its one physical trajectory, not of
+  the map. A clip starting at frame k sees delta_k..delta_{k+T-1}, the walk's state at those frames.
+- inference, :func:`rollout_drift`: ``default_rng([seed, layout_id, SALT_INFER, name_key(job_id)])``
+  for the rollout (job, seed): delta_b for the observation after b blocks (b = 0 at reset).
 """
 
 from __future__ import annotations
 
+import hashlib
+from collections.abc import Mapping
+
 import numpy as np
+
+SALT_TRAIN = 0x44524654  # "DRFT"
+SALT_INFER = 0x44524649  # "DRFI"
 
 
 def drift_offsets(steps: int, radius: float, sigma: float, rng: np.random.Generator) -> np.ndarray:
@@ -27,3 +44,20 @@ def drift_offsets(steps: int, radius: float, sigma: float, rng: np.random.Genera
             delta = delta * (radius / norm)
         out[t] = delta
     return out
+
+
+def name_key(name: str) -> int:
+    """A 64-bit integer of a string id (sha256), stable across processes and Python versions."""
+    return int.from_bytes(hashlib.sha256(str(name).encode()).digest()[:8], "little")
+
+
+def episode_drift(seed: int, episode_id: str, steps: int, radius: float, sigma: float) -> np.ndarray:
+    """The training drift walk of one episode (module docstring): (steps, 2) float64."""
+    rng = np.random.default_rng([int(seed), SALT_TRAIN, name_key(episode_id)])
+    return drift_offsets(int(steps), float(radius), float(sigma), rng)
+
+
+def rollout_drift(seed: int, job: Mapping, steps: int, radius: float, sigma: float) -> np.ndarray:
+    """The inference drift walk of the rollout (job, seed) (module docstring): (steps, 2) float64."""
+    rng = np.random.default_rng([int(seed), int(job["layout_id"]), SALT_INFER, name_key(job["job_id"])])
+    return drift_offsets(int(steps), float(radius), float(sigma), rng)
