@@ -231,7 +231,9 @@ class WorldModelPlanning(PredictorPlanningModel):
     1 m local prior there, or the full map in the world or agent frame (A.5.3, the agent frame
     centred on the drifted position). The goal input is never drifted (odometry drift is an error
     of the agent's own position estimate; the goal position is given): the local query or the full
-    map at the true goal.
+    map at the true goal. "Ours + Noisy Inference" (Table 17) of an already trained model: set the
+    drift on its config before planning, ``wm.cfg = apply_overrides(wm.cfg, ["odometry.infer_radius=0.1"])``
+    (the run's ``model_config`` then records it).
     """
 
     def __init__(self, wm: nn.Module) -> None:

@@ -229,7 +229,8 @@ def test_closed_loop_feeds_drifted_queries(tmp_path):
 
     def play(name, seed):
         torch.manual_seed(0)
-        wm = build_model(cfg, vision=PatchStub())
+        wm = build_model(tiny(), vision=PatchStub())
+        wm.cfg = cfg  # noisy inference of a model trained without drift (the adapter's docstring)
         spy = _Spy(wm)
         res = evaluate_model(wm, plan, [job], [seed], tmp_path / name, env_factory=ToyEnv,
                              progress=False, clock=zero_clock)  # fmt: skip
