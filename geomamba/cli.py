@@ -352,7 +352,7 @@ def train_command(
             typer.echo(f"{ph['name']}: best val wm {ph['best_val']}, {ph['steps']} updates so far")
         if data.zg_seconds:
             typer.echo(
-                f"geometry tokens: {len(data._zg)} stored query sequences encoded in {data.zg_seconds:.1f} s"
+                f"geometry tokens: {len(data._zg)} query sequences encoded once in {data.zg_seconds:.1f} s"
             )
         typer.echo(
             f"{out}: {wall:.1f} s, data wait {data.stats.wait_s:.1f} s ({100 * share:.1f}% of wall time)"

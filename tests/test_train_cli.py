@@ -156,7 +156,7 @@ def test_user_mistakes_are_one_line(tiny_dataset, synthetic_dataset, cache_root,
     _one_line_exit_2(run(*good, "--device", "tpu"), "--device")
     _one_line_exit_2(run(*with_("--cache-root", tmp_path / "empty")), "goinav encode")
     _one_line_exit_2(run(*with_("--features", "no-such-encoder")), "unknown encoder")
-    _one_line_exit_2(run(*good, "--set", "geometry.input=full_world"), "geometry.input")
+    _one_line_exit_2(run(*good, "--set", "geometry.input=full_map"), "geometry.input")
     # a cache built for another dataset is stale: refused with one line
     stale = tmp_path / "stale"
     from goinav_data.cache import build_feature_cache
