@@ -49,6 +49,20 @@ def resolve_checkpoint(path: Path) -> Path:
     return max(files, key=position)
 
 
+# Config fields that change only how a trained model is used in the loop, never its weights.
+PLANNING_KEYS = ("odometry.infer_radius", "odometry.sigma", "corrector.reset_state", "planning.goal_fusion")
+
+
+def planning_overrides(sets: list[str]) -> list[str]:
+    """Validate ``--set key=value`` items of ``goinav eval``: only :data:`PLANNING_KEYS` (a ValueError
+    names the bad item)."""
+    for item in sets:
+        key = item.split("=", 1)[0].strip()
+        if "=" not in item or key not in PLANNING_KEYS:
+            raise ValueError(f"--set {item!r}: expected key=value with key one of {', '.join(PLANNING_KEYS)}")
+    return list(sets)
+
+
 def load_world_model(checkpoint: Path, device: str = "cpu", vision=None):
     """(world model in eval mode, checkpoint file) of a training run or checkpoint file, through
     ``geomamba``'s trainer, which owns the format; the frozen vision encoder is rebuilt from the
@@ -194,6 +208,13 @@ def eval_command(
     progress: bool = typer.Option(
         True, "--progress/--no-progress", help="Show the progress bar with the running SR."
     ),
+    sets: list[str] | None = typer.Option(
+        None,
+        "--set",
+        help="Planning-time override of the checkpoint's config, key=value (repeatable): "
+        + ", ".join(PLANNING_KEYS)
+        + " (e.g. odometry.infer_radius=0.1 for Table 17's noisy inference).",
+    ),
 ) -> None:
     """Play every (job, seed) of a suite in the simulator and write the rollouts (CONTRACTS.md)."""
     from eval.cem import PRESETS, get_preset
@@ -236,6 +257,12 @@ def eval_command(
         else:
             dev = _device(device)
             wm, _ = load_world_model(checkpoint, dev)
+            overrides = planning_overrides(sets or [])
+            if overrides:
+                from geomamba.config import apply_overrides
+
+                wm.cfg = apply_overrides(wm.cfg, overrides)
+                common["meta"] = {"overrides": overrides}
             res = evaluate_model(
                 wm, get_preset(planner_preset), suite_file, seed_list, out, checkpoint=checkpoint, **common
             )

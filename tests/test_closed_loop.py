@@ -372,6 +372,20 @@ def test_eval_command_user_errors_exit_2(tmp_path):
     assert "Traceback" not in r.output
 
 
+def test_eval_set_accepts_planning_time_keys_only():
+    """`goinav eval --set`: only fields that change how a trained model is used (A.5.4 noisy inference,
+    Table 25's state reset), never its weights or training."""
+    from eval.eval_command import PLANNING_KEYS, planning_overrides
+
+    assert planning_overrides(["odometry.infer_radius=0.1", "corrector.reset_state=true"]) == [
+        "odometry.infer_radius=0.1", "corrector.reset_state=true"
+    ]  # fmt: skip
+    assert "odometry.infer_radius" in PLANNING_KEYS
+    for bad in ("train.batch_size=2", "odometry.infer_radius", "dim=64"):
+        with pytest.raises(ValueError, match="--set"):
+            planning_overrides([bad])
+
+
 def test_eval_command_seeds_take_several_values():
     from eval.eval_command import _seeds
 
