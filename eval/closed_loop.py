@@ -492,8 +492,8 @@ def run_episodes(
 ) -> list[Rollout]:
     """Play (job, seed) pairs with ``batch_envs`` simulators in lockstep; one policy call per block
     for all running episodes. ``meter`` (:class:`eval.costs.CostMeter`): its first call is
-    instrumented (FLOPs, memory), the others timed (only with ``batch_envs == 1``, the paper's
-    setting)."""
+    instrumented (FLOPs per action = the call's FLOPs over its environments; memory of the whole
+    call), the others timed (only with ``batch_envs == 1``, the paper's setting)."""
     env_factory = env_factory or _default_env_factory
     pending = list(pairs)[::-1]
     slots = [_Slot(env=env_factory()) for _ in range(max(1, min(batch_envs, len(pending))))]
@@ -528,8 +528,8 @@ def run_episodes(
             )
 
         t0 = clock()
-        if meter is not None and len(active) == 1 and not meter.instrumented:
-            actions = meter.instrument(decide)
+        if meter is not None and not meter.instrumented:
+            actions = meter.instrument(decide, actions=len(active))
             policy_ms = (clock() - t0) * 1e3
         else:
             actions = decide()

@@ -131,9 +131,10 @@ class CostMeter:
     def instrumented(self) -> bool:
         return self.gflops_per_action is not None
 
-    def instrument(self, fn: Callable[[], Any]) -> Any:
+    def instrument(self, fn: Callable[[], Any], actions: int = 1) -> Any:
         """Run one action selection under the FLOP counter and the memory probe (its latency is not
-        recorded: the counter slows it)."""
+        recorded: the counter slows it). ``actions``: how many environments that one call decides for
+        (a batched call); the FLOPs are divided by it, the peak memory is the whole call's."""
         from torch.utils.flop_counter import FlopCounterMode
 
         # Entering the counter the first time imports much of torch (dynamo): do it before the probe,
@@ -142,7 +143,7 @@ class CostMeter:
             pass
         with measure_peak_memory(self.device) as mem:
             result, gf = count_gflops(fn)
-        self.gflops_per_action = gf
+        self.gflops_per_action = gf / max(1, int(actions))
         self.peak_mem_mb = mem["peak_mem_mb"]
         return result
 

@@ -453,6 +453,10 @@ def test_world_model_planner_in_the_loop(tmp_path, model_kind, monkeypatch):
     assert c["params_loaded"] == sum(p.numel() for p in wm.parameters())
     assert c["gflops_per_action"] > 0 and c["model_evals_per_action"] == plan.model_evals_per_action
     assert fast.run["model"] == model_kind and fast.run["planner"]["num_candidates"] == plan.num_candidates
+    # A batched run counts its first call over all its environments: the same FLOPs per action.
+    both = evaluate_model(wm, plan, [job, dict(JOBS[1], max_blocks=3)], [42], tmp_path / "batched",
+                          env_factory=ToyEnv, batch_envs=2, progress=False, clock=zero_clock)  # fmt: skip
+    assert both.run["costs"]["gflops_per_action"] == pytest.approx(c["gflops_per_action"], rel=0.01)
 
 
 @pytest.mark.slow  # spawns two fresh Python processes
