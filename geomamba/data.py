@@ -112,7 +112,7 @@ def prior_inputs(map_boxes, positions, geometry_input: str = "local") -> np.ndar
     sample = _full_map_sample(_boxes_key(map_boxes))
     out = np.empty((len(pos), *sample.shape), dtype=np.float32)
     for t, p in enumerate(pos):  # one cheap translation per frame
-        out[t] = full_map_input(sample, p, geometry_input, len(sample), sample=sample)
+        out[t] = full_map_input(sample, p, geometry_input)
     return out
 
 
@@ -404,7 +404,10 @@ class TrainData:
         if len(frames) and (frames.min() < 0 or frames.max() >= e.n_frames):
             raise DataError(f"{episode_id}: frames outside 0..{e.n_frames - 1}")
         if self.stored_queries:
-            return np.stack([tables.read_prior(episode_id, map_variant, int(f), 1)[0] for f in frames])
+            out = np.empty((len(frames), PRIOR_QUERY_POINTS, 5), np.float32)
+            for i, f in enumerate(frames):
+                out[i] = tables.read_prior(episode_id, map_variant, int(f), 1)[0]
+            return out
         try:
             boxes = self._maps[(episode_id, map_variant)]
         except KeyError:
@@ -491,11 +494,9 @@ class TrainData:
             return hit
         t0 = time.perf_counter()
         n = tables.episode(episode_id).n_frames
-        if self.stored_queries:
-            raw = tables.read_prior(episode_id, map_variant, 0, n)
-        else:
-            raw = self.queries(tables, episode_id, map_variant, np.arange(n))
-        pts = select_points(raw, self.cfg.geometry.points)
+        pts = select_points(
+            self.queries(tables, episode_id, map_variant, np.arange(n)), self.cfg.geometry.points
+        )
         pts = torch.from_numpy(np.ascontiguousarray(pts)).to(self.device)
         with torch.no_grad():
             zg = self._geo(pts).float().cpu()
@@ -556,13 +557,13 @@ class TrainData:
         def load(job):
             epoch, sel = job
             rows = frames[sel]
-            read = (
-                (lambda e, m, f: ds.tables.read_prior(e, m, f, 1)[0])
-                if self.stored_queries
-                else (lambda e, m, f: self.queries(ds.tables, e, m, [f])[0])
-            )
             pts = np.stack(
-                [read(ds.view_rows[v]["episode_id"], ds.view_rows[v]["map_variant"], int(f)) for v, f in rows]
+                [
+                    self.queries(
+                        ds.tables, ds.view_rows[v]["episode_id"], ds.view_rows[v]["map_variant"], [f]
+                    )[0]
+                    for v, f in rows
+                ]
             )
             return torch.from_numpy(self._subsample(pts[:, None], epoch, sel)[:, 0])
 

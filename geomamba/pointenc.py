@@ -184,49 +184,26 @@ class PointAutoencoder(nn.Module):
 def full_map_sample(map_points: np.ndarray, n_points: int = 1024) -> np.ndarray:
     """``n_points`` rows of a whole static map (M, 5), world frame, chosen by the local query's own
     rule (A.1.1: "deterministic voxel-based subsampling when more points are available, and padding
-    when fewer are"): ``goinav_sim.prior.voxel_subsample`` on the whole map, padding by repetition in
-    row order. A pure function of the map: the same points every frame, in training and at planning."""
-    from goinav_sim.prior import voxel_subsample
+    when fewer are", ``goinav_sim.prior.subsample_or_pad``) applied to the whole map. A pure function
+    of the map: the same points every frame, in training and at planning."""
+    from goinav_sim.prior import subsample_or_pad
 
     pts = np.asarray(map_points)
     if pts.ndim != 2 or pts.shape[1] != 5 or len(pts) == 0:
         raise ValueError(f"map points must have shape (M, 5) with M > 0, got {pts.shape}")
-    m = len(pts)
-    if m > n_points:
-        idx = voxel_subsample(pts[:, :3].astype(np.float64), n_points)
-    else:
-        idx = np.arange(n_points, dtype=np.int64) % m
-    return np.array(pts[idx], dtype=np.float32)
+    return np.array(pts[subsample_or_pad(pts[:, :3].astype(np.float64), n_points)], dtype=np.float32)
 
 
-def full_map_input(
-    map_points: np.ndarray,
-    position,
-    frame: str,
-    n_points: int = 1024,
-    rng: np.random.Generator | None = None,
-    sample: np.ndarray | None = None,
-) -> np.ndarray:
-    """Full-map geometry input of the A.5.3 ablation: float32 (n_points, 5) of the whole static map
-    (M, 5), in the world frame (``full_world``) or translated by (-x, 0, -z) so that the agent
-    position ``(x, z)`` is the origin (``full_agent``; not rotated, as the local query).
-
-    Which points: ``rng=None`` (what training and planning use) takes :func:`full_map_sample`'s
-    deterministic voxel subsample, so the input is a pure function of (map, position) and ``sample``
-    may pass that subsample precomputed (it is the same for every frame of a map); with an ``rng``,
-    a uniform draw (without replacement when the map has enough points). ``full_world`` ignores the
-    position: the encoder then sees one fixed cloud per map (no localisation, the point of the
-    ablation). The local 1 m query stays the simulator's (``goinav_sim.prior.PriorQuery``)."""
+def full_map_input(sample: np.ndarray, position, frame: str) -> np.ndarray:
+    """Full-map geometry input of the A.5.3 ablation from a map's :func:`full_map_sample` (n, 5):
+    float32 (n, 5), in the world frame (``full_world``) or translated by (-x, 0, -z) so that the agent
+    position ``(x, z)`` is the origin (``full_agent``; not rotated, as the local query). The input is
+    a pure function of (map, position); ``full_world`` ignores the position: the encoder then sees one
+    fixed cloud per map (no localisation, the point of the ablation). The local 1 m query stays the
+    simulator's (``goinav_sim.prior.PriorQuery``)."""
     if frame not in ("full_world", "full_agent"):
         raise ValueError(f"frame must be full_world or full_agent, got {frame!r}")
-    if sample is not None:
-        pts = np.array(sample, dtype=np.float32)
-    elif rng is None:
-        pts = full_map_sample(map_points, n_points)
-    else:
-        m = map_points.shape[0]
-        idx = rng.choice(m, size=n_points, replace=m < n_points)
-        pts = np.array(map_points[idx], dtype=np.float32)
+    pts = np.array(sample, dtype=np.float32)
     if frame == "full_agent":
         # float64 subtraction then one rounding, as PriorQuery.query centres its rows
         x, z = float(position[0]), float(position[1])

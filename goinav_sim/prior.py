@@ -328,6 +328,13 @@ def voxel_subsample(xyz: np.ndarray, target: int = PRIOR_QUERY_POINTS) -> np.nda
     return reps[(np.arange(target, dtype=np.int64) * m) // target]
 
 
+def subsample_or_pad(xyz: np.ndarray, target: int = PRIOR_QUERY_POINTS) -> np.ndarray:
+    """The rule of A.1.1 for a cloud of n > 0 points: ``target`` row indices, deterministic voxel
+    subsampling (:func:`voxel_subsample`) when n > target, else padding by repetition in row order."""
+    n = len(xyz)
+    return voxel_subsample(xyz, target) if n > target else np.arange(target, dtype=np.int64) % n
+
+
 class PriorQuery:
     """Local queries of one static prior (paper A.1.1): ``query(x, z)`` -> float32 (1024, 5).
 
@@ -396,7 +403,7 @@ class PriorQuery:
         target = PRIOR_QUERY_POINTS
         if n == 0:
             return np.zeros((target, 5), dtype=np.float32)
-        sel = voxel_subsample(xyz, target) if n > target else np.arange(target, dtype=np.int64) % n
+        sel = subsample_or_pad(xyz, target)
         out = rows[sel].copy()
         out[:, :3] = (xyz[sel] - centre).astype(np.float32)
         return out

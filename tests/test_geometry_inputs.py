@@ -134,7 +134,7 @@ def test_full_agent_centres_the_agent_and_full_world_does_not(tiny_dataset, cach
     # the same points as the map's deterministic voxel subsample
     sample = full_map_sample(build_prior(agent._maps[(e, v)]))
     assert sample.tobytes() == qw[0].tobytes()
-    assert full_map_input(None, pos[1], "full_agent", sample=sample).tobytes() == qa[1].tobytes()
+    assert full_map_input(sample, pos[1], "full_agent").tobytes() == qa[1].tobytes()
     # batches: the tiny preset's 64 points are select_points' subset of these inputs
     phase = agent.cfg.stages()[0]
     batch = next(iter(agent.train_batches(phase, 0)))
