@@ -121,3 +121,17 @@ def synthetic_dataset(tmp_path_factory) -> Path:
 def tiny_dataset(tmp_path_factory) -> Path:
     """A generated tiny dataset root shared by the session (treat it as read-only)."""
     return make_tiny_dataset(tmp_path_factory.mktemp("tiny") / "goinav-tiny")
+
+
+TINY_ENCODER = "pixelpool-384"  # DINOv2's token shape (256, 384), no weights
+
+
+@pytest.fixture(scope="session")
+def tiny_feature_cache(tiny_dataset, tmp_path_factory) -> Path:  # noqa: F811
+    """The cache root holding a ``TINY_ENCODER`` feature cache of ``tiny_dataset``, built once per
+    session beside the read-only dataset (pass it as ``cache_root``; treat it as read-only)."""
+    from goinav_data.cache import build_feature_cache
+
+    root = tmp_path_factory.mktemp("features")
+    build_feature_cache(tiny_dataset, TINY_ENCODER, cache_root=root)
+    return root

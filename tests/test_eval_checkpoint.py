@@ -14,18 +14,15 @@ import torch
 from typer.testing import CliRunner
 
 from goinav_cli import app
-from tests.data_factories import tiny_dataset  # noqa: F401  (session fixture)
+from tests.data_factories import TINY_ENCODER, tiny_dataset, tiny_feature_cache  # noqa: F401  (session fixtures)
 
 torch.set_num_threads(1)
-ENCODER = "pixelpool-384"
+ENCODER = TINY_ENCODER
 
 
 @pytest.fixture(scope="module")
-def trained_run(tiny_dataset, tmp_path_factory):  # noqa: F811
-    from goinav_data.cache import build_feature_cache
-
-    cache = tmp_path_factory.mktemp("features")
-    build_feature_cache(tiny_dataset, ENCODER, cache_root=cache)
+def trained_run(tiny_dataset, tiny_feature_cache, tmp_path_factory):  # noqa: F811
+    cache = tiny_feature_cache
     out = tmp_path_factory.mktemp("runs") / "tiny"
     args = ["train", "--dataset", tiny_dataset, "--preset", "tiny", "--out", out, "--features", ENCODER,
             "--cache-root", cache, "--threads", "1", "--no-progress", "--epoch-clips", "2",

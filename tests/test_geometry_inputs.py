@@ -26,19 +26,10 @@ from geomamba.pointenc import full_map_input, full_map_sample, select_points
 from goinav_cli import app
 from goinav_sim import constants as C
 from goinav_sim.prior import PriorQuery, build_prior
-from tests.data_factories import tiny_dataset  # noqa: F401  (session fixture)
+from tests.data_factories import TINY_ENCODER, tiny_dataset, tiny_feature_cache  # noqa: F401  (session fixtures)
 
 torch.set_num_threads(1)
-ENCODER = "pixelpool-384"
-
-
-@pytest.fixture(scope="module")
-def cache_root(tiny_dataset, tmp_path_factory):  # noqa: F811
-    from goinav_data.cache import build_feature_cache
-
-    root = tmp_path_factory.mktemp("features")
-    build_feature_cache(tiny_dataset, ENCODER, cache_root=root)
-    return root
+ENCODER = TINY_ENCODER
 
 
 def _data(root, cache_root, *sets: str, run_dir=None) -> TrainData:
@@ -52,10 +43,10 @@ def _pairs(data: TrainData):
     return ds.tables, [(e, v, ds.tables.episode(e).n_frames) for e, v in pairs]
 
 
-def test_zero_drift_query_reproduces_the_stored_bytes(tiny_dataset, cache_root):  # noqa: F811
+def test_zero_drift_query_reproduces_the_stored_bytes(tiny_dataset, tiny_feature_cache):  # noqa: F811
     """The drift path with sigma = 0 (offsets exactly zero) queries each view's map itself; its
     queries and batches equal the stored ones bit for bit (same voxel, radius and 1024-point rule)."""
-    data = _data(tiny_dataset, cache_root, "odometry.train_radius=0.1", "odometry.sigma=0")
+    data = _data(tiny_dataset, tiny_feature_cache, "odometry.train_radius=0.1", "odometry.sigma=0")
     assert not data.stored_queries
     tables, pairs = _pairs(data)
     assert len(pairs) >= 3
@@ -64,7 +55,7 @@ def test_zero_drift_query_reproduces_the_stored_bytes(tiny_dataset, cache_root):
         got = data.queries(tables, e, v, np.arange(n))
         assert got.dtype == np.float32 and got.shape == (n, C.PRIOR_QUERY_POINTS, 5)
         assert got.tobytes() == tables.read_prior(e, v, 0, n).tobytes(), (e, v)
-    stored = _data(tiny_dataset, cache_root)
+    stored = _data(tiny_dataset, tiny_feature_cache)
     assert stored.stored_queries
     phase = stored.cfg.stages()[0]
     a = next(iter(data.train_batches(phase, 0)))["prior"]
@@ -72,7 +63,7 @@ def test_zero_drift_query_reproduces_the_stored_bytes(tiny_dataset, cache_root):
     assert a.shape[-2] == 64 and torch.equal(a, b)  # tiny: select_points' 64 of 1024 in both
 
 
-def test_drift_stays_in_its_radius_and_is_deterministic(tiny_dataset, cache_root):  # noqa: F811
+def test_drift_stays_in_its_radius_and_is_deterministic(tiny_dataset, tiny_feature_cache):  # noqa: F811
     walk = episode_drift(0, "ep-a", 400, 0.1, 0.05)
     assert np.hypot(walk[:, 0], walk[:, 1]).max() <= 0.1 + 1e-12
     assert np.isclose(np.hypot(walk[:, 0], walk[:, 1]).max(), 0.1)  # the clip binds over 400 steps
@@ -88,8 +79,11 @@ def test_drift_stays_in_its_radius_and_is_deterministic(tiny_dataset, cache_root
     assert np.allclose(d[2], step * min(1.0, 0.1 / np.hypot(*step)))
 
     sets = ("odometry.train_radius=0.1",)
-    data, again = _data(tiny_dataset, cache_root, *sets), _data(tiny_dataset, cache_root, *sets)
-    other = _data(tiny_dataset, cache_root, *sets, "train.seed=1")
+    data, again = (
+        _data(tiny_dataset, tiny_feature_cache, *sets),
+        _data(tiny_dataset, tiny_feature_cache, *sets),
+    )
+    other = _data(tiny_dataset, tiny_feature_cache, *sets, "train.seed=1")
     tables, pairs = _pairs(data)
     for e, v, n in pairs:
         q = data.queries(tables, e, v, np.arange(n))
@@ -108,9 +102,9 @@ def test_drift_stays_in_its_radius_and_is_deterministic(tiny_dataset, cache_root
     )
 
 
-def test_full_agent_centres_the_agent_and_full_world_does_not(tiny_dataset, cache_root):  # noqa: F811
-    agent = _data(tiny_dataset, cache_root, "geometry.input=full_agent")
-    world = _data(tiny_dataset, cache_root, "geometry.input=full_world")
+def test_full_agent_centres_the_agent_and_full_world_does_not(tiny_dataset, tiny_feature_cache):  # noqa: F811
+    agent = _data(tiny_dataset, tiny_feature_cache, "geometry.input=full_agent")
+    world = _data(tiny_dataset, tiny_feature_cache, "geometry.input=full_world")
     tables, pairs = _pairs(agent)
     e, v, n = pairs[0]
     row = tables.episode(e).step0 + np.arange(n)
@@ -154,7 +148,7 @@ def _train(*args: str):
 
 
 @pytest.mark.parametrize("ablation", ["geometry_full_agent", "noisy_train_inference_0.1"])
-def test_train_cli_ablation_writes_a_checkpoint(tiny_dataset, cache_root, tmp_path, ablation):  # noqa: F811
+def test_train_cli_ablation_writes_a_checkpoint(tiny_dataset, tiny_feature_cache, tmp_path, ablation):  # noqa: F811
     """`goinav train --ablation ...` on the tiny dataset: stage 0 pretrains on the ablation's inputs,
     Z_g of those inputs is cached once, the run writes its checkpoints; the cached Z_g equals the
     trained encoder applied to the loader's inputs."""
@@ -163,7 +157,7 @@ def test_train_cli_ablation_writes_a_checkpoint(tiny_dataset, cache_root, tmp_pa
 
     out = tmp_path / ablation
     res = _train("--dataset", tiny_dataset, "--preset", "tiny", "--ablation", ablation, "--out", out,
-                 "--features", ENCODER, "--cache-root", cache_root, "--threads", "1", "--no-progress",
+                 "--features", ENCODER, "--cache-root", tiny_feature_cache, "--threads", "1", "--no-progress",
                  "--epoch-clips", "4", "--set", "train.batch_size=2")  # fmt: skip
     assert res.exit_code == 0, res.output
     kind = "full_agent" if ablation == "geometry_full_agent" else "local, drifted r = 0.1 m"
@@ -182,7 +176,7 @@ def test_train_cli_ablation_writes_a_checkpoint(tiny_dataset, cache_root, tmp_pa
     sets = (
         ["geometry.input=full_agent"] if ablation == "geometry_full_agent" else ["odometry.train_radius=0.1"]
     )
-    data = _data(tiny_dataset, cache_root, *sets, run_dir=out)
+    data = _data(tiny_dataset, tiny_feature_cache, *sets, run_dir=out)
     batch = next(iter(data.train_batches(data.cfg.stages()[0], 0)))
     assert "z_g" in batch and "prior" not in batch
     ds = data.datasets["train"]

@@ -1,7 +1,7 @@
 """`goinav train` end to end on the simulated tiny dataset (paper 5.1, A.2.4, A.2.5; issue 5).
 
-The tiny preset trains from a pixelpool-384 feature cache (DINOv2's token shape, no weights) built in a
-temporary cache root beside the read-only fixture. Checked: the run lowers the world-model loss and
+The tiny preset trains from the session's pixelpool-384 feature cache (``tiny_feature_cache``: DINOv2's
+token shape, no weights) built in a temporary cache root beside the read-only fixture. Checked: the run lowers the world-model loss and
 writes config.json (resolved config, dataset hash, encoder id and hash, git commit), metrics.jsonl,
 loss_curve.png and safetensors checkpoints; an interrupted run resumed with --resume ends with the
 same bytes as a straight run; user mistakes are one line on stderr and exit code 2.
@@ -17,19 +17,10 @@ import torch
 from typer.testing import CliRunner
 
 from goinav_cli import app
-from tests.data_factories import synthetic_dataset, tiny_dataset  # noqa: F401  (session fixtures)
+from tests.data_factories import TINY_ENCODER, synthetic_dataset, tiny_dataset, tiny_feature_cache  # noqa: F401  (session fixtures)
 
 torch.set_num_threads(1)
-ENCODER = "pixelpool-384"
-
-
-@pytest.fixture(scope="module")
-def cache_root(tiny_dataset, tmp_path_factory):  # noqa: F811
-    from goinav_data.cache import build_feature_cache
-
-    root = tmp_path_factory.mktemp("features")
-    build_feature_cache(tiny_dataset, ENCODER, cache_root=root)
-    return root
+ENCODER = TINY_ENCODER
 
 
 def run(*args: str):
@@ -55,9 +46,11 @@ def model_tensors(out):
     return {k: v for k, v in tensors.items() if k.startswith("model.")}, meta["position"]
 
 
-def test_train_lowers_loss_and_writes_the_run(tiny_dataset, cache_root, tmp_path):  # noqa: F811
+def test_train_lowers_loss_and_writes_the_run(tiny_dataset, tiny_feature_cache, tmp_path):  # noqa: F811
     out = tmp_path / "run"
-    res = run(*base_args(tiny_dataset, cache_root, out, "train.stage1_epochs=6", "train.stage2_epochs=1"))
+    res = run(
+        *base_args(tiny_dataset, tiny_feature_cache, out, "train.stage1_epochs=6", "train.stage2_epochs=1")
+    )
     assert res.exit_code == 0, res.output
     rows = lines(out / "metrics.jsonl")
     wm = [r["wm"] for r in rows if r.get("stage") == "aligned" and r.get("split") != "val"]
@@ -92,12 +85,12 @@ def test_train_lowers_loss_and_writes_the_run(tiny_dataset, cache_root, tmp_path
     assert not model.training
 
 
-def test_resume_continues_exactly(tiny_dataset, cache_root, tmp_path):  # noqa: F811
+def test_resume_continues_exactly(tiny_dataset, tiny_feature_cache, tmp_path):  # noqa: F811
     sets = ("train.stage1_epochs=2", "train.stage2_epochs=1")
     straight = tmp_path / "straight"
-    assert run(*base_args(tiny_dataset, cache_root, straight, *sets)).exit_code == 0
+    assert run(*base_args(tiny_dataset, tiny_feature_cache, straight, *sets)).exit_code == 0
     split = tmp_path / "split"
-    args = base_args(tiny_dataset, cache_root, split, *sets)
+    args = base_args(tiny_dataset, tiny_feature_cache, split, *sets)
     first = run(*args, "--stop-after-steps", "2")  # the updates of epoch 0, before its validation
     assert first.exit_code == 0, first.output
     assert not (split / "checkpoints" / "variational_last.safetensors").exists()
@@ -116,9 +109,9 @@ def test_resume_continues_exactly(tiny_dataset, cache_root, tmp_path):  # noqa: 
     assert strip(lines(straight / "metrics.jsonl")) == strip(lines(split / "metrics.jsonl"))
 
 
-def test_stages_run_separately(tiny_dataset, cache_root, tmp_path):  # noqa: F811
+def test_stages_run_separately(tiny_dataset, tiny_feature_cache, tmp_path):  # noqa: F811
     out = tmp_path / "staged"
-    args = base_args(tiny_dataset, cache_root, out)
+    args = base_args(tiny_dataset, tiny_feature_cache, out)
     early = run(*args, "--stage", "2")
     assert early.exit_code == 2 and "--stage 1" in early.stderr
     assert run(*args, "--stage", "0").exit_code == 0
@@ -138,9 +131,9 @@ def _one_line_exit_2(res, needle: str) -> None:
     assert "Traceback" not in res.output
 
 
-def test_user_mistakes_are_one_line(tiny_dataset, synthetic_dataset, cache_root, tmp_path):  # noqa: F811
+def test_user_mistakes_are_one_line(tiny_dataset, synthetic_dataset, tiny_feature_cache, tmp_path):  # noqa: F811
     out = tmp_path / "bad"
-    good = base_args(tiny_dataset, cache_root, out)
+    good = base_args(tiny_dataset, tiny_feature_cache, out)
 
     def with_(flag, value):
         args = list(good)
@@ -170,7 +163,7 @@ def test_user_mistakes_are_one_line(tiny_dataset, synthetic_dataset, cache_root,
     assert not (out / "checkpoints").exists()
 
 
-def test_cached_geometry_tokens_match_the_frozen_encoder(tiny_dataset, cache_root, tmp_path):  # noqa: F811
+def test_cached_geometry_tokens_match_the_frozen_encoder(tiny_dataset, tiny_feature_cache, tmp_path):  # noqa: F811
     """With all 1024 points, batches carry Z_g from the frozen stage-0 encoder instead of the points;
     they equal what the trained model's own encoder makes of the same clips' local queries."""
     from eval.eval_command import resolve_checkpoint
@@ -180,13 +173,15 @@ def test_cached_geometry_tokens_match_the_frozen_encoder(tiny_dataset, cache_roo
 
     out = tmp_path / "zg"
     sets = ("geometry.points=1024", "train.stage1_epochs=1", "train.stage2_epochs=1")
-    res = run(*base_args(tiny_dataset, cache_root, out, *sets))
+    res = run(*base_args(tiny_dataset, tiny_feature_cache, out, *sets))
     assert res.exit_code == 0, res.output
     assert "geometry tokens:" in res.output
     cfg = preset("tiny", ["train.batch_size=2", *sets])
     phase = cfg.stages()[0]
-    cached = TrainData(tiny_dataset, cfg, features=ENCODER, cache_root=cache_root, epoch_clips=4, run_dir=out)
-    raw = TrainData(tiny_dataset, cfg, features=ENCODER, cache_root=cache_root, epoch_clips=4)
+    cached = TrainData(
+        tiny_dataset, cfg, features=ENCODER, cache_root=tiny_feature_cache, epoch_clips=4, run_dir=out
+    )
+    raw = TrainData(tiny_dataset, cfg, features=ENCODER, cache_root=tiny_feature_cache, epoch_clips=4)
     a, b = next(iter(cached.train_batches(phase, 0))), next(iter(raw.train_batches(phase, 0)))
     assert "z_g" in a and "prior" not in a and "prior" in b and "z_g" not in b
     assert torch.equal(a["tokens"], b["tokens"]) and torch.equal(a["actions"], b["actions"])
@@ -198,7 +193,7 @@ def test_cached_geometry_tokens_match_the_frozen_encoder(tiny_dataset, cache_roo
 
 
 @pytest.mark.slow
-def test_torchrun_two_gloo_processes(tiny_dataset, cache_root, tmp_path):  # noqa: F811
+def test_torchrun_two_gloo_processes(tiny_dataset, tiny_feature_cache, tmp_path):  # noqa: F811
     """`torchrun --nproc_per_node 2 goinav_cli.py train ...` on CPU (gloo): rank 0 writes the run,
     each rank takes half of the global batch."""
     import os
@@ -210,7 +205,7 @@ def test_torchrun_two_gloo_processes(tiny_dataset, cache_root, tmp_path):  # noq
     repo = Path(__file__).resolve().parents[1]
     torchrun = Path(sys.executable).with_name("torchrun")
     cmd = [str(torchrun), "--nproc_per_node", "2", str(repo / "goinav_cli.py"), "train",
-           *map(str, base_args(tiny_dataset, cache_root, out, "train.stage1_epochs=1"))]  # fmt: skip
+           *map(str, base_args(tiny_dataset, tiny_feature_cache, out, "train.stage1_epochs=1"))]  # fmt: skip
     env = dict(os.environ, OMP_NUM_THREADS="1")
     res = subprocess.run(cmd, cwd=repo, env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
@@ -223,7 +218,7 @@ def test_torchrun_two_gloo_processes(tiny_dataset, cache_root, tmp_path):  # noq
     assert len(rows) == 2  # 4 clips per epoch, global batch 2: two updates, written once (rank 0)
 
 
-def test_phase_mixes_follow_the_variational_fraction(tiny_dataset, cache_root):  # noqa: F811
+def test_phase_mixes_follow_the_variational_fraction(tiny_dataset, tiny_feature_cache):  # noqa: F811
     """A.2.4 / A.10: fraction 0 draws aligned clips only; the stored cycle's share walks the 90/10
     cycle; another share (the ladder's 0.3) has exactly round(0.3 N) inconsistent clips; all
     deterministic per epoch and sharded disjointly across ranks."""
@@ -231,7 +226,7 @@ def test_phase_mixes_follow_the_variational_fraction(tiny_dataset, cache_root): 
     from geomamba.data import TrainData
 
     cfg = preset("tiny")
-    data = TrainData(tiny_dataset, cfg, features=ENCODER, cache_root=cache_root, epoch_clips=20)
+    data = TrainData(tiny_dataset, cfg, features=ENCODER, cache_root=tiny_feature_cache, epoch_clips=20)
     ds = data.datasets["train"]
 
     def inconsistent(idx):
@@ -250,7 +245,7 @@ def test_phase_mixes_follow_the_variational_fraction(tiny_dataset, cache_root): 
     assert sum(len(b["actions"]) for b in r1) == 10 and all(len(b["actions"]) == 4 for b in r1[:-1])
 
 
-def test_stage0_reads_a_fixed_subset_of_the_stored_queries(tiny_dataset, cache_root):  # noqa: F811
+def test_stage0_reads_a_fixed_subset_of_the_stored_queries(tiny_dataset, tiny_feature_cache):  # noqa: F811
     """geometry.pretrain_clouds (the cpu preset's cheaper stage 0): that many distinct stored queries,
     a subset of all of them drawn once, the same in every epoch and every process."""
     from geomamba.config import preset
@@ -258,7 +253,7 @@ def test_stage0_reads_a_fixed_subset_of_the_stored_queries(tiny_dataset, cache_r
 
     def frames(*sets):
         cfg = preset("tiny", ["train.batch_size=2", *sets])
-        return TrainData(tiny_dataset, cfg, features=ENCODER, cache_root=cache_root).prior_frames()
+        return TrainData(tiny_dataset, cfg, features=ENCODER, cache_root=tiny_feature_cache).prior_frames()
 
     every = frames()
     some = frames("geometry.pretrain_clouds=5")
