@@ -35,7 +35,6 @@ processes (each with its own simulator), for policies given as a picklable facto
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import math
 import os
@@ -50,6 +49,7 @@ import numpy as np
 from eval.score import sha256_file  # the suite hash the scorer checks, computed by the scorer's own code
 from goinav_data.generate import write_atomic
 from goinav_sim import constants as C
+from goinav_sim.seeding import name_key
 
 FORMAT = "goinav-rollouts/1"
 RANDOM_SALT = 0x7A11D0
@@ -172,8 +172,7 @@ class RandomPolicy:
         self._rng: dict[EpisodeKey, np.random.Generator] = {}
 
     def begin(self, key, job, obs, info):
-        job_hash = int.from_bytes(hashlib.sha256(key[0].encode()).digest()[:8], "little")
-        self._rng[key] = np.random.default_rng([RANDOM_SALT, int(key[1]), job_hash])
+        self._rng[key] = np.random.default_rng([RANDOM_SALT, int(key[1]), name_key(key[0])])
 
     def act(self, keys, obs, infos):
         out = np.zeros((len(keys), 2))

@@ -202,12 +202,14 @@ def geomamba_predictor(seed: int = 0, preset: str = "paper", perturb_zero_init: 
     return pred.eval()
 
 
-def goal_prior_query(job: Any):
-    """The local static-prior query (1024, 5) at the job's goal, from its map (A.2.6: z_goal fuses
-    the goal observation with the static-map point cloud centred at the goal)."""
-    from goinav_sim.prior import PriorQuery
+def goal_prior_query(job: Any, geometry_input: str = "local"):
+    """The geometry input (1024, 5) at the job's goal, from its map (A.2.6: z_goal fuses the goal
+    observation with the static-map point cloud centred at the goal): the local prior query, or the
+    full map (A.5.3) for ``geometry.input = full_world | full_agent``. Never drifted: the goal
+    position is given, odometry drift is an error of the agent's own estimate (A.5.4)."""
+    from geomamba.data import prior_inputs
 
-    return PriorQuery.from_boxes(job["map_boxes"]).query(float(job["goal_x"]), float(job["goal_z"]))
+    return prior_inputs(job["map_boxes"], [[float(job["goal_x"]), float(job["goal_z"])]], geometry_input)[0]
 
 
 class WorldModelPlanning(PredictorPlanningModel):
@@ -318,7 +320,6 @@ class WorldModelPlanning(PredictorPlanningModel):
     def goal_item(self, key: Any, job: Any, obs: Any, info: Any) -> torch.Tensor:
         self._mem[key] = {"state": None, "a_prev": None}
         if self.builds_geometry:
-            from geomamba.data import prior_inputs
             from geomamba.drift import rollout_drift
             from goinav_sim.constants import MAX_BLOCKS
 
@@ -327,11 +328,7 @@ class WorldModelPlanning(PredictorPlanningModel):
             self._mem[key]["drift"] = rollout_drift(
                 int(key[1]), job, steps, self.drift_radius, self.drift_sigma
             )
-        if self.builds_geometry and self.geometry_input != "local":
-            goal = [[float(job["goal_x"]), float(job["goal_z"])]]
-            goal_prior = prior_inputs(job["map_boxes"], goal, self.geometry_input)[0]
-        else:
-            goal_prior = goal_prior_query(job)  # undrifted (class docstring)
+        goal_prior = goal_prior_query(job, self.geometry_input if self.builds_geometry else "local")
         return self.wm.encode_goal(self._images([obs["goal_rgb"]]), goal_prior=self._floats([goal_prior]))[0]
 
     def end_episode(self, key: Any) -> None:

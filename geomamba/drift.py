@@ -21,10 +21,11 @@ Seeds (explicit integers, never Python's salted ``hash``):
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Mapping
 
 import numpy as np
+
+from goinav_sim.seeding import name_key
 
 SALT_TRAIN = 0x44524654  # "DRFT"
 SALT_INFER = 0x44524649  # "DRFI"
@@ -44,11 +45,6 @@ def drift_offsets(steps: int, radius: float, sigma: float, rng: np.random.Genera
             delta = delta * (radius / norm)
         out[t] = delta
     return out
-
-
-def name_key(name: str) -> int:
-    """A 64-bit integer of a string id (sha256), stable across processes and Python versions."""
-    return int.from_bytes(hashlib.sha256(str(name).encode()).digest()[:8], "little")
 
 
 def episode_drift(seed: int, episode_id: str, steps: int, radius: float, sigma: float) -> np.ndarray:

@@ -428,7 +428,11 @@ def test_world_model_planner_in_the_loop(tmp_path, model_kind, monkeypatch):
 
     # The toy env has a blank prior; the map query at the goal (the first PriorQuery of a process
     # builds the room's KD-tree, seconds) is replaced by the same blank query.
-    monkeypatch.setattr(wa, "goal_prior_query", lambda job: np.zeros((C.PRIOR_QUERY_POINTS, 5), np.float32))
+    monkeypatch.setattr(
+        wa,
+        "goal_prior_query",
+        lambda job, geometry_input="local": np.zeros((C.PRIOR_QUERY_POINTS, 5), np.float32),
+    )
     from eval.closed_loop import evaluate_model
     from geomamba.config import apply_overrides, tiny
 
