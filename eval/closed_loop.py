@@ -719,6 +719,10 @@ def evaluate(
     )
     run.update({k: v for k, v in desc.items() if k not in ("policy", "planner")})
     run.update(dict(meta or {}))
+    from eval.costs import runtime_info
+
+    # not part of the resume identity: a run may resume with another batch or thread count
+    run["runtime"] = runtime_info(batch_envs=int(batch_envs), workers=int(workers), device=device)
     identity = ("suite_sha256", "per_condition", "seeds", "policy", "planner", "model", "checkpoint")
 
     out_dir.mkdir(parents=True, exist_ok=True)

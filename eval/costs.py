@@ -15,6 +15,11 @@
   memory"); on the CPU the growth of the process's peak resident set during action selection over
   its resident set just before it (weights already resident are not counted: the CPU has no
   allocator statistics to separate them).
+
+``runtime`` (:func:`runtime_info`, beside ``costs``): what the numbers were measured on. The float
+rounding of a batched CPU matrix product depends on torch's thread count and on the batch shape, so
+a rollout replays bit for bit only with the same ``torch_threads`` and ``batch_envs``; other settings
+give the same trajectories to float32 rounding (measured: at most 2.4e-7 m apart over 60 blocks).
 """
 
 from __future__ import annotations
@@ -32,6 +37,21 @@ import numpy as np
 
 _STATUS = Path("/proc/self/status")
 _CLEAR_REFS = Path("/proc/self/clear_refs")
+
+
+def runtime_info(**settings: Any) -> dict[str, Any]:
+    """Versions, torch thread count and the given settings (batch_envs, workers, device)."""
+    import os
+    import platform
+    import sys
+
+    info: dict[str, Any] = {"python": platform.python_version(), "cpus": os.cpu_count()}
+    torch = sys.modules.get("torch")  # reference policies never load torch; do not import it for them
+    if torch is not None:
+        info.update({"torch": torch.__version__, "torch_threads": torch.get_num_threads()})
+    info.update({k: (str(v) if v is not None and not isinstance(v, int | float | str | bool) else v)
+                 for k, v in settings.items()})  # fmt: skip
+    return info
 
 
 def count_params(modules: Iterable[Any]) -> int:

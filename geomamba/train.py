@@ -14,11 +14,12 @@ data side's samplers realise the condition mix ``phase["variational_fraction"]``
 contract of ``geomamba.model``.
 
 Run directory: ``config.json`` (resolved config + ``run_info``: dataset hash, encoder id and hash, git
-commit), ``metrics.jsonl`` (one line per update and per validation), ``geometry_encoder.safetensors``,
+commit, torch version and thread count), ``metrics.jsonl`` (one line per update and per validation), ``geometry_encoder.safetensors``,
 ``checkpoints/<phase>_{last,best}.safetensors`` (model, optimizer, RNG and position; the vision
 encoder is excluded and identified by its hash) and ``loss_curve.png``. ``resume=True`` continues
 from the newest checkpoint exactly: same batches, same dropout draws, same parameters as an
-uninterrupted run.
+uninterrupted run with the same torch thread count (a 1-thread and a 2-thread run agree to 4 decimals
+in every logged loss, not bit for bit).
 """
 
 from __future__ import annotations
@@ -285,6 +286,9 @@ def train(
     elif not resume and (ckpt_dir.exists() and any(ckpt_dir.iterdir())):
         raise FileExistsError(f"{out} already holds checkpoints: pass resume=True or use a new directory")
     run_info = dict(run_info or {})
+    # float rounding of CPU matmuls depends on the thread count: a run is bit-exact (and resumes
+    # bit-exactly) only with the same torch_threads, so it is recorded
+    run_info.update(torch=torch.__version__, torch_threads=torch.get_num_threads())
     if vision is not None:
         run_info.setdefault("encoder", vision.info)  # encoder id + weight hash of raw-RGB runs
     if dist.main:

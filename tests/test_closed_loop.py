@@ -239,6 +239,9 @@ def test_planner_policy_batched_equals_sequential(tmp_path):
     assert costs["model_evals_per_action"] == cfg.model_evals_per_action
     assert costs["latency_samples"] > 0
     assert seq.run["planner"]["num_candidates"] == cfg.num_candidates
+    # what a replay needs to match bit for bit is recorded, and is not part of the resume identity
+    assert (seq.run["runtime"]["batch_envs"], bat.run["runtime"]["batch_envs"]) == (1, 3)
+    assert bat.run["runtime"]["workers"] == 1 and "python" in bat.run["runtime"]
 
 
 def test_oracle_curtain_passable():

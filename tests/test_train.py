@@ -76,6 +76,8 @@ def test_two_stage_run_outputs(tmp_path):
     assert summary["steps"] == 2 * 2 + 2 * 1
     saved = json.loads((tmp_path / "config.json").read_text())
     assert saved["run_info"]["dataset_sha256"] == "abc" and saved["config"]["name"] == "tiny"
+    # bit-exactness depends on the thread count, so the run says which it had
+    assert saved["run_info"]["torch_threads"] == torch.get_num_threads()
     for name in ("aligned_best", "aligned_last", "variational_best", "variational_last"):
         assert (tmp_path / "checkpoints" / f"{name}.safetensors").is_file()
     assert (tmp_path / "loss_curve.png").stat().st_size > 0
