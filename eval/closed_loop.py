@@ -24,6 +24,10 @@ Resumable: each finished rollout is appended (flushed) to ``rollouts.partial.jso
 ``resume=True`` reads it and an existing ``rollouts.parquet``, skips what is done, and merges by suite
 order, so the final bytes do not depend on how often the run was interrupted or in which order the
 workers finished (only the wall-clock timing columns differ between two runs of the same rollouts).
+A resume may also widen the selection (another ``suite`` group, a larger ``limit`` or
+``per_condition``, or none): a stratified sample grows into the whole group, keeping what is done. It
+may not narrow it (finished rollouts outside the new selection are refused, never dropped), nor
+change the suite, seeds, policy, planner or model.
 
 Policies (all through the same loop): :class:`OraclePolicy` (privileged A* on the physical scene),
 :class:`RandomPolicy` (uniform in the action disk, seeded) and :class:`PlannerPolicy` (CEM over a
@@ -723,7 +727,7 @@ def evaluate(
 
     # not part of the resume identity: a run may resume with another batch or thread count
     run["runtime"] = runtime_info(batch_envs=int(batch_envs), workers=int(workers), device=device)
-    identity = ("suite_sha256", "per_condition", "seeds", "policy", "planner", "model", "checkpoint")
+    identity = ("suite_sha256", "seeds", "policy", "planner", "model", "checkpoint")  # selection may widen
 
     out_dir.mkdir(parents=True, exist_ok=True)
     run_path, ro_path, side_path = out_dir / "run.json", out_dir / "rollouts.parquet", out_dir / SIDE_CAR
@@ -754,6 +758,13 @@ def evaluate(
         )
 
     order = {(str(j["job_id"]), s): (ji, si) for ji, j in enumerate(jobs) for si, s in enumerate(seeds)}
+    outside = [k for k in rows_by_key if k not in order]
+    if outside:
+        raise ValueError(
+            f"cannot resume {out_dir}: {len(outside)} finished rollouts (e.g. {outside[0][0]} seed "
+            f"{outside[0][1]}) lie outside the selection; resume with the same or a wider "
+            "--suite/--limit/--per-condition"
+        )
     todo = [(j, s) for s in seeds for j in jobs if (str(j["job_id"]), s) not in rows_by_key]
     skipped = len(order) - len(todo)
     done_keys = [k for k in rows_by_key if k in order]

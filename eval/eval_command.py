@@ -182,7 +182,10 @@ def eval_command(
         "cpu", "--planner-preset", help="CEM preset: paper (A.2.6 exactly), cpu (2 cores) or tiny."
     ),
     resume: bool = typer.Option(
-        False, "--resume", help="Continue an interrupted run in OUT, skipping finished (job, seed) pairs."
+        False,
+        "--resume",
+        help="Continue an interrupted run in OUT, skipping finished (job, seed) pairs; "
+        "may widen its selection (e.g. drop --per-condition), never narrow it.",
     ),
     record: bool = typer.Option(
         False, "--record", help="Also write every rollout as MCAP (Foxglove) under OUT/episodes/."

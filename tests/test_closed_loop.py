@@ -210,6 +210,24 @@ def test_per_condition_sample_keeps_every_condition(tmp_path):
     assert res.ran == 2 and run["per_condition"] == 1
     with pytest.raises(ValueError, match="per_condition"):
         _run(tmp_path, "bad", per_condition=0, jobs=path)
+    # a resume widens the sample into the whole group, keeping what is done: same bytes as one full run
+    wide = evaluate(path, [42], ReferencePolicyFactory("random"), tmp_path / "r", suite="inconsistent",
+                    resume=True, env_factory=ToyEnv, progress=False, clock=zero_clock)  # fmt: skip
+    full = evaluate(path, [42], ReferencePolicyFactory("random"), tmp_path / "full", suite="inconsistent",
+                    env_factory=ToyEnv, progress=False, clock=zero_clock)  # fmt: skip
+    assert (
+        wide.ran,
+        wide.skipped,
+        json.loads((tmp_path / "r" / "run.json").read_text())["per_condition"],
+    ) == (3, 2, None)
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in ("policy_ms", "sim_ms")} for r in rows]  # noqa: E731
+    assert strip(wide.rows) == strip(full.rows)
+    # narrowing would drop finished rollouts: refused in one line, the run left as it was
+    before = (tmp_path / "r" / "rollouts.parquet").read_bytes()
+    with pytest.raises(ValueError, match="outside the selection"):
+        evaluate(path, [42], ReferencePolicyFactory("random"), tmp_path / "r", suite="inconsistent",
+                 per_condition=1, resume=True, env_factory=ToyEnv, progress=False)  # fmt: skip
+    assert (tmp_path / "r" / "rollouts.parquet").read_bytes() == before
 
 
 def test_random_policy_seeded_and_in_disk(tmp_path):
