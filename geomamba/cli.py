@@ -70,6 +70,8 @@ class _MetricsFollower:
                 continue
             r = json.loads(line)
             stage = r.get("stage", "?")
+            if r.get("split") == "probe":  # stage 0's latent check, not an update
+                continue
             if r.get("split") == "val":
                 if r.get("wm") is not None:
                     self.val[stage] = r["wm"]

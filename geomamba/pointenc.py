@@ -181,6 +181,44 @@ class PointAutoencoder(nn.Module):
         return out
 
 
+@torch.no_grad()
+def latent_probe(ae: PointAutoencoder, points: torch.Tensor) -> dict[str, float]:
+    """Does the autoencoder's reconstruction depend on its latent? A health check of stage 0.
+
+    The decoder's 100 learned queries alone can emit the batch's average cloud, a local minimum in
+    which the encoder's Z_g no longer matters: then the frozen encoder hands the world model a
+    constant and the geometry branch carries nothing. On a batch (B >= 2 clouds):
+
+    - ``latent_use``: (Chamfer of each cloud decoded from another cloud's Z_g (the batch rolled by
+      one) - Chamfer from its own) / Chamfer from its own; 0 when the decoder ignores Z_g;
+    - ``zg_spread``: mean squared distance of the clouds' Z_g from their batch mean over the mean
+      squared norm of Z_g; about 1e-2 for a random-init encoder on local queries.
+
+    No randomness is drawn (dropout is 0 in E_G and D_G), so a probe leaves training bit-exact.
+    """
+    if points.shape[0] < 2:
+        raise ValueError("the latent probe needs a batch of at least 2 clouds")
+    target = points.float()
+    if not ae.encoder.deformable_label:
+        target = torch.cat([target[..., :4], torch.zeros_like(target[..., 4:])], -1)
+    z = ae.encoder(points)
+    g = ae.cfg.geometry
+    own = reconstruction_loss(ae.decoder(z), target, g.lambda_walk, g.lambda_deform)["chamfer"]
+    other = reconstruction_loss(ae.decoder(z.roll(1, 0)), target, g.lambda_walk, g.lambda_deform)["chamfer"]
+    zf = z.double().flatten(1)
+    spread = ((zf - zf.mean(0)) ** 2).sum(1).mean() / (zf**2).sum(1).mean()
+    return {
+        "chamfer": float(own),
+        "chamfer_shuffled": float(other),
+        "latent_use": float((other - own) / own),
+        "zg_spread": float(spread),
+    }
+
+
+LATENT_USE_FLOOR = 0.01
+"""Below this ``latent_use`` at the end of stage 0, ``goinav train`` warns that Z_g is near constant."""
+
+
 def full_map_sample(map_points: np.ndarray, n_points: int = 1024) -> np.ndarray:
     """``n_points`` rows of a whole static map (M, 5), world frame, chosen by the local query's own
     rule (A.1.1: "deterministic voxel-based subsampling when more points are available, and padding

@@ -35,7 +35,7 @@ from safetensors.torch import save_file
 
 from geomamba.baselines import build_model
 from geomamba.config import GeoMambaConfig
-from geomamba.pointenc import PointAutoencoder
+from geomamba.pointenc import LATENT_USE_FLOOR, PointAutoencoder, latent_probe
 
 Batches = Callable[[dict, int], Iterable[dict]]
 FORMAT_VERSION = "1"
@@ -214,6 +214,7 @@ def pretrain_geometry(
     opt = torch.optim.AdamW(ae.parameters(), lr=g.pretrain_lr, weight_decay=g.pretrain_weight_decay)
     metrics = MetricsLog(out / "metrics.jsonl")
     step = 0
+    probe = None
     for epoch in range(g.pretrain_epochs):
         for pts in point_batches(epoch):
             losses = ae(pts.to(dev))
@@ -227,7 +228,18 @@ def pretrain_geometry(
                     {"stage": "geometry", "epoch": epoch, "step": 0, "geometry_step": step}
                     | {k: float(v.detach()) for k, v in losses.items() if k != "pred"}
                 )
-        log(f"geometry epoch {epoch}: loss {float(losses['loss'].detach()):.4f}")
+        probe = latent_probe(ae, pts.to(dev)) if pts.shape[0] >= 2 else None
+        text = f"geometry epoch {epoch}: loss {float(losses['loss'].detach()):.4f}"
+        if probe is not None:
+            if dist.main:
+                metrics.write({"stage": "geometry", "split": "probe", "epoch": epoch, "step": 0,
+                               "geometry_step": step} | probe)  # fmt: skip
+            text += f", latent use {probe['latent_use']:+.2%}, Z_g spread {probe['zg_spread']:.1e}"
+        log(text)
+    if probe is not None and probe["latent_use"] < LATENT_USE_FLOOR:
+        log(f"warning: the geometry decoder barely reads its latent (latent use {probe['latent_use']:+.2%} < "
+            f"{LATENT_USE_FLOOR:.0%}): Z_g is close to constant and the world model gets no geometry from it; "
+            "pretrain longer (geometry.pretrain_epochs, geometry.pretrain_clouds)")  # fmt: skip
     state = {k: v.detach().cpu() for k, v in ae.encoder.state_dict().items()}
     if dist.main:
         _atomic_save(state, path, {"format_version": FORMAT_VERSION, "config": cfg.to_json()})

@@ -14,7 +14,7 @@ from geomamba.drift import drift_offsets
 from geomamba.ema import EMA
 from geomamba.fusion import build_fusion
 from geomamba.model import GeoMambaWM, teacher_loss
-from geomamba.pointenc import PointAutoencoder, reconstruction_loss
+from geomamba.pointenc import PointAutoencoder, latent_probe, reconstruction_loss
 from geomamba.predictor import Predictor
 
 torch.set_num_threads(1)
@@ -501,3 +501,24 @@ def test_drift_offsets_bounded_and_deterministic():
     assert np.hypot(a[:, 0], a[:, 1]).max() <= 0.1 + 1e-12
     assert np.abs(a).max() > 0
     assert not drift_offsets(5, 0.0, 0.05, np.random.default_rng(0)).any()
+
+
+def test_latent_probe_sees_a_decoder_that_ignores_its_latent():
+    """Stage 0's health check (pointenc.latent_probe): a decoder cut off from Z_g (its cross-attention
+    outputs zeroed: the mean-cloud minimum) has latent use exactly 0; a random-init one reads Z_g, and a
+    random-init encoder's Z_g varies between clouds."""
+    torch.manual_seed(0)
+    ae = PointAutoencoder(preset("tiny")).eval()
+    g = torch.Generator().manual_seed(1)
+    clouds = torch.cat(
+        [torch.rand(4, 64, 3, generator=g) * 2 - 1, (torch.rand(4, 64, 2, generator=g) > 0.5).float()], -1
+    )
+    live = latent_probe(ae, clouds)
+    assert live["latent_use"] != 0.0 and live["zg_spread"] > 1e-4
+    for layer in ae.decoder.layers:
+        torch.nn.init.zeros_(layer.cross.proj.weight)
+        torch.nn.init.zeros_(layer.cross.proj.bias)
+    dead = latent_probe(ae, clouds)
+    assert dead["latent_use"] == 0.0 and dead["chamfer"] == dead["chamfer_shuffled"]
+    with pytest.raises(ValueError, match="at least 2"):
+        latent_probe(ae, clouds[:1])

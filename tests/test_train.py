@@ -87,6 +87,10 @@ def test_two_stage_run_outputs(tmp_path):
     assert stage2 and all("teacher" in r and r["lr"] == 3e-5 for r in stage2)
     assert stage1 and all("teacher" not in r and r["lr"] == 3e-4 for r in stage1)
     assert any(r["stage"] == "geometry" for r in rows)
+    # stage 0 checks once per epoch whether its decoder reads the latent (pointenc.latent_probe)
+    probes = [r for r in rows if r.get("split") == "probe"]
+    assert [r["epoch"] for r in probes] == list(range(cfg.geometry.pretrain_epochs))
+    assert all(np.isfinite(r["latent_use"]) and r["zg_spread"] >= 0 for r in probes)
     # The frozen encoder of the run is the stage-0 one.
     model = load_model(tmp_path / "checkpoints" / "variational_last.safetensors")
     with safe_open(str(tmp_path / "geometry_encoder.safetensors"), framework="pt") as f:
