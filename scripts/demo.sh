@@ -36,6 +36,9 @@ step "4/7 encode every frame view once with the frozen encoder ($ENCODER)"
 $GOINAV encode "$DATA" --encoder "$ENCODER"
 
 step "5/7 train GeoMamba-WM ($PRESET preset: stage 0 geometry autoencoder, stage 1 aligned, stage 2 90/10)"
+# A smoke test of the pipeline, seconds of training: its stage 0 is expected to warn that the decoder
+# barely reads its latent (goinav train's "latent use" line); a real run uses --preset cpu or paper.
+if [ "$PRESET" = tiny ]; then echo "(tiny: a smoke test of the whole pipeline, not a trained model; expect stage 0's latent-use warning)"; fi
 rm -rf "$RUN"
 $GOINAV train --dataset "$DATA" --preset "$PRESET" --features "$ENCODER" --out "$RUN"
 
