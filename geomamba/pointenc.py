@@ -169,10 +169,16 @@ class PointAutoencoder(nn.Module):
             cfg.geometry.mlp_ratio,
         )
 
-    def forward(self, points: torch.Tensor) -> dict[str, torch.Tensor]:
+    def target(self, points: torch.Tensor) -> torch.Tensor:
+        """The reconstruction target: the input, its deformable label zeroed when the encoder is
+        configured without it."""
         target = points.float()
         if not self.encoder.deformable_label:
             target = torch.cat([target[..., :4], torch.zeros_like(target[..., 4:])], -1)
+        return target
+
+    def forward(self, points: torch.Tensor) -> dict[str, torch.Tensor]:
+        target = self.target(points)
         pred = self.decoder(self.encoder(points))
         out = reconstruction_loss(
             pred, target, self.cfg.geometry.lambda_walk, self.cfg.geometry.lambda_deform
@@ -198,9 +204,7 @@ def latent_probe(ae: PointAutoencoder, points: torch.Tensor) -> dict[str, float]
     """
     if points.shape[0] < 2:
         raise ValueError("the latent probe needs a batch of at least 2 clouds")
-    target = points.float()
-    if not ae.encoder.deformable_label:
-        target = torch.cat([target[..., :4], torch.zeros_like(target[..., 4:])], -1)
+    target = ae.target(points)
     z = ae.encoder(points)
     g = ae.cfg.geometry
     own = reconstruction_loss(ae.decoder(z), target, g.lambda_walk, g.lambda_deform)["chamfer"]
