@@ -767,8 +767,7 @@ def evaluate(
         )
     todo = [(j, s) for s in seeds for j in jobs if (str(j["job_id"]), s) not in rows_by_key]
     skipped = len(order) - len(todo)
-    done_keys = [k for k in rows_by_key if k in order]
-    succ = sum(bool(rows_by_key[k]["success"]) for k in done_keys)
+    succ = sum(bool(r["success"]) for r in rows_by_key.values())  # every finished row is in order (above)
 
     record_dir = out_dir if record else None
     meter = CostMeter(device=device)
@@ -781,8 +780,8 @@ def evaluate(
     elif getattr(pol, "cfg", None) is not None:
         meter.model_evals_per_action = pol.cfg.model_evals_per_action
 
-    prog = _progress(len(order), len(done_keys), succ, progress and todo != [])
-    state = {"n": len(done_keys), "succ": succ}
+    prog = _progress(len(order), len(rows_by_key), succ, progress and todo != [])
+    state = {"n": len(rows_by_key), "succ": succ}
     with open(side_path, "a", encoding="utf-8") as side:
 
         def on_done(row: dict) -> None:
@@ -811,9 +810,7 @@ def evaluate(
             else:
                 _run_parallel(todo, policy_factory, env_factory, workers, record_dir, on_done)
 
-    rows = sorted(
-        (r for k, r in rows_by_key.items() if k in order), key=lambda r: order[(r["job_id"], r["seed"])]
-    )
+    rows = sorted(rows_by_key.values(), key=lambda r: order[(r["job_id"], r["seed"])])
     write_rollouts(ro_path, rows)
     costs = meter.summary() if todo and workers <= 1 else (previous.get("costs") or meter.summary())
     if workers > 1 or batch_envs > 1:
