@@ -45,6 +45,7 @@ CAMERA_PITCH_DEG = 12.0  # downward
 PRIOR_QUERY_RADIUS = 1.0
 PRIOR_QUERY_POINTS = 1024
 PRIOR_COLUMNS = ("x", "y", "z", "walkable", "deformable")
+BOX_KINDS = ("rigid", "deformable", "dynamic")  # CONTRACTS box struct `kind`
 
 # A.1.2 Geometric inconsistencies.
 SHUFFLE_MAX = 0.4  # per-axis displacement bound of the shuffled barrier

@@ -26,7 +26,7 @@ import numpy as np
 from goinav_sim import constants as C
 from goinav_sim.condition import ALIGNED_VARIANTS, GEOMETRIES, NOISES, Condition
 from goinav_sim.inconsistencies import build_scene
-from goinav_sim.inconsistencies.base import BOX_KINDS, Box
+from goinav_sim.inconsistencies.base import Box
 from goinav_sim.layout import sample_layout
 
 __all__ = [
@@ -220,7 +220,7 @@ def validate_job(job: dict) -> dict:
     radius = _float(job["success_radius"], "job column 'success_radius'")
     if radius <= 0.0:
         raise ValueError(f"job column 'success_radius' must be > 0, got {radius}")
-    out["physical_boxes"] = _boxes(job, "physical_boxes", BOX_KINDS)
+    out["physical_boxes"] = _boxes(job, "physical_boxes", C.BOX_KINDS)
     # The prior is static (A.1.1): a moving obstacle cannot be mapped.
     out["map_boxes"] = _boxes(job, "map_boxes", ("rigid", "deformable"))
     out.update(

@@ -74,6 +74,7 @@ from collections.abc import Iterable, Mapping, Sequence
 import numpy as np
 
 from goinav_sim.constants import (
+    BOX_KINDS,
     PRIOR_COLUMNS,
     PRIOR_QUERY_POINTS,
     PRIOR_QUERY_RADIUS,
@@ -84,7 +85,6 @@ from goinav_sim.constants import (
 PRIOR_SPACING = 0.025
 """Surface sampling grid of the prior in metres (1600 points per square metre)."""
 
-BOX_KINDS = ("rigid", "deformable", "dynamic")
 
 # Voxel ladder v_k = 2 ** (-k / VOXEL_LADDER_STEPS), k = 0..VOXEL_LADDER_MAX: 1 m down to ~1 mm, with
 # rungs 4.4 % apart so the kept count overshoots 1024 by under ~10 % (few points dropped at the end).

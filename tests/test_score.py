@@ -218,7 +218,9 @@ def test_group_scores_reproduce_37_78_pm_6_94(tmp_path):
 
 def test_condition_names_match_simulator_vocabulary():
     from goinav_sim import condition as C
+    from goinav_sim.constants import BOX_KINDS
 
+    assert sc.BOX_KINDS == BOX_KINDS
     assert sc.ALIGNED_VARIANTS == C.ALIGNED_VARIANTS
     assert sc.GEOMETRIES == C.GEOMETRIES
     assert sc.NOISES == C.NOISES

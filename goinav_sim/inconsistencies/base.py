@@ -25,7 +25,6 @@ import numpy as np
 from goinav_sim import constants as C
 from goinav_sim.layout import Layout, routes_around_both_ends
 
-BOX_KINDS = ("rigid", "deformable", "dynamic")
 SHUFFLE_SALT = 0x5F0FF1E  # the per-layout barrier displacement stream (A.1.2), independent of layouts
 MAX_SHUFFLE_ATTEMPTS = 1000
 
@@ -45,8 +44,8 @@ class Box:
     height: float
 
     def __post_init__(self) -> None:
-        if self.kind not in BOX_KINDS:
-            raise ValueError(f"box kind must be one of {BOX_KINDS}, got {self.kind!r}")
+        if self.kind not in C.BOX_KINDS:
+            raise ValueError(f"box kind must be one of {C.BOX_KINDS}, got {self.kind!r}")
 
     def to_dict(self) -> dict:
         return {
