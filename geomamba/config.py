@@ -247,55 +247,22 @@ class GeoMambaConfig:
     def stages(self) -> list[dict]:
         """The curriculum as phases ``{"name", "epochs", "lr", "variational_fraction", "teacher"}`` (5.1, A.10)."""
         t = self.train
+
+        def phase(name: str, epochs: int, lr: float, fraction: float = 0.0, teacher: bool = False) -> dict:
+            return {"name": name, "epochs": epochs, "lr": lr, "variational_fraction": fraction, "teacher": teacher}
+
         if t.curriculum == "two_stage":
             return [
-                {
-                    "name": "aligned",
-                    "epochs": t.stage1_epochs,
-                    "lr": t.stage1_lr,
-                    "variational_fraction": 0.0,
-                    "teacher": False,
-                },
-                {
-                    "name": "variational",
-                    "epochs": t.stage2_epochs,
-                    "lr": t.stage2_lr,
-                    "variational_fraction": t.variational_fraction,
-                    "teacher": t.teacher,
-                },
+                phase("aligned", t.stage1_epochs, t.stage1_lr),
+                phase("variational", t.stage2_epochs, t.stage2_lr, t.variational_fraction, t.teacher),
             ]
         if t.curriculum == "aligned_only":
-            return [
-                {
-                    "name": "aligned",
-                    "epochs": t.stage1_epochs,
-                    "lr": t.stage1_lr,
-                    "variational_fraction": 0.0,
-                    "teacher": False,
-                }
-            ]
+            return [phase("aligned", t.stage1_epochs, t.stage1_lr)]
         if t.curriculum == "direct_variational":
             # A.10: the variational data (the stage-2 90/10 mixture, as "variational data" means in 6.1)
             # from scratch, with the stage-1 budget and learning rate, no teacher.
-            return [
-                {
-                    "name": "variational",
-                    "epochs": t.stage1_epochs,
-                    "lr": t.stage1_lr,
-                    "variational_fraction": t.variational_fraction,
-                    "teacher": False,
-                }
-            ]
-        return [
-            {
-                "name": f"ladder{i}",
-                "epochs": e,
-                "lr": t.stage1_lr,
-                "variational_fraction": frac,
-                "teacher": False,
-            }
-            for i, (e, frac) in enumerate(t.ladder)
-        ]
+            return [phase("variational", t.stage1_epochs, t.stage1_lr, t.variational_fraction)]
+        return [phase(f"ladder{i}", e, t.stage1_lr, frac) for i, (e, frac) in enumerate(t.ladder)]
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
