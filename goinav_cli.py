@@ -1,4 +1,4 @@
-"""The `goinav` command: a thin root over the four packages' own typer sub-apps (ARCHITECTURE.md).
+"""The `goinav` command: a thin root over the four packages' own typer sub-apps (docs/architecture.md).
 
 Each package owns its verbs in ``<package>/cli.py`` and keeps heavy imports (sapien, torch) inside
 the command functions, so ``goinav --help`` and ``goinav score`` stay fast and light.

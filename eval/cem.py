@@ -1,46 +1,15 @@
 """Cross-Entropy Method planning in a learned latent space (paper 3.6 and A.2.6).
 
-The planner optimises an ``H``-step sequence of planar displacements so that the world model's
-predicted latent after the last step lands near the goal latent:
+Minimises ``C(z_hat_H) = ||z_hat_H - z_goal||^2`` over H-step sequences of planar displacements:
+``num_candidates`` Gaussian samples per round, projected onto the 0.4 m disk, refitted to the
+``num_elites`` cheapest for ``iterations`` rounds; the plan is the final elites' mean, executed one
+action at a time with replanning (:class:`RecedingHorizonCEM`). Following DINO-WM: the mean is
+always a candidate, the std is the unbiased one floored at ``min_std``, and the plan's tail warm
+starts the next solve. :func:`solve` batches environments and candidates through an incremental
+:meth:`PlanningModel.rollout`; :func:`solve_naive` is the reference. Each environment draws its noise
+from its own CPU ``torch.Generator``, so a plan depends only on its seed.
 
-    C(z_hat_H) = ||z_hat_H - z_goal||^2,        a*_{1:H} = argmin C.
-
-Protocol (A.2.6, "identical to DINO-WM"): ``num_candidates`` sequences are drawn from a diagonal
-Gaussian per step, every sampled action is projected onto the ``|a| <= 0.4 m`` disk, the
-``num_elites`` cheapest are kept, the Gaussian is refitted to them (mean and standard deviation,
-the latter floored at ``min_std``), and this repeats for ``iterations`` rounds. The plan is the mean
-of the final elites; the closed loop executes its first action and replans after the next
-observation (receding horizon).
-
-Choices taken from DINO-WM's ``planning/cem.py`` and ``planning/mpc.py`` where the paper is silent:
-
-- the first candidate of every round is the current mean itself (``include_mean``), so the refit
-  never loses the incumbent;
-- the standard deviation of the elites is the unbiased one (``torch.std``), floored at ``min_std``;
-- warm start (``warm_start``): DINO-WM's MPC passes the not-yet-executed tail of the last plan to
-  the next solve as the initial mean and pads it with zeros; the standard deviation restarts at
-  ``init_std``. The paper's "identical to DINO-WM" makes this the default; ``warm_start=False``
-  starts every solve from a zero mean.
-
-Two implementations share the sampling code and so draw the same noise in the same order:
-
-- :func:`solve` (fast): all environments and candidates in one batch of shape ``(E, N, H, 2)``;
-  the observation and the goal are encoded once per solve; the model rolls the predictor out
-  incrementally (a KV cache) through :meth:`PlanningModel.rollout`.
-- :func:`solve_naive` (reference, the oracle of tests and benchmarks): one environment at a time,
-  the observation re-encoded in every round (as DINO-WM's ``wm.rollout`` does) and the predictor run
-  on the whole sequence again at every horizon step (:meth:`PlanningModel.rollout_naive`).
-
-Each environment owns a ``torch.Generator`` on the CPU (noise is drawn there and moved to the model's
-device), so a plan depends only on its own seed, never on which other environments share the batch,
-on the batch size or on the device. Costs are computed in float64 and elites are chosen by a stable
-sort, so the fp32 round-off between the fast and the naive rollout can only change the choice when
-two candidates' costs tie to within that round-off. Measured with ``geomamba``'s paper-shape
-predictor (random init): latents agree to 4e-6 (|z| ~ 0.5), costs to 1e-4, while the 25th and 26th
-cheapest of 256 candidates are typically 0.05 apart; so a flip has a probability of order 1e-3 per
-round. The tests use fixed seeds (where the two agree bit for bit); a divergence over a long closed
-loop is round-off, not a bug. The KV cache itself is exact: in teacher forcing ``step`` reproduces
-the band-masked ``forward`` to the last bits.
+The DINO-WM choices and the measured fast-vs-naive agreement: docs/evaluation.md, section "CEM planner".
 """
 
 from __future__ import annotations

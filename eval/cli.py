@@ -26,7 +26,7 @@ def score(
         "(root holding suite.parquet). Its sha256 must equal run.json's suite_sha256.",
     ),
     as_json: bool = typer.Option(
-        False, "--json", help="Print the CONTRACTS.md score JSON on stdout and nothing else there."
+        False, "--json", help="Print score JSON of docs/contracts.md on stdout and nothing else there."
     ),
     by: str | None = typer.Option(
         None,
@@ -45,7 +45,7 @@ def score(
         help="Also draw overhead path plots (one PNG per job, every run's paths) into DIR/plots with an index page.",
     ),
 ) -> None:
-    """Score stored rollouts: SR and SoftSPL per group, mean ± sd over seeds (paper A.1.7, CONTRACTS.md).
+    """Score stored rollouts: SR and SoftSPL per group, mean ± sd over seeds (paper A.1.7, docs/contracts.md).
 
     Writes DIR/scores.md, DIR/scores.csv and DIR/scores.json (and scores_by_condition.csv, plots/).
 

@@ -1,39 +1,16 @@
 """Closed-loop evaluation: every (job, seed) of a suite played in ``goinav_sim`` by a policy
-(paper 3.6, 4, A.1.6, A.1.7, A.2.7; CONTRACTS.md "Rollouts and results").
+(paper 3.6, 4, A.1.6, A.1.7, A.2.7).
 
-A rollout starts with ``env.reset(seed=seed, options={"job": job})`` and executes one action block per
-policy decision until the simulator reports success (``terminated``: within ``success_radius`` of the
-goal, so evaluation ends at the first successful block) or ``max_blocks`` (``truncated``, 60).
+A rollout is ``env.reset(seed=seed, options={"job": job})`` and one action block per policy decision
+until ``terminated`` (success) or ``truncated`` (``max_blocks``). Output in ``results/<run>``:
+``rollouts.parquet`` (one row per (job_id, seed), suite then seed order), ``run.json`` (with
+``costs`` and ``runtime``) and, with ``record``, one MCAP file per rollout. Resumable through
+``rollouts.partial.jsonl``; a resume may widen the selection but never narrow it. Policies
+(:class:`OraclePolicy`, :class:`RandomPolicy`, :class:`PlannerPolicy`) are batched; ``workers`` > 1
+runs rollouts in that many processes.
 
-Output, ``out_dir`` = ``results/<run>``:
-
-- ``rollouts.parquet``, one row per (job_id, seed) in suite order then seed order: ``job_id`` string,
-  ``seed`` int64, ``positions`` list of [x, z] float64 (the start and the position after every executed
-  block), ``success`` bool (as the simulator reported it), plus ``blocks`` int64, ``collided`` and
-  ``clipped`` list of bool per block, ``collisions`` int64, and the per-block timings ``policy_ms``
-  (observation in to action out; for a batch of environments, the batch's time) and ``sim_ms``
-  (the simulator's step) as list of float64.
-- ``run.json``: ``name``, ``suite_sha256`` (sha256 of the suite file's bytes), ``seeds``, ``dataset``,
-  ``policy``, ``model``, ``checkpoint``, ``planner``, ``costs`` (A.2.7, :mod:`eval.costs`) and
-  ``summary`` (rollouts, successes, SR per seed as the simulator reported it; ``goinav score`` is the
-  authority).
-- with ``record``: ``episodes/<job_id>__seed<seed>.mcap``, each rollout in the dataset's MCAP layout
-  (``goinav_data.mcap_io``), for Foxglove.
-
-Resumable: each finished rollout is appended (flushed) to ``rollouts.partial.jsonl``; a run with
-``resume=True`` reads it and an existing ``rollouts.parquet``, skips what is done, and merges by suite
-order, so the final bytes do not depend on how often the run was interrupted or in which order the
-workers finished (only the wall-clock timing columns differ between two runs of the same rollouts).
-A resume may also widen the selection (another ``suite`` group, a larger ``limit`` or
-``per_condition``, or none): a stratified sample grows into the whole group, keeping what is done. It
-may not narrow it (finished rollouts outside the new selection are refused, never dropped), nor
-change the suite, seeds, policy, planner or model.
-
-Policies (all through the same loop): :class:`OraclePolicy` (privileged A* on the physical scene),
-:class:`RandomPolicy` (uniform in the action disk, seeded) and :class:`PlannerPolicy` (CEM over a
-world model, :mod:`eval.cem`). A policy is batched: ``act`` gets several episodes at once, so the
-planner solves many jobs in one batch (``batch_envs``). ``workers`` > 1 runs rollouts in that many
-processes (each with its own simulator), for policies given as a picklable factory.
+The format: docs/contracts.md, section "Rollouts and results"; columns, resume rules and workers:
+docs/evaluation.md, section "Closed-loop evaluation".
 """
 
 from __future__ import annotations
@@ -269,7 +246,7 @@ SUITES = ("aligned", "inconsistent", "all")
 def load_suite(
     path: str | Path, suite: str = "all", limit: int | None = None, per_condition: int | None = None
 ) -> list[dict]:
-    """Jobs of ``suite.parquet`` (CONTRACTS.md job table) in file order: the ``aligned`` or
+    """Jobs of ``suite.parquet`` (docs/contracts.md, section "The job") in file order: the ``aligned`` or
     ``inconsistent`` group or ``all``; with ``per_condition`` only the first that many jobs of each
     condition (a stratified sample that keeps every condition); then the first ``limit`` of them."""
     import pyarrow.parquet as pq
@@ -295,7 +272,7 @@ def load_suite(
             raise ValueError("per_condition must be >= 1")
         taken: dict[tuple, int] = {}
         picked = []
-        for r in rows:  # a condition = the contract's condition columns (CONTRACTS.md job table)
+        for r in rows:  # a condition = the condition columns of docs/contracts.md, "The job"
             c = tuple(r.get(k) for k in ("group", "aligned_variant", "geometry", "deformable", "noise"))
             if taken.get(c, 0) < per_condition:
                 taken[c] = taken.get(c, 0) + 1

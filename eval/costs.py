@@ -1,25 +1,13 @@
 """Inference cost metrics of a policy (paper A.2.7, Table 8), written to ``run.json`` under ``costs``.
 
-- ``params_loaded``: every parameter held in memory while selecting actions, frozen encoders
-  included (the sum over the policy's modules, shared tensors counted once);
-- ``latency_ms_median``, ``latency_ms_p95``: wall time from an observation in to an action out,
-  encoders, prediction and planning included, the simulator excluded (environment batch of 1, as the
-  paper measures on one A6000);
-- ``gflops_per_action``: floating-point operations of one action selection, counted by
-  ``torch.utils.flop_counter.FlopCounterMode`` (matrix products and attention; element-wise work is
-  not counted, as in torch's counter);
-- ``model_evals_per_action``: transition predictions per action, iterations x candidates x horizon
-  for CEM (10,240 at the paper preset); 0 for policies without a model;
-- ``peak_mem_mb``: on CUDA the peak allocated memory during action selection
-  (``torch.cuda.max_memory_allocated``, weights included, as the paper's "maximum allocated GPU
-  memory"); on the CPU the growth of the process's peak resident set during action selection over
-  its resident set just before it (weights already resident are not counted: the CPU has no
-  allocator statistics to separate them).
+``params_loaded`` (every parameter held while acting, frozen encoders included),
+``latency_ms_median`` / ``latency_ms_p95`` (observation in to action out, batch of 1),
+``gflops_per_action`` (``torch.utils.flop_counter.FlopCounterMode``), ``model_evals_per_action``
+(iterations x candidates x horizon for CEM) and ``peak_mem_mb``. :func:`runtime_info` records what
+they were measured on (device, torch version and threads, ``batch_envs``), because CPU float rounding
+depends on both the thread count and the batch shape.
 
-``runtime`` (:func:`runtime_info`, beside ``costs``): what the numbers were measured on. The float
-rounding of a batched CPU matrix product depends on torch's thread count and on the batch shape, so
-a rollout replays bit for bit only with the same ``torch_threads`` and ``batch_envs``; other settings
-give the same trajectories to float32 rounding (measured: at most 2.4e-7 m apart over 60 blocks).
+How each metric is counted on CUDA and on the CPU: docs/evaluation.md, section "Inference costs".
 """
 
 from __future__ import annotations

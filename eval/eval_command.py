@@ -5,7 +5,8 @@ A.2.6, A.2.7). A thin typer wrapper over :mod:`eval.closed_loop`; register it wi
     goinav eval --checkpoint runs/geomamba --dataset datasets/goinav-v1 --planner-preset cpu --out results/geomamba
 
 Every (job, seed) of the dataset's ``suite.parquet`` is played in ``goinav_sim``; ``OUT/run.json`` and
-``OUT/rollouts.parquet`` follow CONTRACTS.md ("Rollouts and results"); ``goinav score`` scores them.
+``OUT/rollouts.parquet`` follow docs/contracts.md, section "Rollouts and results"; ``goinav score``
+scores them.
 """
 
 from __future__ import annotations
@@ -219,7 +220,7 @@ def eval_command(
         + " (e.g. odometry.infer_radius=0.1 for Table 17's noisy inference).",
     ),
 ) -> None:
-    """Play every (job, seed) of a suite in the simulator and write the rollouts (CONTRACTS.md)."""
+    """Play every (job, seed) of a suite in the simulator and write the rollouts (docs/contracts.md)."""
     from eval.cem import PRESETS, get_preset
     from eval.closed_loop import (
         POLICY_NAMES,

@@ -1,29 +1,14 @@
 """The geodesic oracle of the GOI-NAV score: occupancy grid and shortest-path distance fields.
 
-Paper A.1.7 defines SoftSPL through "the physical-scene geodesic distance" to the goal; CONTRACTS.md
-("Scoring") makes it exact, and this module implements that text to the letter:
+Implements docs/contracts.md, section "Scoring", to the letter: the 160 x 160 grid of 0.05 m cells,
+cells within 0.16 m of a ``rigid`` physical box or beyond |x|, |z| > 3.84 occupied, 8-connected moves
+(a diagonal needs both orthogonal neighbours free), points mapped to their cell or the nearest free
+one. Distance fields are exact shortest paths by batched fast sweeps of Bellman-Ford relaxation until
+every edge satisfies the triangle inequality, the same float values heapq Dijkstra gives
+(tests/test_geodesic.py). numpy only, so anyone can score without the simulator.
 
-- a 160 x 160 grid of 0.05 m cells over the room interior, cell (i, j) centred at
-  (-3.975 + 0.05 i, -3.975 + 0.05 j), i along x and j along z;
-- a cell is occupied if its centre lies within the agent radius 0.16 m (Euclidean distance to the
-  box footprint rectangle, <=) of a ``rigid`` physical box, or |x| > 3.84 or |z| > 3.84 (the walls);
-  ``deformable`` and ``dynamic`` boxes are free;
-- 8-connected moves cost 0.05 and 0.05 * sqrt(2); a diagonal move needs both orthogonal neighbours free;
-- a point maps to the cell containing it (floor((x + 4) / 0.05), indices clipped to 0..159); if that
-  cell is occupied, to the free cell whose centre is nearest to the point (squared Euclidean distance
-  in float64; ties: smallest i, then smallest j);
-- d(p) = shortest path cost from p's cell to the goal's cell, infinite if unreachable.
-
-The distance fields are exact shortest paths computed by Bellman-Ford relaxation organised as fast
-sweeps (Gauss-Seidel passes along +x, -x, +z, -z, each relaxing every edge that points along the pass),
-repeated until every edge satisfies the triangle inequality (checked in whole-array operations). A fixed
-point of the relaxation is the shortest-path
-solution (every edge satisfies the triangle inequality and every finite value is a path cost), and
-since float addition is monotone the fixed point is the same float values heapq Dijkstra gives
-(tests/test_geodesic.py checks it against a heapq reference on random scenes). Each pass step is one
-numpy operation over a whole grid line of a batch of fields, so the Python overhead is per grid line,
-never per cell or per rollout. The module imports numpy only, so anyone can score without the
-simulator (ARCHITECTURE.md).
+Why the fixed point equals Dijkstra's and how the sweeps are vectorised: docs/evaluation.md,
+section "Geodesic oracle".
 """
 
 from __future__ import annotations
@@ -40,12 +25,12 @@ ROOM_HALF = 4.0  # A.1.1: the interior is x, z in [-4, 4]
 AGENT_RADIUS = 0.16  # A.1.1
 GRID_RESOLUTION = 0.05  # A.1.5
 GRID_N = 160  # 8 m / 0.05 m
-CELL_ORIGIN = -3.975  # centre of cell 0 (CONTRACTS.md)
-WALL_LIMIT = 3.84  # |x| > 3.84 or |z| > 3.84 is occupied (CONTRACTS.md): ROOM_HALF - AGENT_RADIUS
+CELL_ORIGIN = -3.975  # centre of cell 0 (docs/contracts.md)
+WALL_LIMIT = 3.84  # |x| > 3.84 or |z| > 3.84 is occupied (docs/contracts.md): ROOM_HALF - AGENT_RADIUS
 STEP_COST = 0.05
 DIAG_COST = 0.05 * np.sqrt(2.0)
 
-#: Cell centre coordinates along either axis, exactly as CONTRACTS.md writes them.
+#: Cell centre coordinates along either axis, exactly as docs/contracts.md writes them.
 CELL_CENTRES = CELL_ORIGIN + GRID_RESOLUTION * np.arange(GRID_N, dtype=np.float64)
 
 # Fields computed together in one sweep batch: (160, 160, 64) float64 is 13 MB, small enough to stay
@@ -56,7 +41,7 @@ _BATCH = 64
 def rigid_box_array(boxes: Iterable[dict]) -> np.ndarray:
     """The ``rigid`` boxes of a physical box list as an (n, 4) float64 array of cx, cz, size_x, size_z.
 
-    ``deformable`` and ``dynamic`` boxes are free space for the oracle (CONTRACTS.md), so they are
+    ``deformable`` and ``dynamic`` boxes are free space for the oracle (docs/contracts.md), so they are
     dropped here; the rows are sorted so the same set of boxes always gives the same array (cache key).
     """
     rows = [
@@ -90,7 +75,7 @@ def containing_cells(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def point_cells(points: np.ndarray, occ: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Cells of points (n, 2) under the CONTRACTS.md mapping, occupied cells moved to the nearest free one.
+    """Cells of points (n, 2) under mapping of docs/contracts.md, occupied cells moved to the nearest free one.
 
     The nearest free cell is the one whose centre has the smallest squared distance to the point;
     ``argmin`` over the i-major flattened grid returns the first minimum, which is the contract's
@@ -220,7 +205,7 @@ def distance_fields(occs: np.ndarray, goals: np.ndarray) -> np.ndarray:
 
     occs: (F, 160, 160) bool occupancy grids; goals: (F, 2) int (i, j) goal cells, each free.
     Returns (F, 160, 160) float64 with inf at occupied and unreachable cells. Paper A.1.7,
-    CONTRACTS.md "Scoring".
+    docs/contracts.md, section "Scoring".
     """
     occs = np.asarray(occs, dtype=bool).reshape(-1, GRID_N, GRID_N)
     goals = np.asarray(goals, dtype=np.int64).reshape(-1, 2)

@@ -7,7 +7,7 @@ marginal of A.1.6. Costs recorded in run.json (``costs``) become extra columns.
 
 Files written next to the scored runs (``DIR`` of ``goinav score DIR``):
 
-- ``scores.json``: exactly the CONTRACTS.md score JSON (:func:`eval.score.contract_json`);
+- ``scores.json``: exactly score JSON of docs/contracts.md (:func:`eval.score.contract_json`);
 - ``scores.csv``: one row per run, ``<group>_sr``, ``<group>_sr_std``, ``<group>_softspl``,
   ``<group>_softspl_std``, ``<group>_jobs`` for the six groups, coverage and the cost columns;
 - ``scores.md``: the same table in Markdown (plus the per-condition tables with ``--by condition``);
@@ -216,7 +216,7 @@ def markdown(report: ScoreReport, by_condition: bool = False) -> str:
         "# GOI-NAV scores",
         "",
         f"SR and SoftSPL in percent, mean ± sample sd over evaluation seeds ({seeds_text(report)}); "
-        "scored by `goinav score` (paper A.1.7, CONTRACTS.md).",
+        "scored by `goinav score` (paper A.1.7, docs/contracts.md).",
         "",
         _md_table(header, rows),
         "",

@@ -1,28 +1,14 @@
-"""The GOI-NAV score: SR and SoftSPL from stored rollouts, exactly as CONTRACTS.md "Scoring" says.
+"""The GOI-NAV score: SR and SoftSPL from stored rollouts (paper A.1.6, A.1.7).
 
-Paper A.1.6 (evaluation composition: the aligned set, the 47 inconsistent conditions, the overlapping
-marginals) and A.1.7 (success within 0.35 m in at most 60 blocks, SoftSPL = P * E against the
-physical-scene geodesic oracle), made exact in ``shared/CONTRACTS.md``. This module imports only
-numpy, pyarrow and polars (and the numpy-only :mod:`eval.geodesic`), so another lab can score its
-rollouts without SAPIEN or torch.
+Implements docs/contracts.md, sections "Scoring", "Groups" and "Score JSON": success within
+``success_radius`` ends a rollout, SoftSPL = P * E against the physical-scene geodesic oracle
+(:mod:`eval.geodesic`), per-seed means over a group's jobs in percent, mean and sample sd over seeds.
+The contract's decisions for d0 = 0, an unreachable start and infinite distances (``null`` in JSON)
+are taken here. :func:`score_directory` reads and checks every run below a folder before scoring any;
+:func:`contract_json` is the JSON.
 
-Per rollout, with K = number of blocks truncated at ``max_blocks``:
-
-- success: the first k in 1..K with |positions[k] - goal| <= success_radius; then K = k;
-- L = sum over k = 1..K of |positions[k] - positions[k-1]|;
-- d0 = d(positions[0]), dT = d(positions[K]) (geodesic oracle, :mod:`eval.geodesic`);
-- P = max(0, 1 - dT / d0) (0 if dT is infinite); E = d0 / max(d0, L); SoftSPL = P * E.
-
-Decisions where the contract's formulas are undefined (documented in ``score --help`` too):
-
-- d0 == 0 (the rollout starts in the goal's cell): nothing is left to do, so P = 1 if dT == 0 else 0
-  and E = 1. A suite built by goinav never has this (start and goal are about 2.2 m apart).
-- d0 infinite (the oracle cannot connect the start to the goal): P = 0 and E = 0, so SoftSPL = 0.
-- A rollout with no executed block (one position) has K = 0, L = 0, dT = d0, so SoftSPL = 0.
-- Infinite distances are written as ``null`` in JSON (JSON has no infinity).
-
-Per seed, SR and SoftSPL are means over a group's jobs in percent; the group's figure is the mean
-over seeds and ``_std`` the sample standard deviation over seeds (ddof = 1; 0 for one seed).
+This module imports only numpy, pyarrow and polars (and the numpy-only :mod:`eval.geodesic`), so
+another lab can score its rollouts without SAPIEN or torch; a subprocess test keeps it so.
 """
 
 from __future__ import annotations
@@ -54,7 +40,7 @@ GEOMETRIES = (
 NOISES = ("gaussian", "occlusion", "distortion")
 BOX_KINDS = ("rigid", "deformable", "dynamic")
 
-#: The reported groups, in Table 1's order (CONTRACTS.md "Groups").
+#: The reported groups, in Table 1's order (docs/contracts.md, section "Groups").
 GROUPS = ("aligned", "inconsistent", "geometry", "deformation", "noise", "multi_factor")
 #: The disjoint composition of A.1.6.
 DISJOINT_GROUPS = (
@@ -203,7 +189,8 @@ def sha256_file(path: Path) -> str:
 
 @dataclass
 class Suite:
-    """The evaluation jobs (CONTRACTS.md "The job"): scalar columns in ``jobs``, box lists beside them."""
+    """The evaluation jobs (docs/contracts.md, section "The job"): scalar columns in ``jobs``, box lists
+    beside them."""
 
     path: Path
     sha256: str
@@ -216,7 +203,7 @@ class Suite:
         return self.jobs["job_id"].to_list()
 
     def job(self, row: int) -> dict:
-        """Row ``row`` as a CONTRACTS job dict."""
+        """Row ``row`` as a job dict (docs/contracts.md)."""
         out = {k: v for k, v in self.jobs.row(row, named=True).items() if k in SUITE_COLUMNS}
         out["physical_boxes"] = self.physical_boxes[row]
         out["map_boxes"] = self.map_boxes[row]
@@ -271,7 +258,7 @@ def with_conditions(jobs: pl.DataFrame) -> pl.DataFrame:
 
 
 def group_masks(jobs: pl.DataFrame) -> pl.DataFrame:
-    """Boolean membership of each job in the six reported groups (CONTRACTS.md "Groups", A.1.6).
+    """Boolean membership of each job in the six reported groups (docs/contracts.md, section "Groups", A.1.6).
 
     ``aligned``; ``inconsistent`` (every non-aligned job); the overlapping marginals over the
     inconsistent jobs: ``geometry`` (a geometry set), ``deformation`` (deformable), ``noise`` (a noise
@@ -669,7 +656,7 @@ def group_score(per_rollout: pl.DataFrame, job_ids: Iterable[str]) -> GroupScore
 
 
 def score_groups(suite: Suite, per_rollout: pl.DataFrame) -> dict[str, GroupScore]:
-    """The six reported groups of CONTRACTS.md, in :data:`GROUPS` order."""
+    """The six reported groups of docs/contracts.md, in :data:`GROUPS` order."""
     masks = group_masks(suite.jobs)
     return {g: group_score(per_rollout, masks.filter(pl.col(g))["job_id"]) for g in GROUPS}
 
@@ -811,7 +798,7 @@ def resolve_suite_path(run_dir: Path, meta: dict, override: Path | None) -> tupl
 
 
 def score_directory(root: str | Path, suite: str | Path | None = None, partial: bool = False) -> ScoreReport:
-    """Score every run at or below ``root`` (CONTRACTS.md "Rollouts and results", "Scoring").
+    """Score every run at or below ``root`` (docs/contracts.md, sections "Rollouts and results", "Scoring").
 
     Everything is read and validated before anything is scored; any problem raises
     :class:`ScoreInputError` listing them all (one line each, naming the file).
@@ -900,7 +887,8 @@ def _num(x: float) -> float | None:
 
 
 def contract_json(report: ScoreReport) -> dict:
-    """The CONTRACTS.md score JSON: {"runs": {name: {"groups": {...}, "jobs": {job_id: {seed: {...}}}}}}.
+    """The score JSON of docs/contracts.md, section "Score JSON":
+    {"runs": {name: {"groups": {...}, "jobs": {job_id: {seed: {...}}}}}}.
 
     Group figures are percent; per-rollout ``softspl`` is P * E in [0, 1]; ``d0``, ``dT`` and ``L``
     are metres (``null`` when infinite). Empty groups have null figures and ``jobs`` 0.

@@ -1,29 +1,14 @@
 """SSM geometry corrector (paper 3.3, appendix A.2.1), written exactly as A.2.1 states it.
 
-Token-wise recurrent state h_t (K x d, K = 16 geometry tokens, d = 384), parameters shared across
-tokens and time:
+A token-wise recurrent state (K = 16 geometry tokens of d = 384) is initialised from Z_g, updated
+each frame from the geometry, the state, the previous action and the observation's cross-attention
+error through the gated blocks A, B, C of A.2.1, and adds a bounded residual to the geometry:
+``Zhat_g = Z_g + 0.05 C_t``. The residual head is zero-initialised, so at initialisation Zhat_g = Z_g.
+``init_state`` is the state before the first observation and ``forward`` runs at every frame
+including the first; a reset-state step (A.8) is ``forward(init_state(z_g), z_g, z_o, a_prev)``.
 
-    h_0      = W_init LN_g(Z_g,0) + b_init                                      (state initialisation)
-    Z^{o->g} = CrossAttentionBlock(query = Z_g,t, keys = values = Z_o,t)         (4 heads, dropout 0.1, MLP x4)
-    E_o,t    = tanh(alpha) (Z^{o->g} - Z_g,t)                                    (alpha learned, init 0.1)
-    E_a,t-1  = phi_a(a_{t-1} / a_max), broadcast over the K tokens              (a_max = 0.4 m, 2-layer MLP)
-    X_t      = [LN_g(Z_g,t), LN_h(H_{t-1}), E_a,t-1, E_o,t]                     (K x 4d)
-    I_t      = [LN_g(Z_g,t), E_a,t-1, E_o,t]                                     (K x 3d)
-    Delta_t  = min(1, softplus(W_Delta X_t + b_Delta - 2));  A_t = exp(-Delta_t * exp(a_log))   (Block A)
-    B_t      = ReLU(Linear_B(X_t)) * tanh(Linear_u(I_t))                         (Block B; sigma = ReLU per A.2.1)
-    H_t      = A_t * H_{t-1} + (1 - A_t) * B_t
-    C_t      = sigmoid(Linear_C(X_t)) * tanh(Linear_R(LN(H_t)))                  (Block C)
-    Zhat_g,t = Z_g,t + gamma C_t,   gamma = 0.05 fixed                           (|Zhat - Z| < gamma)
-
-Linear_R (the residual head) is zero-initialised, so at initialisation Zhat_g = Z_g exactly.
-
-Conventions of this implementation (the paper leaves them open):
-- ``init_state`` gives the state *before* the first observation; ``forward`` is then applied at every
-  frame including the first (with a_{-1} = 0), so every frame's geometry is corrected by its own
-  observation. A reset-state step (A.8) is ``forward(init_state(z_g), z_g, z_o, a_prev)``.
-- phi_a uses a GELU between its two linear layers.
-- a_log starts at log(1 + (c mod 16)) for channel c: the S4D-real / Mamba ladder A_n = -(n + 1) over
-  16 time scales, spread across the channels since this SSM has no separate state dimension.
+The full equations and the conventions chosen where the paper is silent (phi_a, the a_log ladder):
+docs/model.md, section "SSM corrector".
 """
 
 from __future__ import annotations

@@ -1,57 +1,16 @@
 """Batch sources of ``geomamba.train`` over a GOI-NAV dataset root (paper A.2.2, A.2.4, A.2.5).
 
-The trainer knows no files; this module is the glue between it and ``goinav_data``:
+The glue between the file-agnostic trainer and ``goinav_data``: :class:`TrainData` opens one
+``ClipDataset`` per split over the views of both mixes, reading a feature cache or raw RGB, and
+offers ``train_batches(phase, epoch)`` (the phase's condition mix, sharded by rank),
+``val_batches(phase, epoch)`` (always the epoch-0 draw of ``val``) and ``point_batches(epoch)``
+(stage 0: every stored local query once per epoch). With a frozen geometry encoder, Z_g of every
+(episode, map variant) is computed once, eagerly, in the training thread and batches carry ``z_g``.
+Every source is a pure function of (config seed, phase, epoch), so exact resume replays it.
+:func:`prior_inputs` builds the full-map and drifted geometry inputs of A.5.3 and A.5.4.
 
-- :class:`TrainData` opens one :class:`goinav_data.ClipDataset` per split over the views of both mixes
-  of ``mixes.parquet`` (aligned and ``variational-90-10``), reading either a feature cache (``features``:
-  a frozen encoder whose cache ``goinav encode`` built; a stale cache is refused by the cache module) or
-  raw RGB for the model's own frozen ViT.
-- ``train_batches(phase, epoch)`` realises the phase's condition mix (A.2.4): ``variational_fraction``
-  0 is the aligned sampler (the three aligned conditions uniformly, clips with repeats); the share the
-  stored cycle was built with (0.1: the 90/10 cycle) walks that deterministic cycle; any other share
-  (the A.10 ladder's 0.2, 0.3) draws exactly ``round(f N)`` of an epoch's N clips from the cycle's
-  inconsistent entries (walked in cycle order across epochs) and the rest from the aligned sampler, at
-  positions shuffled per epoch. ``phase["rank"]`` / ``phase["world_size"]`` pick the rank's shard and
-  each rank's batch is ``batch_size // world_size`` clips, so the global batch is the config's.
-- ``val_batches(phase, epoch)``: the same mix on the ``val`` split, always its epoch-0 draw, so every
-  epoch is scored on the same clips (the best-checkpoint rule of A.2.5 compares like with like).
-- ``point_batches(epoch)``: stage 0 (A.2.2): every stored local query of the training views (distinct
-  episode, map variant and frame) once per epoch, shuffled per epoch.
-
-Cached geometry tokens (A.2.4: "training clips are sampled offline from the cached observation, geometry,
-and action sequences"): the geometry encoder is frozen after stage 0 (A.2.2), so Z_g of a stored local
-query never changes during stages 1 and 2. When the config feeds a frozen encoder, the loader computes
-Z_g with the stage-0 weights (``geometry.weights`` or the run's ``geometry_encoder.safetensors``) once
-for every (episode, map variant) of the splits, all of a pair's frames in one call, in sorted order
-and in the training process's own thread before the first batch (a background thread would share
-torch's thread pool with the training step and could round differently, breaking exact resume);
-batches then carry ``z_g`` (B, T, K, d) instead of ``prior`` (the model contract's cached form). It
-replaces re-encoding every frame of every clip of every epoch (for the paper preset, 256 point clouds
-of 1024 points per update) by one pass per stored query.
-
-Every source is a pure function of (config seed, phase, epoch): the trainer's exact resume replays it.
-Local queries hold 1024 points (A.1.1). A config with fewer ``geometry.points`` (the cpu and tiny
-presets) feeds a frozen encoder ``geomamba.pointenc.select_points``' fixed subset (the points planning
-feeds it too), so Z_g stays cacheable; a trained encoder (stage 0, the jointly trained ablation) gets a
-fresh subset per clip frame from ``default_rng([seed, SALT_POINTS, epoch, clip])``. Stage 0 reads
-``geometry.pretrain_clouds`` distinct queries per epoch (0 = all of them), a subset drawn once.
-
-Batches are assembled by one background thread (numpy reads release the GIL) two batches ahead;
-:attr:`TrainData.stats` counts the seconds the training loop waited for them.
-
-Other geometry inputs (A.5.3 ``geometry.input``, A.5.4 ``odometry.train_radius``): when the config asks
-for the full map (``full_world``, ``full_agent``) or for drifted queries, the stored local queries are
-replaced, everywhere they are read (the cached Z_g, the raw ``prior`` of batches, stage 0), by
-:func:`prior_inputs` of the pair's map (``views.map_boxes``, the view's map variant) at the frame's
-position (``steps.x``, ``steps.z``) plus, with drift, ``geomamba.drift.episode_drift``'s offset of that
-frame: ``PriorQuery.from_boxes(map).query`` for the local input (with zero drift it reproduces the
-stored bytes exactly: the same function the generator stored them with), else
-``geomamba.pointenc.full_map_input`` of the map's fixed voxel subsample. Decision: the drift walk of an
-episode is drawn once from (train seed, episode) and is the same in every epoch (A.5.4 "drift applied
-to the training data" read as a drifted copy of the data), so each input is a pure function of (seed,
-episode, map variant, frame) and the frozen encoder's Z_g stays one eager pass per pair, exactly as for
-the stored queries; stage 0 (the paper trains a new geometry encoder per A.5.3 input) reads the same
-inputs. The default (local input, no drift) reads the stored queries and nothing of this runs.
+Mix shares, the cached-Z_g rules, point subsets and the drift decision: docs/training.md, section
+"Batch sources".
 """
 
 from __future__ import annotations
@@ -81,7 +40,7 @@ PREFETCH = 2  # batches assembled ahead of the training step
 
 
 def _boxes_key(map_boxes) -> str:
-    """Canonical JSON of a map's boxes (CONTRACTS box structs): the cache key of its full-map sample."""
+    """Canonical JSON of a map's boxes (box structs of docs/contracts.md): the cache key of its full-map sample."""
     keys = ("kind", "cx", "cz", "size_x", "size_z", "height")
     return json.dumps([{k: b[k] for k in keys} for b in map_boxes], sort_keys=True)
 

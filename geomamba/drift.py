@@ -1,22 +1,13 @@
 """Odometry drift of the prior query position (paper A.5.4).
 
-    p_bar_t = p_t + delta_t,   delta_t = clip_r(delta_{t-1} + eps_t),   eps_t ~ N(0, sigma^2 I),  delta_{-1} = 0
+``p_bar_t = p_t + delta_t``, ``delta_t = clip_r(delta_{t-1} + eps_t)``, ``eps_t ~ N(0, sigma^2 I)``,
+``delta_{-1} = 0``, with ``clip_r`` the projection onto the disc of radius r. The data loader
+(``odometry.train_radius``) and the environment loop (``odometry.infer_radius``) query the static
+prior at p_bar instead of p. :func:`episode_drift` draws one walk per training episode (the same in
+every epoch, shared by its map variants); :func:`rollout_drift` one per evaluation rollout.
+Seeds are explicit integers, never Python's salted ``hash``.
 
-``clip_r`` projects onto the disc of radius r (0.1 m and 0.4 m in the paper). The data loader (training,
-``odometry.train_radius``) and the environment loop (inference, ``odometry.infer_radius``) query the
-static prior at p_bar instead of p; the model never sees positions. Deterministic: a seed in, the same
-offsets out.
-
-Seeds (explicit integers, never Python's salted ``hash``):
-
-- training, :func:`episode_drift`: ``default_rng([train.seed, SALT_TRAIN, name_key(episode_id)])``, one
-  walk delta_0..delta_{n-1} over the episode's frames. It is drawn once and is the same in every epoch
-  ("drift applied to the training data", A.5.4, read as a fixed drifted copy of the data set: this also
-  keeps the frozen encoder's Z_g cacheable, ``geomamba.data``). The map variants of an episode share
-  the walk: the drift is an error of the agent's odometry along its one physical trajectory, not of
-  the map. A clip starting at frame k sees delta_k..delta_{k+T-1}, the walk's state at those frames.
-- inference, :func:`rollout_drift`: ``default_rng([seed, layout_id, SALT_INFER, name_key(job_id)])``
-  for the rollout (job, seed): delta_b for the observation after b blocks (b = 0 at reset).
+The seed keys and why the training walk is fixed: docs/model.md, section "Odometry drift".
 """
 
 from __future__ import annotations

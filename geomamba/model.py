@@ -2,22 +2,12 @@
 and the planning interface (paper 3, 5.1, A.2.1-A.2.6). Pure torch: it sees tensors, never files
 (except the geometry-encoder weights it is handed by ``load_geometry_encoder``).
 
-Batch contract (a dict of tensors; B clips of T frames, T = 4 in the paper):
-- visual input, one of: ``tokens`` float (B, T, 256, 384) cached DINOv2 patch tokens, or ``rgb`` uint8
-  (B, T, 256, 256, 3) (needs a vision encoder);
-- geometry input, one of: ``prior`` float (B, T, P, 5) local prior queries, or ``z_g`` float
-  (B, T, K, d) cached outputs of the frozen geometry encoder;
-- ``actions`` float (B, T - 1, 2): actions[:, t] is the planar displacement (metres) executed between
-  frames t and t + 1;
-- ``aligned`` bool (B,) (stage 2 only): which clips come from aligned conditions (teacher loss mask).
+Batch: visual ``tokens`` (B, T, 256, 384) or ``rgb`` (B, T, 256, 256, 3); geometry ``prior``
+(B, T, P, 5) or cached ``z_g`` (B, T, K, d); ``actions`` (B, T - 1, 2), metres; ``aligned`` (B,)
+in stage 2. Loss: L = ||zhat_{t+1} - z_target_{t+1}||^2 + 0.05 L_aux^pred + L_aux^enc
+(+ L_teacher in stage 2), the target an EMA fusion of observation and uncorrected geometry.
 
-Objective (3.4, 3.5, A.2.3, MSE = mean over elements for every ||.||^2):
-    z_target_t   = sg MeanPool(Fusion_EMA(Z_o,t, Z_g,t))        (uncorrected geometry; corrected by the
-                                                                 EMA SSM when target.corrected, A.9)
-    zhat_{t+1}   = P(z_f,<=t, a_<=t)
-    L_WM         = ||zhat_{t+1} - z_target_{t+1}||^2 + 0.05 L_aux^pred
-    L            = L_WM + L_aux^enc (+ L_teacher in stage 2)
-L_aux^enc trains only the aux head; L_aux^pred never updates it (see ``geomamba.aux``).
+The batch contract and the objective in full: docs/model.md, section "GeoMamba-WM".
 """
 
 from __future__ import annotations

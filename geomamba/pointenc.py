@@ -1,25 +1,14 @@
 """Point-cloud geometry encoder E_G and its autoencoder (paper 3.2, A.2.2, A.2.3, A.5.3, A.5.5).
 
-E_G: the prior query (B, P, 5) = 1024 points (x, y, z, walkable, deformable) is embedded point-wise
-(a two-layer MLP; coordinates carry position, so no positional encoding), passed through two
-transformer layers (four heads, width 384), then 16 learned queries cross-attend to the point tokens
-(the final multi-head cross-attention layer) and a LayerNorm gives Z_g (B, 16, 384).
+E_G: 1024 prior points (x, y, z, walkable, deformable) -> point-wise MLP -> two transformer layers ->
+16 learned queries cross-attending -> LayerNorm: Z_g (B, 16, 384). D_G decodes 100 points from the
+16 tokens; the stage-0 loss is symmetric Chamfer on xyz plus 0.1 and 0.01 BCE on the labels of the
+Chamfer pairs. ``select_points`` gives a frozen encoder the same fixed subset of a query in training
+and planning when ``geometry.points`` < 1024; ``deformable_label=False`` (A.5.5) zeroes the
+deformability column; ``full_map_input`` builds the A.5.3 full-map inputs.
+:func:`latent_probe` tells whether the decoder reads the latent at all.
 
-D_G: 100 learned queries self-attend, then cross-attend to the 16 tokens (one such layer per decoder
-layer), and a linear head gives 100 points (x, y, z, walkable logit, deformable logit).
-
-Loss (A.2.2): symmetric Chamfer distance (mean squared nearest-neighbour distance both ways) on
-x, y, z, plus 0.1 BCE(walkable) + 0.01 BCE(deformable), where each BCE compares the labels of the
-Chamfer nearest-neighbour pairs in both directions (each predicted point against its nearest input
-point's label, each input point's label against its nearest predicted point's logit).
-
-Fewer points than stored (``geometry.points`` < 1024, the ``cpu`` and ``tiny`` presets): a frozen
-encoder always sees the same points of a query, ``select_points``' fixed subset of the stored order,
-in training (the cached Z_g) and at planning time alike, so the two never differ.
-
-``deformable_label=False`` (A.5.5) zeroes the deformability column before encoding. Inputs other than
-the 1 m local query (A.5.3, ``geometry.input``) change only what the data side feeds in;
-``full_map_input`` builds them from a full static map.
+The architecture and the loss in detail: docs/model.md, section "Geometry encoder".
 """
 
 from __future__ import annotations

@@ -1,22 +1,14 @@
 """Action-conditioned causal transformer predictor with a KV cache (paper 3.1, 3.6, A.2.3).
 
-Four causal blocks, four heads, feed-forward ratio four, dropout 0.1; the latent (384) is projected to
-256 inside and back to 384 at the end. The action a_t (normalised by a_max = 0.4 m) is embedded by a
-two-layer MLP and injected by adaptive layer norm into the attention and the feed-forward part of
-every block (DiT-style AdaLN-Zero: shift, scale and a zero-initialised gate for each).
+Four causal blocks (four heads, feed-forward ratio four, dropout 0.1, width 256 inside a 384
+latent); the action (normalised by 0.4 m) enters every block through AdaLN-Zero.
+``forward(z (B, T, D) or (B, T, N, D), a (B, T, 2))`` predicts frame t + 1 from frames <= t and
+a_t (frame-causal over N tokens per frame for DINO-WM). Time enters only through rotary embeddings
+over frame indices, and each layer attends over a band of ``window`` frames, so offsets stay in the
+trained range however long a rollout is. ``init_cache`` / ``step`` keep exactly that band: in eval
+mode ``step`` reproduces ``forward`` to float rounding, which the CEM planner relies on.
 
-Sequences are frames: ``forward(z (B, T, D_in) or (B, T, N, D_in), a (B, T, 2))`` predicts frame t + 1
-from frames <= t and a_t, returning the same shape. With N tokens per frame (the DINO-WM baseline
-predicts patch tokens, A.3.3) the mask is frame-causal: a token sees every token of its own and earlier
-frames; a learned spatial embedding tells tokens of one frame apart.
-
-Time enters only through rotary position embeddings over the frame index, so attention depends on
-frame offsets alone. Each layer attends over a band of ``window`` frames (3 = the training clips'
-transitions), so every attention offset stays inside the range seen in training however long a
-rollout gets; as in sliding-window attention, stacked layers still pass older context on through the
-cached keys and values. The incremental API ``init_cache`` / ``step`` keeps exactly that band, so in
-eval mode ``step`` reproduces ``forward`` (to float rounding) for any sequence length, which is what
-the CEM planner relies on to roll out 256 candidates x 8 steps cheaply.
+Why the band and how the cache keeps it: docs/model.md, section "Predictor".
 """
 
 from __future__ import annotations

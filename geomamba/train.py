@@ -1,25 +1,16 @@
 """The training procedure over generic batch sources (paper 5.1, A.2.2, A.2.3, A.2.5, A.10).
 
-Stage 0 pretrains the point autoencoder (20 epochs, AdamW 3e-4, wd 1e-4) and keeps the encoder.
-Then the curriculum of ``cfg.stages()``: for the paper's ``two_stage``, 20 aligned epochs at 3e-4
-(the best-validation checkpoint is kept), then 2 epochs of the 90/10 cycle at 3e-5 starting from that
-checkpoint with a frozen copy of it as teacher (teacher loss on aligned clips only). The ablation
-curricula (aligned only, direct variational, the from-scratch ladder) are other phase lists; a phase
-with a teacher starts from the previous phase's best checkpoint, any other from its last state.
+Stage 0 pretrains the point autoencoder and keeps the encoder; then the phases of ``cfg.stages()``
+(the paper's ``two_stage``: aligned epochs keeping the best-validation checkpoint, then the 90/10
+cycle from it with a frozen teacher copy). Batch sources are callables
+``train_batches(phase, epoch)``, ``val_batches(phase, epoch)`` and ``point_batches(epoch)``,
+deterministic in their arguments (``geomamba.data`` builds them); the trainer knows no files.
+A run directory holds ``config.json`` (with ``run_info``), ``metrics.jsonl``,
+``geometry_encoder.safetensors``, ``checkpoints/<phase>_{last,best}.safetensors`` and
+``loss_curve.png``; ``resume=True`` continues exactly from the newest checkpoint.
 
-The trainer knows no files of the dataset: batch sources are callables
-``train_batches(phase: dict, epoch: int) -> Iterable[dict]`` (same for ``val_batches``) and
-``point_batches(epoch) -> Iterable[Tensor (B, P, 5)]``, each deterministic given its arguments (the
-data side's samplers realise the condition mix ``phase["variational_fraction"]``). Batches follow the
-contract of ``geomamba.model``.
-
-Run directory: ``config.json`` (resolved config + ``run_info``: dataset hash, encoder id and hash, git
-commit, torch version and thread count), ``metrics.jsonl`` (one line per update and per validation), ``geometry_encoder.safetensors``,
-``checkpoints/<phase>_{last,best}.safetensors`` (model, optimizer, RNG and position; the vision
-encoder is excluded and identified by its hash) and ``loss_curve.png``. ``resume=True`` continues
-from the newest checkpoint exactly: same batches, same dropout draws, same parameters as an
-uninterrupted run with the same torch thread count (a 1-thread and a 2-thread run agree to 4 decimals
-in every logged loss, not bit for bit).
+Curricula, the run directory and what exact resume guarantees: docs/training.md, section
+"The training procedure".
 """
 
 from __future__ import annotations

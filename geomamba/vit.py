@@ -1,6 +1,6 @@
 """DINOv2 ViT-S/14 in plain torch, frozen (paper 3.1, A.2.3).
 
-torchvision and timm do not import beside the CPU torch wheel here (FACTS.md), so the network is written
+torchvision and timm do not import beside the CPU torch wheel here (docs/facts.md), so the network is written
 out. Module names follow the official ``dinov2_vits14`` checkpoint exactly (``patch_embed.proj``,
 ``blocks.N.attn.qkv``, ``blocks.N.ls1.gamma``, ...), so its state dict loads with ``strict=True``.
 

@@ -1,41 +1,15 @@
-"""Frozen-encoder feature cache (issue 3 "Feature cache"; paper A.2.4 "clips are sampled offline from the
-cached observation ... sequences").
+"""Frozen-encoder feature cache (paper A.2.4 "clips are sampled offline from the cached observation").
 
 ``goinav encode D --encoder NAME`` (:func:`build_feature_cache`) runs a frozen encoder
-(:mod:`goinav_data.encoders`) once over every frame the dataset's mixes need, and the loaders read the
-tokens back instead of pixels (``ClipDataset(..., features=NAME)``).
+(:mod:`goinav_data.encoders`) once over every frame stream the dataset's mixes need (an episode's
+frames under one corruption, shared by the views with equal pixels) and the loaders read the tokens
+back instead of pixels (``ClipDataset(..., features=NAME)``). Layout:
+``<cache_root>/<encoder_id>-<weight_sha256[:8]>/`` with ``cache.json`` and ``shard-*.npy``
+(memory-mapped, float16 by default), ``cache_root`` defaulting to the hidden ``<D>/.features``.
+:func:`open_feature_cache` refuses a cache of another dataset, other weights, an unknown format or
+stale corruption parameters; :func:`verify_feature_cache` also rehashes the shards.
 
-What is encoded: *frame streams*. A stream is one physical episode's frames under one corruption
-(``None`` for clean frames). A clean view shares its episode's clean stream with every other clean view
-of that episode (prior-altered views included: the map does not change the pixels); a noisy view's
-stream is its episode's frames corrupted with its parameters (``sample_corruption(noise,
-corruption_seed, layout_id)``, frame index = step), shared with any view that has equal parameters
-(distortion is per layout, so the distortion views of one episode share one stream). By default the
-streams of every view listed in ``mixes.parquet`` (both mixes, train and val) are encoded.
-
-Layout (``<cache_root>/<encoder_id>-<weight_sha256[:8]>/``, ``cache_root`` defaulting to
-``<D>/.features``: a hidden directory, so the dataset's manifest, ``dataset_sha256`` and ``goinav
-validate`` are unaffected by caches beside it)::
-
-    cache.json           the manifest (below)
-    shard-00000.npy ...  tokens, numpy .npy (memory-mapped on read), (rows, N, D) in ``dtype``
-
-``cache.json``: ``cache_format_version``, ``encoder_id``, ``weight_sha256``, ``dataset_sha256`` (of the
-root it was built from), ``dtype``, ``token_shape`` [N, D], ``shards`` [{file, rows, sha256}],
-``streams`` [{episode_id, corruption (parameters or null), shard, row, frames}] (a stream's frames are
-contiguous rows of one shard, so a clip is one slice), ``views`` {view_id: stream}, ``content_sha256``
-(sha256 of the canonical JSON of everything above but itself), ``created_with`` (batch size, views).
-
-Staleness: :func:`open_feature_cache` refuses, with one line naming the fix, a cache built from another
-dataset (``dataset_sha256`` differs from the root's manifest), with other encoder weights
-(``weight_sha256`` differs from the encoder's now), of an unknown format, or whose recorded corruption
-parameters differ from what the corruption code draws now. :func:`verify_feature_cache` also rehashes
-the shards (``content_sha256``).
-
-dtype: float16 by default. DINOv2 tokens are O(1) to O(10) in magnitude, where float16's 11-bit mantissa
-keeps a relative error below 5e-4; it halves the bytes of float32 (256 x 384 tokens: 192 KiB per frame,
-the size of the raw frame) and numpy memory-maps it natively (numpy has no bfloat16). ``--dtype
-float32`` keeps exact tokens.
+``cache.json``'s fields, the stream rules and the float16 choice: docs/data.md, section "Feature cache".
 """
 
 from __future__ import annotations

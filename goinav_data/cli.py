@@ -30,7 +30,7 @@ def _recipe(path: Path):
 @app.command("suite")
 def suite_cmd(
     recipe: Path = typer.Argument(..., help="Recipe TOML file, e.g. datasets/goinav-v1.toml."),
-    out: Path = typer.Option(..., "-o", "--out", help="Where to write the suite (Parquet, CONTRACTS.md)."),
+    out: Path = typer.Option(..., "-o", "--out", help="Where to write the suite (Parquet)."),
 ) -> None:
     """Write the recipe's evaluation suite (suite.parquet) without simulating anything."""
     from goinav_data.suite import write_suite

@@ -1,34 +1,15 @@
-"""Training clips from a dataset root (issue 3 "Loading"; paper A.2.3 clips, A.2.4 sampling, A.1.4 noise).
+"""Training clips from a dataset root (paper A.2.3 clips, A.2.4 sampling, A.1.4 noise).
 
-A clip is ``clip_len`` consecutive frames k..k+T-1 of a *view* (a physical episode seen under one
-condition: a map variant and perhaps a visual corruption, ``views.parquet``). :class:`ClipDataset` is a
-map-style dataset over every clip of the selected views (index ``i`` -> (view, start frame), views
-sorted by id, starts ascending); the samplers in :mod:`goinav_data.sampler` choose which indices an
-epoch visits. An item is a dict::
+A clip is ``clip_len`` consecutive frames k..k+T-1 of a *view* (a physical episode under one
+condition, ``views.parquet``). :class:`ClipDataset` is a map-style dataset over every clip of the
+selected views; :mod:`goinav_data.sampler` chooses which indices an epoch visits. An item holds
+``rgb`` (or ``features``), ``actions``, ``prior``, ``positions``, ``frames`` and the view's
+descriptors. Pixels and priors are read with one ``os.preadv`` per frame at the byte ranges of the
+indexes; the view's corruption is applied with the simulator's own calls, so the bytes equal what
+the simulator renders for that noisy job. Items are pure functions of the index, whatever the
+DataLoader worker count.
 
-    rgb        uint8   (T, 256, 256, 3)   the frames as the simulator renders them under the view's
-                                          condition (absent when ``features`` is used, unless
-                                          ``with_rgb=True``)
-    features   float16 (T, N, D)          frozen-encoder tokens from the feature cache (``features=``)
-    actions    float32 (T-1, 2)           world-frame (dx, dz) of blocks k..k+T-2 (CONTRACTS.md)
-    prior      float32 (T, 1024, 5)       the view's map-variant local query at each frame (A.1.1)
-    positions  float64 (T, 2)             agent (x, z) at each frame
-    frames     int64   (T,)               frame indices k..k+T-1 (0 = reset, j = after block j)
-    view_id, episode_id, condition, group, noise ("" if none), map_variant, policy: str
-    aligned: bool (group == "aligned");  layout_id, start, index: int
-
-How each field is read (the fast path of ``goinav_data.mcap_io``): pixels and priors with one
-``os.preadv`` per frame straight into the output array at the byte ranges stored in ``steps.parquet``
-(``rgb_offset``/``rgb_length``) and ``priors.parquet``; actions and positions from ``steps.parquet``
-held as numpy arrays (never from the small MCAP messages, FACTS.md). Frames are stored clean; the
-view's corruption is ``goinav_sim.corruptions.sample_corruption(noise, corruption_seed, layout_id)``
-applied with ``apply_corruption_batch(frames, params, first_frame_index=k)``, the very calls the
-simulator makes when it plays the noisy job with seed ``corruption_seed`` (``tests/test_dataset.py``
-renders it and compares the bytes).
-
-DataLoader workers: the dataset holds only numpy arrays and strings; file descriptors (a small LRU,
-opened lazily) and feature memmaps are per process and are dropped when pickled, so each worker opens
-its own. Items are pure functions of the index, so a run is identical whatever the worker count.
+The item's fields and shapes, and the worker rules: docs/data.md, section "Training clips".
 """
 
 from __future__ import annotations

@@ -1,22 +1,12 @@
-"""Frozen-encoder registry for the feature cache (issue 3 "Feature cache"; ARCHITECTURE.md).
+"""Frozen-encoder registry for the feature cache (docs/architecture.md, section "Extension points").
 
-``goinav_data`` never imports a model package. Encoders come from two places:
+``goinav_data`` never imports a model package. Encoders are the built-in deterministic ``pixelpool``
+family (tests and the demo run without DINOv2 weights) and zero-argument factories registered in the
+entry-point group :data:`ENTRY_POINT_GROUP` (``goinav.encoders``) of any installed package.
+A :class:`FrozenEncoder` maps uint8 frames (B, 256, 256, 3) to tokens (B, N, D) and states an
+``encoder_id`` and ``weight_sha256()``; the cache is keyed by both.
 
-- built-ins defined here (the deterministic ``pixelpool`` family, so tests and the demo run without
-  DINOv2 weights);
-- the Python entry-point group :data:`ENTRY_POINT_GROUP` (``goinav.encoders``). A model package
-  registers a zero-argument factory there, e.g. in its ``pyproject.toml``::
-
-      [project.entry-points."goinav.encoders"]
-      dinov2-vits14 = "geomamba.encoders:frozen_dinov2"
-
-  The factory returns an object that satisfies :class:`FrozenEncoder`.
-
-A frozen encoder maps a batch of clean or corrupted camera frames, uint8 (B, 256, 256, 3), to tokens
-(B, N, D) (numpy array or torch tensor; DINOv2 ViT-S/14 at 224 px gives (B, 256, 384), paper A.2.3).
-It states an ``encoder_id`` (a stable name that changes whenever its preprocessing or architecture
-does) and ``weight_sha256()`` (a hash of its weights). The cache is keyed by both and refuses a cache
-whose weights hash differs from the encoder's (goinav_data.cache).
+How to register one: docs/data.md, section "Frozen encoders".
 """
 
 from __future__ import annotations

@@ -56,7 +56,7 @@ _ENV: Any = None
 
 
 def _env() -> Any:
-    """One GoinavEnv per process: its renderer is expensive to start (FACTS.md) and reusable."""
+    """One GoinavEnv per process: its renderer is expensive to start (docs/facts.md) and reusable."""
     global _ENV
     if _ENV is None:
         from goinav_sim.env import GoinavEnv

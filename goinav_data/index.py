@@ -1,25 +1,12 @@
-"""The Parquet indexes of a dataset root (issue 3 "Format"), built from the episode files themselves.
+"""The Parquet indexes of a dataset root, built from the episode files themselves.
 
-=================  ==========================================================================================
-file               one row per
-=================  ==========================================================================================
-``episodes``       physical episode: id, file (relative), sha256, bytes, layout_id, split, family, policy,
-                   slot, seed, n_steps, n_frames, terminated/truncated, start/goal, the job (``job_json`` and
-                   its boxes as list-of-struct columns), the stored map variants
-``steps``          frame k of an episode (k = 0..n_steps): t (s, simulated), x, z (position at frame k),
-                   action_x/z, collided, clipped (the block-k action and its outcome; null on the last
-                   frame), ``rgb_offset``/``rgb_length`` (the frame's pixel bytes in the MCAP file)
-``priors``         (episode, map variant, frame): ``offset``/``length`` of the 1024 x 5 float32 local query
-``views``          training sample: view_id, episode_id, the condition (name and columns), map_variant,
-                   corruption_seed, layout_id, split, family, policy, aligned_set, n_steps, file, map_boxes
-``mixes``          entry of a named condition mix (A.2.4): mix, split, position, view_id, condition, weight
-=================  ==========================================================================================
+``episodes`` (one row per physical episode), ``steps`` (per frame: position, action, outcome, pixel
+byte range), ``priors`` (per episode, map variant and frame: the local query's byte range),
+``views`` (per training sample: episode under a condition) and ``mixes`` (the A.2.4 condition
+mixes). A clip needs only these tables and ``pread`` calls. Every table is sorted by its key, so the
+bytes are a function of the recipe alone.
 
-A clip (frames k..k+T-1 of a view) needs only these tables and ``pread`` calls: pixels at
-``steps.rgb_offset`` (raw rgb8, or PNG when ``episodes.image_encoding`` says so), the prior at the
-``priors`` row of the view's map variant, actions and positions from ``steps``, and the corruption from
-``goinav_sim.corruptions.sample_corruption(noise, corruption_seed, layout_id)`` applied with the frame
-index k. Every table is sorted by its key, so the bytes are a function of the recipe alone.
+Every column of every table: docs/data.md, section "Parquet indexes".
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""``dataset.json`` (the manifest) and ``README.md`` (the dataset card) of a dataset root (CONTRACTS.md).
+"""``dataset.json`` (the manifest) and ``README.md`` (the dataset card) of a dataset root (docs/contracts.md).
 
 The manifest lists every file of the root except itself and the card (which are derived from it):
 relative path, sha256 and size, sorted by path. ``dataset_sha256`` is the sha256 of the UTF-8 text
@@ -24,7 +24,7 @@ from goinav_data.recipe import Recipe
 MANIFEST = "dataset.json"
 CARD = "README.md"
 SUITE = "suite.parquet"
-PAPER_UNIQUE_TRANSITIONS = 11048  # paper Table 8 / FACTS.md
+PAPER_UNIQUE_TRANSITIONS = 11048  # paper Table 8 / docs/facts.md
 
 
 def file_sha256(path: Path) -> str:
@@ -186,7 +186,7 @@ def card(m: dict[str, Any]) -> str:
   `/camera/rgb`, `/goal/rgb`, `/agent/pose`, `/tf`, `/action`, `/prior/map`, `/prior/local/<map variant>`;
   simulated clock, 0.4 s per action block). Open one in Foxglove to look at it.
 - `episodes.parquet`, `steps.parquet`, `priors.parquet`, `views.parquet`, `mixes.parquet`: the indexes
-  (see `goinav_data/index.py`); `suite.parquet`: the evaluation jobs (CONTRACTS.md); `dataset.json`: the manifest.
+  (see `goinav_data/index.py`); `suite.parquet`: the evaluation jobs (docs/contracts.md); `dataset.json`: the manifest.
 - Frames are stored clean; a view's visual corruption is applied at load time from its `corruption_seed`
   (`goinav_sim.corruptions.sample_corruption(noise, corruption_seed, layout_id)`, frame index = step).
 

@@ -1,38 +1,15 @@
-"""One physical episode as one MCAP file with Foxglove well-known schemas (issue 3 "Format", FACTS.md).
+"""One physical episode as one MCAP file with Foxglove well-known schemas.
 
-Any MCAP reader and Foxglove open an episode; goinav's own readers take a faster path through byte
-offsets (below). Everything lives on the simulated clock: frame k (the observation after k action
-blocks) has ``log_time = k * 0.4 s`` (A.1.1, 24 physics frames of 1/60 s), and nothing in a file
-depends on the wall clock, the host or the worker, so the same episode gives the same bytes anywhere.
+Any MCAP reader and Foxglove open an episode (protobuf messages: the camera, the goal image, the
+agent pose, transforms, actions, the map prior and each map variant's local query). Frame k has
+``log_time = k * 0.4 s`` on the simulated clock and nothing depends on the wall clock or the host,
+so the same episode gives the same bytes anywhere; an ``episode`` metadata record describes it.
+Chunks are uncompressed, so each payload sits at a fixed byte range: :func:`scan_episode` finds the
+ranges (checking every CRC and record bound, as ``goinav validate`` needs) and loaders read them
+with ``read_payload``, no MCAP or protobuf parsing.
 
-Topics (every message is protobuf; frames ``world`` (y up, CONTRACTS.md), ``agent`` (agent-centred,
-world-yaw aligned, like the camera and the prior query) and ``view`` (z up, so Foxglove's 3D panel
-stands the room upright)):
-
-=========================  =========================  ==========================================
-topic                      schema                     content
-=========================  =========================  ==========================================
-``/camera/rgb``            ``foxglove.RawImage``      frame k, rgb8 256x256 (or
-                           (or ``CompressedImage``)   lossless PNG, recipe ``[format]``)
-``/goal/rgb``              same                       the goal observation, once at t = 0
-``/agent/pose``            ``foxglove.PoseInFrame``   (x, 0, z) in ``world`` at frame k
-``/tf``                    ``foxglove.FrameTransforms`` view->world at t = 0; world->agent each frame
-``/action``                ``goinav.Action``          the block k action (dx, dz), clipped, collided
-``/prior/map``             ``foxglove.PointCloud``    the base map's static prior, once (display
-                                                      subsample, see :func:`display_prior`)
-``/prior/local/<variant>`` ``foxglove.PointCloud``    the 1024-point local query of map variant
-                                                      <variant> at frame k (fields x, y, z,
-                                                      walkable, deformable, all float32: exact)
-=========================  =========================  ==========================================
-
-An MCAP metadata record named ``episode`` holds the episode's description as strings (ids, family,
-policy, seed, split, the job and every variant's map boxes as JSON, format and generator versions).
-
-Fast path: chunks are stored uncompressed, so each payload (image bytes, point-cloud data) sits at a
-fixed byte range of the file. :func:`scan_episode` finds those ranges with a small record walker and
-the Parquet ``steps``/``priors`` indexes store them; a loader then reads a clip with a few ``pread``
-calls and no MCAP or protobuf parsing (``read_payload``). The walker also checks every CRC and record
-bound, which is what ``goinav validate`` uses.
+The topic table and the frames: docs/data.md, section "MCAP episodes"; why uncompressed chunks:
+docs/facts.md, section "MCAP from Python".
 """
 
 from __future__ import annotations
@@ -110,7 +87,7 @@ def _action_class():
     for name, number, ftype, type_name in (
         ("timestamp", 1, F.TYPE_MESSAGE, ".google.protobuf.Timestamp"),
         ("block", 2, F.TYPE_UINT32, None),
-        ("dx", 3, F.TYPE_DOUBLE, None),  # metres, world frame (CONTRACTS.md)
+        ("dx", 3, F.TYPE_DOUBLE, None),  # metres, world frame (docs/contracts.md)
         ("dz", 4, F.TYPE_DOUBLE, None),
         ("clipped", 5, F.TYPE_BOOL, None),  # projected onto the 0.4 m disk
         ("collided", 6, F.TYPE_BOOL, None),  # contact during the block

@@ -146,7 +146,7 @@ class MixSpec:
 
 @dataclass(frozen=True)
 class FormatSpec:
-    """How episodes are stored (FACTS.md: image chunks uncompressed or small keep clip reads fast)."""
+    """How episodes are stored (docs/facts.md: image chunks uncompressed or small keep clip reads fast)."""
 
     image_encoding: str = "raw"
     png_compress_level: int = 1

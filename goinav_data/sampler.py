@@ -1,30 +1,14 @@
 """Deterministic, DDP-aware clip samplers for the A.2.4 condition mixes (``mixes.parquet``).
 
-Paper A.2.4: "During aligned training, the canonical, matched-shifted-wall, and matched-static-obstacle
-conditions are sampled uniformly with repeats. Variational fine-tuning uses a fixed deterministic cycle
-containing 90% aligned clips and 10% clips from the inconsistent benchmark conditions ... the
-controllers are sampled in a round-robin fashion, then shuffled". The writer (``goinav_data.episodes.
-mix_rows``) stores both mixes per split; these samplers turn them into clip indices of a
-:class:`~goinav_data.dataset.ClipDataset`.
+:class:`AlignedSampler` (mix ``aligned``): each draw picks an aligned condition by the mix's
+weights (a third each) and a clip uniformly among its clips, with repeats.
+:class:`CycleSampler` (mix ``variational-90-10``): walks the stored 90/10 cycle in ``position``
+order, continuing across epochs, with a uniform start frame per entry.
+An epoch's index list is a function of (mix table, views, ``seed``, epoch), computed in the main
+process; with ``world_size`` > 1 rank r takes every ``world_size``-th entry, like
+``torch.utils.data.DistributedSampler``. Call ``set_epoch(e)`` at the start of each epoch.
 
-``aligned`` (:class:`AlignedSampler`): each draw picks an aligned condition with the mix's condition
-weight (the sum of its rows' ``weight``: a third each) and then a clip uniformly among that
-condition's clips (every clip of every aligned-set view of the condition), with repeats. Epoch
-length: by default the number of clips of the mix's views.
-
-``variational-90-10`` (:class:`CycleSampler`): the stored cycle (already round-robin over controllers
-and shuffled once with the recipe's seed) is walked in ``position`` order and continues across epochs:
-draw j of epoch e is cycle entry ``(e * N + j) mod L``; its start frame is uniform over the view's
-clips, drawn from the epoch's generator. Epoch length N: by default the aligned mix's clip count of the
-split, so an epoch of fine-tuning has as many updates as an aligned epoch (A.2.5 "the number of
-updates ... unchanged").
-
-Determinism and distribution: the whole epoch's index list is a function of (mix table, dataset views,
-``seed``, epoch) from ``numpy.random.default_rng([seed, SALT, epoch])``; it is computed in the main
-process, so worker count plays no part. With ``world_size`` > 1 the list is padded by wrapping (or cut,
-``drop_last``) to a multiple of ``world_size`` and rank r takes every ``world_size``-th entry from r,
-like ``torch.utils.data.DistributedSampler``: the ranks' shards are disjoint and together the epoch.
-Call ``set_epoch(e)`` at the start of each epoch.
+Epoch lengths, the paper's text and the padding rule: docs/data.md, section "Samplers".
 """
 
 from __future__ import annotations

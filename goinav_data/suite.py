@@ -1,4 +1,5 @@
-"""The evaluation suite: the benchmark's jobs as ``suite.parquet`` (paper A.1.6, CONTRACTS.md "The job").
+"""The evaluation suite: the benchmark's jobs as ``suite.parquet`` (paper A.1.6; docs/contracts.md,
+section "The job").
 
 The suite is a pure function of the recipe's ``[suite]`` table and the simulator's job builder
 (``goinav_sim.jobs.make_job``); nothing is simulated. Composition for goinav-v1 (218 jobs over the 30
@@ -35,7 +36,7 @@ BOX_STRUCT = pl.Struct(
         "height": pl.Float64,
     }
 )
-"""Polars type of one box (CONTRACTS.md: kind, cx, cz, size_x, size_z, height)."""
+"""Polars type of one box (docs/contracts.md: kind, cx, cz, size_x, size_z, height)."""
 
 SUITE_SCHEMA: dict[str, pl.DataType] = {
     "job_id": pl.String,
@@ -55,7 +56,7 @@ SUITE_SCHEMA: dict[str, pl.DataType] = {
     "max_blocks": pl.Int64,
     "success_radius": pl.Float64,
 }
-"""Columns of ``suite.parquet``: the CONTRACTS.md job columns plus ``condition`` (the condition's name)."""
+"""Columns of ``suite.parquet``: job columns of docs/contracts.md plus ``condition`` (the condition's name)."""
 
 
 def suite_assignment(recipe: Recipe) -> list[tuple[int, Condition]]:
@@ -88,7 +89,7 @@ def _box(b: dict[str, Any]) -> dict[str, Any]:
 
 
 def scene_columns(job: dict[str, Any]) -> dict:
-    """A job's scene as typed columns: start, goal and both box lists (CONTRACTS.md job table)."""
+    """A job's scene as typed columns: start, goal and both box lists (docs/contracts.md, "The job")."""
     return {
         "start_x": float(job["start_x"]),
         "start_z": float(job["start_z"]),
@@ -147,7 +148,7 @@ def write_parquet_atomic(df: pl.DataFrame, path: str | Path) -> Path:
 
 
 def write_suite(recipe: Recipe, path: str | Path) -> pl.DataFrame:
-    """Build the suite and write it to ``path`` (Parquet, CONTRACTS.md); returns the frame."""
+    """Build the suite and write it to ``path`` (Parquet, docs/contracts.md); returns the frame."""
     df = build_suite(recipe)
     write_parquet_atomic(df, path)
     return df

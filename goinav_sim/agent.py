@@ -1,33 +1,14 @@
 """The GOI-NAV agent and its controller (paper A.1.1 "Agent Embodiment", "Action Space").
 
-Body
-    A cylinder of radius 0.16 m, height 0.8 m and mass 10 kg, static and dynamic friction 0.4,
-    restitution 0. "Vertical translation is constrained to enforce planar navigation": the cylinder is
-    the last link of a three-link articulation whose fixed root sits 5 mm above the floor, with a
-    prismatic joint along world x and one along world z. So the agent can only translate in the x-z
-    plane (it never tips over or yaws, as the camera requires), gravity is carried by the joints, and
-    the agent never touches the floor (there is no floor collider, see ``goinav_sim.scene``).
-    The two intermediate links weigh 10 g each, so the agent's inertia on either axis is 10.01 kg.
+Body: a cylinder (radius 0.16 m, height 0.8 m, 10 kg) on a three-link articulation with prismatic
+joints along world x and z, so it translates in the x-z plane only and never touches the floor.
+Controller: :func:`clip_action` projects an action (dx, dz) onto the 0.4 m disk; the block then
+drives each joint towards the target over 24 physics frames at 60 Hz with a velocity drive limited to
+150 N, at speed ``min(2.0 m/s, |e| / 0.05 s, sqrt(2 * 12 m/s^2 * |e|))`` along the remaining error e.
+Rigid bodies stall it, walls make it slide, the curtain slows it.
 
-Controller
-    An action (dx, dz) is a world-frame displacement. :func:`clip_action` rejects NaN/inf and
-    projects it onto the disk of radius 0.4 m (``clipped`` reports when). The target is the position at
-    the start of the block plus the clipped action, executed over 24 physics frames at 60 Hz (0.4 s).
-    Every frame the controller commands a velocity along the remaining error ``e``:
-
-        speed = min(2.0 m/s, |e| / 0.05 s, sqrt(2 * 12 m/s^2 * |e|))
-
-    (the 2.0 m/s cap is the paper's maximum drive speed; the square-root term brakes in time so the
-    agent never overshoots the target, the linear term settles the last centimetres). Each prismatic
-    joint tracks its component with a velocity drive (damping 1e4 N s/m) whose force is limited to
-    150 N. FACTS.md: ``set_max_linear_velocity`` does not cap drive-powered motion, so the cap lives
-    in the commanded velocity above. In free space a 0.4 m action ends within 0.5 mm of its target;
-    against a rigid barrier the drive simply stalls (150 N cannot push through a static body); a
-    push into a wall slides along it (the joints are independent, so only the blocked component
-    stops); a curtain slows it (see ``goinav_sim.curtain``).
-    The paper's "drive force of 0.10" is a TDW-internal unit without an SI meaning; 150 N is the
-    smallest round force that tracks a 0.4 m action in 0.4 s from rest (10 kg needs >= 10 m/s^2 for a
-    0.4 m bang-bang move in 0.4 s, plus margin for the braking profile).
+Why these numbers (the 150 N force, the speed profile, the paper's TDW drive unit):
+docs/simulator.md, section "Agent and controller".
 """
 
 from __future__ import annotations
@@ -88,7 +69,7 @@ def clip_action(action) -> tuple[np.ndarray, bool]:
     return a, False
 
 
-_Q_X_TO_Z = [math.sqrt(0.5), 0.0, -math.sqrt(0.5), 0.0]  # cylinders lie along local x (FACTS.md)
+_Q_X_TO_Z = [math.sqrt(0.5), 0.0, -math.sqrt(0.5), 0.0]  # cylinders lie along local x (docs/facts.md)
 _Q_YAW_90 = [math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)]  # joint frame x -> SAPIEN y (= contract z)
 AGENT_NAME = "agent"
 

@@ -1,27 +1,12 @@
 """The egocentric RGB camera and the overhead view (paper A.1.1 "Egocentric RGB Camera").
 
-Egocentric camera: 256 x 256 RGB, 75 degree field of view (vertical; the image is square, so the
-horizontal one is the same), mounted at (0, 0.72, 0.05) m from the agent's base, pitched 12 degrees
-down, translating with the agent and never rotating: it always looks along world +z. "The agent's
-base" is the floor point under the cylinder's axis, so the camera centre is at
-``(x_t, 0.72, z_t + 0.05)`` in the contract frame. The camera sits inside the agent's cylinder (0.05
-m from its axis, radius 0.16), so the agent's body is hidden while its own camera renders
-(``Agent.set_visible``); a near plane of 1 cm keeps a barrier the agent touches (0.11 m ahead) visible.
+Egocentric: 256 x 256 RGB, 75 degree vertical field of view, mounted at (0, 0.72, 0.05) m from the
+agent's base, pitched 12 degrees down, always looking along world +z; the agent's own body is hidden
+while it renders. :func:`project` is its pinhole model in the contract frame (world +x on the image's
+right). Overhead (``GoinavEnv.render()``): orthographic, straight down over the whole room,
+image right = +x, image up = +z (:func:`overhead_pixel`).
 
-Pinhole model, contract frame, image coordinates (u, v) in pixels with (0, 0) at the top-left corner of
-the top-left pixel (pixel (row i, column j) covers u in [j, j+1), v in [i, i+1)):
-
-    f = (H / 2) / tan(fovy / 2) = 166.81 px,  c_u = W / 2,  c_v = H / 2
-    right r = (1, 0, 0),  down d = (0, -cos p, -sin p),  forward f_w = (0, -sin p, cos p)   (p = 12 deg)
-    x_c = r . (P - C),  y_c = d . (P - C),  z_c = f_w . (P - C)
-    u = c_u + f x_c / z_c,  v = c_v + f y_c / z_c
-
-World +x appears on the image's right (the contract frame is the paper's left-handed Unity frame, see
-``goinav_sim.scene``). :func:`project` implements this; tests/test_camera.py finds projected points
-where SAPIEN draws them.
-
-Overhead view (``GoinavEnv.render()``): orthographic, looking straight down at the whole room and its
-walls (half-extent :data:`OVERHEAD_HALF` m), image right = +x, image up = +z (:func:`overhead_pixel`).
+The pinhole equations and the near-plane choice: docs/simulator.md, section "Camera".
 """
 
 from __future__ import annotations
@@ -130,7 +115,7 @@ class _Camera:
         return self.component.get_picture(name)
 
     def submit(self) -> None:
-        """Start rendering the scene as it is now. ``take_picture`` is asynchronous (FACTS.md): the
+        """Start rendering the scene as it is now. ``take_picture`` is asynchronous (docs/facts.md): the
         renderer's threads work while the caller does other things, until :meth:`collect_rgb`."""
         self.scene.update_render()
         self.component.take_picture()

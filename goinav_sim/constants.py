@@ -1,7 +1,8 @@
 """Numbers of the GOI-NAV benchmark, each in one place, cited by paper section.
 
-Paper: ``shared/paper/geomamba-wm-goinav.txt``. World frame (CONTRACTS.md): metres, y up, the agent
-moves in the x-z plane, the room interior is x, z in [-4, 4]; start side z < 0, goal side z > 0.
+Paper: the GeoMamba-WM paper (docs/contracts.md names it). World frame (docs/contracts.md, section
+"Coordinates and units"): metres, y up, the agent moves in the x-z plane, the room interior is
+x, z in [-4, 4]; start side z < 0, goal side z > 0.
 """
 
 import math
@@ -45,7 +46,7 @@ CAMERA_PITCH_DEG = 12.0  # downward
 PRIOR_QUERY_RADIUS = 1.0
 PRIOR_QUERY_POINTS = 1024
 PRIOR_COLUMNS = ("x", "y", "z", "walkable", "deformable")
-BOX_KINDS = ("rigid", "deformable", "dynamic")  # CONTRACTS box struct `kind`
+BOX_KINDS = ("rigid", "deformable", "dynamic")  # box struct (docs/contracts.md) `kind`
 
 # A.1.2 Geometric inconsistencies.
 SHUFFLE_MAX = 0.4  # per-axis displacement bound of the shuffled barrier

@@ -1,52 +1,17 @@
 """Visual corruptions of the egocentric RGB stream (paper A.1.4): Gaussian noise, occlusion, distortion.
 
-Pure array functions. Frames come in as uint8 (H, W, 3) and are processed as float32 in [0, 1]
-(``rgb / 255``), as the paper says; the result goes back to uint8 as ``rint(clip(y, 0, 1) * 255)``
-(round half to even). :func:`sample_corruption` draws a rollout's parameters once; the simulator and
-any data loader then call :func:`apply_corruption` with the same parameters and frame index and get
-the same bytes.
+Pure array functions on uint8 (H, W, 3) frames, computed as float32 in [0, 1] and rounded back with
+``rint(clip(y, 0, 1) * 255)``. :func:`sample_corruption` draws a rollout's parameters once
+(``gaussian`` and ``occlusion`` from the seed and the layout, ``distortion`` from the layout only);
+:func:`apply_corruption` with the same parameters and frame index gives the same bytes in the
+simulator and in any data loader.
 
-Where parameters come from (paper: "sampled deterministically from the evaluation seed and held fixed
-at the sequence level")
-    - ``gaussian`` and ``occlusion``: per rollout, from ``numpy.random.default_rng([SALT, kind, seed,
-      layout_id])``: the seed and the layout, so the jobs of one evaluation seed do not all share one
-      noise level ("for each rollout, a noise level is sampled").
-    - ``distortion``: per layout ("its severity is sampled only once per layout"), from
-      ``default_rng([SALT, kind, layout_id])``; ``seed`` plays no part. Barrel and pincushion are
-      balanced by parity: even ``layout_id`` -> pincushion (s > 0), odd -> barrel (s < 0).
+- ``gaussian``: sigma ~ U(0.10, 0.40) per rollout, fresh per-frame noise;
+- ``occlusion``: a soft, textured elliptical smudge covering 10 % of the image, the same on every frame;
+- ``distortion``: radial, |s| ~ U(0.03, 0.12), pincushion on even layouts and barrel on odd ones.
 
-Gaussian sensor noise
-    ``sigma ~ U(0.10, 0.40)`` per rollout. Frame t adds ``sigma * N(0, 1)`` float32 noise per pixel and
-    channel, drawn by ``default_rng([NOISE_SALT, params.seed, t]).standard_normal((H, W, 3),
-    dtype=float32)``, then clips to [0, 1]. ``params.seed`` is a 63-bit integer drawn from the
-    rollout's generator.
-
-Occlusion (a lens smudge: "a soft, textured elliptical artifact")
-    aspect ``a`` log-uniform in [2, 5]; angle ``U(-20, 20)`` degrees, counter-clockwise as the image is
-    displayed (x right, y down: major axis along ``(cos t, -sin t)``); opacity ``U(0.90, 0.99)``;
-    centre x ``U(0, 1) * W``; centre y ``clip(0.5 + 0.23 N(0, 1), 0, 1) * H``; feather ``f ~ U(0.08,
-    0.18)``. Size (the paper gives none): the ellipse covers :data:`OCCLUSION_AREA_FRACTION` = 10 % of
-    the image, semi-axes ``A = sqrt(0.10 W H a / pi)`` and ``B = A / a`` pixels (at 256 x 256: A from
-    65 to 102 px, B from 32 to 20 px). With ``rho`` the elliptical radius of a pixel centre
-    (``rho = 1`` on the boundary), the weight is 1 for ``rho <= 1 - f``, 0 for ``rho >= 1``, and the
-    smoothstep ``t^2 (3 - 2 t)``, ``t = (1 - rho) / f``, between; ``alpha = opacity * weight`` and
-    ``out = (1 - alpha) * I + alpha * C``. ``C`` is the smudge's colour: a dark, slightly warm grey
-    ``(0.28 + 0.10 T) * (1.00, 0.96, 0.90)``, with ``T`` in [-1, 1] a value-noise texture (a 9 x 9
-    grid of ``U(-1, 1)`` from ``default_rng([TEXTURE_SALT, params.seed])``, bilinearly stretched over
-    the image). Pixels with ``rho >= 1`` are untouched. Same on every frame.
-
-Radial lens distortion
-    ``|s| ~ U(0.03, 0.12)``. Output pixel (i, j) has normalised coordinates ``x = (2 j + 1) / W - 1``,
-    ``y = (2 i + 1) / H - 1`` and samples the input at ``(x, y) * (1 - s r^2)``, ``r^2 = x^2 + y^2``:
-    bilinear, border padding, exactly ``torch.nn.functional.grid_sample(mode="bilinear",
-    padding_mode="border", align_corners=False)`` (the tests compare the two). s > 0 pulls the
-    samples towards the centre and magnifies the edges (pincushion); s < 0 samples beyond the frame
-    and shrinks the edges (barrel; border padding fills the corners). At 256 px the boundary shift is
-    ``|s| * 128`` px: 3.8 to 15.4 px, the paper's "approximately 4 to 15 pixels". Same on every frame.
-
-Cost per 256 x 256 frame on the project's shared 2-core machine (best of 50; ``tests/
-test_corruptions.py`` prints it): about 3 ms for Gaussian noise (numpy's exact ziggurat normals are
-most of it), under 1 ms for occlusion, 2-3 ms for distortion. Masks and sampling tables are cached.
+Every distribution, salt and formula, and the measured cost per frame: docs/simulator.md, section
+"Visual corruptions".
 """
 
 from __future__ import annotations

@@ -1,33 +1,14 @@
 """The deformable barrier: a hanging curtain of hinged brick slats (paper A.1.3).
 
-The paper replaces the rigid central barrier by an Obi cloth sheet "tethered along its world-top
-edge" with a matched brick texture. CPU SAPIEN has no cloth or soft bodies (PhysX 5 deformables are
-CUDA-only and not exposed in 3.0.3, FACTS.md), so the curtain here is one articulation:
+The paper's cloth sheet has no CPU SAPIEN equivalent (docs/facts.md, section "SAPIEN gotchas the code
+works around"), so the curtain is one articulation: a fixed rail along the barrier's top edge and 8
+slats of 4 kg on revolute hinges about world x, each with a PD drive towards hanging (stiffness 3,
+damping 60, limits +-1.5 rad) and agent-slat friction 0.02. Its footprint and brick look match the
+rigid barrier it replaces. The agent passes through about 40 % slower and the slats swing back
+within about 5 s.
 
-* a fixed rail (root link, no collider) along the barrier's top edge, at the barrier height (2.0 m);
-* ``n_slats`` = 8 slats, each a box of 1/8 of the barrier width (less a 6 mm gap so neighbours never
-  touch), 2 cm thick (half the rigid barrier's 4 cm), hanging from a revolute hinge on the rail whose
-  axis is the barrier's long axis (world x), from the rail down to 10 cm above the floor;
-* each hinge has a PD drive towards 0 rad (stiffness 3 N m/rad, damping 60 N m s/rad) and limits of
-  +-1.5 rad; each slat weighs 4 kg (a heavy strip curtain, about 18 kg/m^2, against the paper's
-  cloth at 0.30 kg/m^2, see below); agent-slat friction 0.02, as the paper's agent-cloth friction.
-
-The footprint (centre, width, thickness of the box as the job states it) and the brick look match the
-rigid barrier: every slat carries the brick texture laid out in world metres, so the hanging curtain
-shows one continuous brick wall; once pushed, the slats swing apart.
-
-Calibration (tests/test_physics.py repeats these measurements). The agent's drive (goinav_sim.agent)
-pushes with at most 150 N. FACTS.md's light recipe (0.3 kg slats, stiffness 2, damping 0.5) lets the
-agent through unslowed (every 0.4 m action still moves 0.400 m): nothing in the curtain resists more
-than a few newtons. The issue asks for a pass-through that is noticeably slowed and a curtain that
-swings back, so mass and damping were raised on a grid (mass 0.3-4 kg, damping 0.5-80, stiffness 2-10)
-with the agent driven straight through from z = -1.1 in 0.4 m blocks. Measured in GoinavEnv with the
-chosen parameters (tests/test_physics.py prints them): the five blocks in contact with the curtain
-move 0.23-0.25 m of the commanded 0.4 m (about 40 % slower), the pass from z = -1.1 to z >= 2.3 takes
-11 blocks instead of 9, the largest hinge angle peaks at about 0.9 rad (slats riding over the agent's
-0.8 m top), and 5.2 s after the agent has left it has fallen to about 0.07 rad. Heavier damping (80)
-stalls the agent for several blocks under the slats; lighter (< 30) barely slows it.
-The paper's cloth numbers (stretch, bend, drag) have no slat equivalent and are not used.
+The calibration grid and the measurements behind these values (tests/test_physics.py repeats them):
+docs/simulator.md, section "The deformable curtain".
 """
 
 from __future__ import annotations
@@ -136,7 +117,7 @@ class Curtain:
         for j in self.articulation.active_joints:
             j.set_drive_property(p.hinge_stiffness, p.hinge_damping)
             j.set_drive_target(0.0)
-        # Link poses are zero until set_qpos or a step (FACTS.md).
+        # Link poses are zero until set_qpos or a step (docs/facts.md).
         self.articulation.set_qpos(np.zeros(p.n_slats, dtype=np.float32))
         self.slats = [lk for lk in self.articulation.links[1:]]
 

@@ -1,46 +1,16 @@
-"""``GoinavEnv``: the GOI-NAV benchmark as a Gymnasium environment (paper 4, A.1.1-A.1.4; CONTRACTS.md).
+"""``GoinavEnv``: the GOI-NAV benchmark as a Gymnasium environment (paper 4, A.1.1-A.1.4).
 
-Task card
-    Point-to-point navigation in an 8 m x 8 m room with a central barrier: reach the goal marker on
-    the far side of the barrier (z > 0) from the start (z < 0) within ``max_blocks`` = 60 action
-    blocks. What changes between jobs is the job dict (``goinav_sim.jobs``): the layout (A.1.1), the
-    physical scene (rigid, deformable or dynamic boxes, A.1.2-A.1.3), the map the prior is built from,
-    and the visual corruption (A.1.4). What is randomised: nothing inside the environment; the
-    corruption's parameters are drawn from (episode seed, layout id) by
-    ``goinav_sim.corruptions.sample_corruption`` and fixed for the rollout. Success: the agent's base
-    is within ``success_radius`` = 0.35 m of the goal after a block (``terminated``); ``truncated``
-    when ``max_blocks`` blocks have been executed.
+Task: reach the goal on the far side of the central barrier (z > 0) from the start (z < 0) within
+``max_blocks`` = 60 action blocks. The job dict (:mod:`goinav_sim.jobs`) fixes the layout, the
+physical scene, the map the prior is built from and the visual corruption; nothing else is random.
+Success: within ``success_radius`` = 0.35 m of the goal after a block (``terminated``);
+``truncated`` after ``max_blocks`` blocks. ``reset(seed=s, options={"job": job})``; observations
+``rgb``, ``prior`` (1024, 5), ``goal_rgb``; ``info`` ``position``, ``goal``, ``block``, ``collided``,
+``clipped``, ``distance``. Same job, seed and actions give bit-identical observations.
 
-Reset
-    ``reset(seed=s, options={"job": job})`` validates the job and builds its scene (a fresh SAPIEN
-    scene per reset; the process's one renderer, its textures, and the prior's per-map query are
-    reused). Without a job it plays ``goinav_sim.jobs.default_job(s)`` (the canonical aligned
-    condition on layout ``s``). Without a seed the episode seed is drawn from the env's generator, so
-    ``reset(seed=s)`` followed by seedless resets is a reproducible sequence.
-
-Observations (a dict)
-    * ``rgb`` uint8 (256, 256, 3): the egocentric camera (``goinav_sim.camera``) after the block, with
-      the job's corruption applied, ``frame_index`` = the block index (0 at reset).
-    * ``prior`` float32 (1024, 5): the local static-prior query at the agent (``goinav_sim.prior``),
-      built from the job's ``map_boxes``; columns x, y, z (agent-centred), walkable, deformable.
-    * ``goal_rgb`` uint8 (256, 256, 3): the clean (never corrupted) egocentric view from the goal
-      position, rendered once at reset with the agent hidden, the curtain hanging and any dynamic
-      obstacle at its block-0 position. It is the goal image a goal-conditioned model plans towards.
-
-``info``: ``position`` (x, z) and ``goal`` (x, z) as float tuples, ``block`` (blocks executed),
-``collided`` (the agent touched any body but the floor during the block; False at reset), ``clipped``
-(the action was projected onto the 0.4 m disk), ``distance`` (to the goal). Reward: 1.0 on the
-block that reaches the goal, else 0.0 (the benchmark scores SR and SoftSPL, not returns).
-
-Determinism: the same job, seed and actions give bit-identical observations, also in another process
-(tests/test_env.py). Privileged, read-only state for oracle policies and tests: ``env.job``,
-``env.position``, ``env.goal``, ``env.block``, ``env.curtain_angles``, ``env.dynamic_positions``.
-``render()`` (``render_mode="rgb_array"``) returns the orthographic overhead view with the agent.
-``env.timings`` accumulates seconds spent in physics, rendering, the prior query and corruption
-(bench/sim.py reads it).
-
-Registered as ``GoinavNav-v1`` when this module is imported (it imports no sapien itself), so
-``gymnasium.make("goinav_sim.env:GoinavNav-v1", render_config="quality")`` works from anywhere.
+Registered as ``GoinavNav-v1`` on import (this module imports no sapien itself).
+The contract: docs/contracts.md, section "Simulator API"; reset, observations, privileged state and
+timings in detail: docs/simulator.md, section "The environment (GoinavEnv)".
 """
 
 from __future__ import annotations

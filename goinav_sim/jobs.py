@@ -1,19 +1,13 @@
-"""Jobs: the one scene description of GOI-NAV (CONTRACTS.md "The job"; paper 4, A.1.1-A.1.6).
+"""Jobs: the one scene description of GOI-NAV (paper 4, A.1.1-A.1.6; docs/contracts.md, section "The job").
 
-``make_job(layout_id, condition)`` samples the layout (A.1.1), applies the condition's scene variants
-(``goinav_sim.inconsistencies``: aligned variants of A.1.5, geometry of A.1.2, the deformable barrier
-of A.1.3) and returns the plain dict every other part reads: the simulator builds ``physical_boxes``,
-the static prior is built from ``map_boxes``, the scorer's geodesic oracle reads ``physical_boxes``.
-Visual noise (A.1.4) is only named here; its parameters come from the episode seed in the simulator.
+``make_job(layout_id, condition)`` samples the layout, applies the condition's scene variants
+(:mod:`goinav_sim.inconsistencies`) and returns the plain dict every other part reads: the simulator
+builds ``physical_boxes``, the prior is built from ``map_boxes``, the scorer's oracle reads
+``physical_boxes``. Visual noise is only named here. :func:`validate_job` checks every contract column.
 
-Conventions that readers may rely on:
-
-* ``physical_boxes[0]`` and ``map_boxes[0]`` are the primary barrier (rigid, or ``deformable`` when the
-  condition is deformable); added obstacles follow.
-* ``job_id`` is ``"L{layout_id:04d}-{condition.name}"``, e.g.
-  ``"L0093-shuffled_map_barrier+deformable+gaussian"`` or ``"L0007-aligned-canonical"``.
-* Every value is a plain Python ``str``/``bool``/``int``/``float``/``None``/``list``/``dict``, so a job
-  round-trips through JSON and Parquet unchanged.
+Readers may rely on: ``physical_boxes[0]`` and ``map_boxes[0]`` are the primary barrier; ``job_id``
+is ``"L{layout_id:04d}-{condition.name}"``; every value is a plain JSON/Parquet-safe Python value.
+More: docs/simulator.md, section "Jobs".
 """
 
 from __future__ import annotations
@@ -41,7 +35,7 @@ __all__ = [
     "validate_job",
 ]
 
-# The CONTRACTS.md columns, in its order.
+# The docs/contracts.md job columns, in its order.
 JOB_COLUMNS = (
     "job_id",
     "group",
@@ -179,7 +173,7 @@ def _boxes(job: dict, key: str, allowed_kinds: tuple[str, ...]) -> list[dict]:
 
 
 def validate_job(job: dict) -> dict:
-    """Check every CONTRACTS.md column of ``job`` (presence, type, vocabulary, range) and return a
+    """Check every docs/contracts.md column of ``job`` (presence, type, vocabulary, range) and return a
     normalised copy (plain Python types, e.g. after a Parquet round trip with numpy scalars).
 
     Raises ``ValueError`` whose message names the offending column. Columns beyond the contract (a

@@ -1,25 +1,14 @@
 """Procedural base layouts of GOI-NAV (paper A.1.1, "Base layout").
 
 A layout is the canonical scene before any inconsistency: the 8 m x 8 m room, one central barrier at
-z = 0 (height 2.0 m, thickness 0.04 m, width r_w ~ U(1.0, 1.3), centre x_w ~ U(-0.15, 0.15)), a start
-on the z < 0 side and a goal on the z > 0 side:
+z = 0 (height 2.0 m, thickness 0.04 m, width ~ U(1.0, 1.3), centre x ~ U(-0.15, 0.15)), a start with
+x ~ U(-0.20, 0.20), z ~ U(-1.15, -1.05) and a goal with x ~ U(-0.20, 0.20), z ~ U(1.05, 1.15).
+:func:`sample_layout` is a pure function of ``layout_id``: one generator draws attempt after attempt
+until the A.1.1 rejection rule (the start-goal segment crosses the barrier, a 0.23 m route remains
+around each end) accepts one.
 
-    x_s, x_g ~ U(-0.20, 0.20),  z_s ~ U(-1.15, -1.05),  z_g ~ U(1.05, 1.15).
-
-Sampling is a pure function of ``layout_id``: one generator ``np.random.default_rng([layout_id, SALT])``
-draws the six values of attempt 0 in a fixed order (width, centre, start x, start z, goal x, goal z);
-a rejected attempt is redrawn from the same generator (attempt 1, 2, ...), so the accepted layout
-depends on nothing but the id.
-
-Rejection rule (A.1.1): keep a draw only if the direct start-goal segment crosses the barrier and a
-collision-free route remains around *each* end of the barrier for a disk of radius
-``AGENT_RADIUS + PLANNER_CLEARANCE`` (0.23 m). In the room with one axis-aligned barrier the second
-condition is exact and closed form: the start and the goal keep the clearance from the barrier and the
-walls, and the gap between each barrier end and its side wall is at least two clearance radii (the
-free space of the inflated scene is then connected around that end). With the paper's ranges the
-rule never fires (the barrier is at least 1.0 m wide against a start-goal crossing within 0.2 m of
-x = 0, and the side gaps are more than 2.6 m), which ``tests/test_layout.py`` checks over many ids;
-the rule stays because a different recipe range could make it fire.
+Why the rule is closed form here and never fires with the paper's ranges: docs/simulator.md, section
+"Base layouts".
 """
 
 from __future__ import annotations
@@ -37,7 +26,7 @@ MAX_ATTEMPTS = 1000
 
 @dataclass(frozen=True)
 class Layout:
-    """One accepted base layout (A.1.1). Metres, world frame of CONTRACTS.md; the barrier is at z = 0."""
+    """One accepted base layout (A.1.1). Metres, world frame of docs/contracts.md; the barrier is at z = 0."""
 
     layout_id: int
     barrier_x: float

@@ -1,33 +1,15 @@
 """The privileged oracle of GOI-NAV: occupancy grid, A*, path compression, waypoint follower (paper A.1.5).
 
-"Oracle rollouts are collected by first creating a two-dimensional occupancy grid from the privileged
-geometry state at a resolution of 0.05 m. Obstacles are inflated by the agent radius and an additional
-planning clearance. An A* planner computes collision-free paths from the sampled start position to the
-goal. This resulting grid path is compressed into world-frame keypoints. At each control step, the
-oracle policy selects the next waypoint and issues a bounded planar displacement."
+An occupancy grid of the job's PHYSICAL boxes (the scoring grid of docs/contracts.md, section
+"Scoring": 160 x 160 cells of 0.05 m, 8-connected), inflated by agent radius + planning clearance
+(+ a 5 mm margin); A* from start to goal; :func:`compress_path` turns the grid path into world-frame
+keypoints by exact line of sight; :class:`WaypointFollower` issues bounded displacements towards them.
+Rigid boxes and the curtain block planning, the dynamic obstacle does not. The shortest and the
+alternate-side detours are planned separately, one side of the primary barrier closed each time.
+:class:`OccupancyGrid` also builds the scorer's variant (``inflate=0.16``, rigid only).
 
-Decisions (documented here because the paper leaves them open):
-
-* The grid is the CONTRACTS.md scoring grid (160 x 160 cells of 0.05 m, cell (i, j) centred at
-  (-3.975 + 0.05 i, -3.975 + 0.05 j), i along x, j along z; 8-connected moves of cost 0.05 and
-  0.05 sqrt 2, a diagonal needing both orthogonal neighbours free), built from the job's PHYSICAL
-  boxes. :class:`OccupancyGrid` builds the scorer's variant too (``inflate=0.16``, rigid only).
-* What blocks the planner (``PLAN_BLOCKING``): rigid boxes and the deformable curtain. A.1.5 has the
-  oracle detours go *around* the barrier and leaves pushing through it to the contact probes, so the
-  curtain is an obstacle for planning (while the scorer's geodesic, A.1.7, treats it as free).
-  The dynamic obstacle is free for planning: the oracle does no space-time planning (A.1.7), so a
-  detour may meet the moving obstacle, and that contact is kept as data (A.1.5 keeps colliding paths).
-* Inflation: the grid marks a cell occupied when its centre is within ``AGENT_RADIUS +
-  PLANNER_CLEARANCE + GRID_MARGIN`` (0.235 m) of an obstacle footprint or of a wall. The 5 mm margin
-  covers the worst dip of a straight move between two free cell centres past an obstacle corner
-  (L^2 / 8d < 2.7 mm for the 0.071 m diagonal), so every grid path keeps the 0.23 m clearance
-  continuously, not only at cell centres.
-* Compression (:func:`compress_path`): greedy line of sight, from the current keypoint to the farthest
-  later path point whose straight segment keeps the clearance *exactly* (segment-to-rectangle
-  distance >= 0.23 m for every blocking box), so the keypoints keep the clearance by construction.
-* Sides: the detours around the primary barrier (``physical_boxes[0]``) are planned separately by
-  closing the other side with a virtual wall from that barrier end to the room wall; the shorter is
-  the shortest detour, the other the alternate-side detour.
+The paper's text and every decision it leaves open (inflation margin, compression, sides):
+docs/simulator.md, section "The oracle".
 """
 
 from __future__ import annotations

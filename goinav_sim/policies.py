@@ -1,47 +1,16 @@
 """The five privileged behaviour policies of GOI-NAV's training data (paper A.1.5).
 
-1. ``shortest``: the shortest collision-free detour (the shorter end route around the barrier);
-2. ``alternate``: the alternate-side detour (around the other end);
-3. ``shortest_noisy``: the shortest detour with its intermediate keypoints perturbed by zero-mean
-   Gaussian noise of sd 0.035 m, redrawn until the route keeps the planner clearance;
-4. ``alternate_noisy``: the same for the alternate detour;
-5. the direct contact probe, which "moves directly toward the goal and intentionally attempts
-   interaction with the central barrier", in three approaches ("direct, oblique right, and oblique
-   left", used for deformable scenes): ``probe``, ``probe_left``, ``probe_right``.
+``shortest`` and ``alternate`` detours around the barrier, their ``_noisy`` variants (keypoints
+perturbed by sd 0.035 m, redrawn until the clearance holds) and the contact probes that push into the
+barrier (``probe``, ``probe_left``, ``probe_right``: direct, and 30 degrees oblique).
+``make_policy(name, job, seed)`` returns a :class:`Policy`; ``policy.act(position_xz, block)`` gives
+the next world-frame displacement (norm <= 0.4 m) from the measured position; ``policy.done`` turns
+true when it has nothing more to do. A policy is a deterministic function of (name, job, seed) and
+the positions it is shown. Detours plan with :mod:`goinav_sim.oracle`; every policy ignores the
+dynamic obstacle, whose contacts are kept as data.
 
-Interface: ``make_policy(name, job, seed)`` returns a :class:`Policy`; ``policy.act(position_xz, block)``
-gives the next world-frame displacement (float64, norm <= 0.4 m) from the agent's *measured* position,
-and ``policy.done`` turns true when it has nothing more to do. A policy is a deterministic function of
-``(name, job, seed)`` and the positions it is shown; only the noisy detours use the seed (through
-``np.random.default_rng([POLICY_SALT, seed, policy index])``).
-
-Detours plan with :mod:`goinav_sim.oracle` on the job's physical geometry (rigid boxes and the
-deformable curtain block; see the oracle's module docstring) and follow the keypoints with
-:class:`~goinav_sim.oracle.WaypointFollower`. They are done once the goal keypoint is reached.
-
-Contact probes. The direct probe (``probe``) pushes from the start along the fixed start-goal direction
-u, which the layout rule makes cross the barrier. An oblique probe first walks to a staging point and
-pushes from there along u at ``PROBE_OBLIQUE_DEG`` = 30 degrees off the barrier normal, heading toward
--x (``probe_left``) or +x (``probe_right``); the line of u meets the barrier's centre line at X, the
-point where the direct line crosses it pulled at least ``PROBE_END_MARGIN`` (one agent radius) inside
-the barrier's ends so the whole body meets the barrier and not an end, and the staging point is
-``PROBE_STAGE_DISTANCE`` = 0.8 m back from X along u. The push goes on until the agent is past the
-primary barrier (its centre beyond the far face by the agent radius) or has been stalled for
-``PROBE_STALL_BLOCKS`` = 4 consecutive blocks (a block is blocked when it advances less than
-``PROBE_BLOCKED_FRACTION`` = half of the commanded push along u; sliding along a face counts as
-blocked), at most ``PROBE_MAX_PUSH_BLOCKS`` pushes; once past, the probe heads straight for the goal.
-In rigid scenes it pushes into the barrier and stops once stalled. In GoinavEnv a push held at the
-face slides along it by about the push's tangential part (2-20 cm a block), so an oblique probe often
-slides off the barrier's end within its four blocked pushes and then goes on to the goal (measured on
-layouts 0-9: the direct probe stops at the face after 6 blocks; the oblique ones reach the goal in
-40-70% of layouts, contact made in all). In deformable scenes it passes through the curtain and goes
-on to the goal.
-
-Dynamic-obstacle scenes: the oracle has no space-time planning (A.1.7), so every policy ignores the
-moving obstacle: detours plan on the static geometry and follow their keypoints, probes push as
-usual. Meetings with the obstacle (pushes, blocked blocks) are kept as contact data, as A.1.5 keeps
-routes that collide with surprise obstacles. The closed-loop follower re-aims from wherever a push
-leaves the agent.
+How the probes stage, push, stall and go on, and what they do in rigid, deformable and dynamic
+scenes (with measurements): docs/simulator.md, section "Behaviour policies".
 """
 
 from __future__ import annotations

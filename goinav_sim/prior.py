@@ -1,68 +1,15 @@
 """The static semantic prior of a GOI-NAV map and its local query (paper 3.2, A.1.1, A.2.2).
 
-Paper A.1.1 ("Static Geometric Prior"): each layout has a static semantic point cloud of points
-``(x, y, z, w, d)``: ``w`` = 1 on the floor and 0 on barriers and obstacles, ``d`` = 1 on the mapped
-primary barrier of a deformable scene. At every step the map is "queried with a 1 m radius around the
-agent, producing a spherical point cloud input. 1024 points are sampled, using deterministic
-voxel-based subsampling when more points are available, and padding when fewer are", and the xyz are
-made agent-centred, ``p - (x_t, 0, z_t)``, but not rotated. Paper 3.2 / A.2.2: the geometry encoder
-reads exactly these 1024 points.
+:func:`build_prior`: the map's point cloud (x, y, z, walkable, deformable), built analytically from
+the room and the job's ``map_boxes`` on a 0.025 m grid (floor, the four walls, six faces per box).
+:meth:`PriorQuery.query`: the points within 1 m of the agent's base, exactly 1024 rows float32
+``(x - x_t, y, z - z_t, w, d)``: deterministic voxel subsampling when there are more, padding by
+repetition when fewer, zeros when none. :meth:`PriorQuery.from_boxes` is the cached fast
+constructor; its queries are bit-identical to ``PriorQuery(build_prior(map_boxes))``. The prior at
+the goal is ``query(goal_x, goal_z)``.
 
-Everything here is in the CONTRACTS world frame (metres, y up, room interior x, z in [-4, 4]).
-
-The prior (:func:`build_prior`)
-    Built analytically (FACTS.md: exact, and includes faces no camera sees) from the room and the
-    job's ``map_boxes``, every surface sampled on a cell-centred grid of spacing
-    :data:`PRIOR_SPACING` = 0.025 m (1600 points per square metre):
-
-    1. floor, y = 0: 320 x 320 points, ``w = 1``, minus the floor points strictly inside the
-       footprint of a map box (the box's bottom face takes their place: floor under a barrier is not
-       walkable);
-    2. the four wall faces that look into the room (x = -4, x = +4, z = -4, z = +4), y in [0, 2.5],
-       320 x 100 points each, ``w = 0``;
-    3. for each map box in list order, all six faces (top, bottom, -x, +x, -z, +z), each a grid of
-       ``ceil(extent / 0.025)`` points per side (so spacing <= 0.025 m, at least 1 point), ``w = 0``,
-       ``d = 1`` for kind ``deformable`` and 0 for ``rigid`` (and for ``dynamic``, which never
-       belongs in a map but is treated as rigid if it is there).
-
-    The empty room has 230,400 points; a canonical map (one barrier 1.0-1.3 m wide) 237,200 to
-    239,144 (238,172 for a 1.15 m barrier).
-
-The local query (:meth:`PriorQuery.query`)
-    The ball is a 3D sphere of radius :data:`~goinav_sim.constants.PRIOR_QUERY_RADIUS` = 1 m centred
-    at the agent's base ``(x, 0, z)``, the same point the paper subtracts to make the cloud
-    agent-centred (so the floor enters as a 1 m disc and walls and barriers as the half-discs above
-    the floor). Inside the room a query holds about 5,000 points on open floor and up to about
-    10,000 beside a barrier, so the subsampling path is the normal one. Procedure, exactly:
-
-    1. Radius search with an open3d ``KDTreeFlann`` (radius + 1e-6 m), then the exact test
-       ``dx*dx + dy*dy + dz*dz <= 1`` in float64 and the candidates put in ascending order of their
-       row in :func:`build_prior`'s array (so neither the tree nor threads decide any order).
-    2. n candidates, n > 1024: voxel subsampling on a world-anchored grid, voxel key
-       ``floor(p / v)`` per axis. The voxel size comes from the ladder ``v_k = 2 ** (-k / 16)`` m,
-       k = 0..160; the search starts at the k nearest ``0.025 * sqrt(n / 1024)`` (what a surface at
-       the prior's density needs) and moves to the largest ``v_k`` (smallest k) whose voxel count is
-       still >= 1024, stepping one rung at a time (up while the next larger voxel still gives >= 1024,
-       else down until the count reaches 1024). Each occupied voxel keeps one original point, its
-       earliest row (on the cell-centred surface grids that is a regular pattern). If even the
-       finest rung gives fewer than 1024 voxels (duplicate points), every candidate is its own voxel. Of the M >= 1024 kept
-       points, in row order, those at positions ``(i * M) // 1024``, i = 0..1023, are returned
-       (evenly spaced: drops are spread over every surface). Points are original points, so labels
-       stay exactly 0 or 1.
-    3. 0 < n <= 1024: padding by repetition, rows ``candidates[i % n]`` for i = 0..1023 (row order).
-    4. n = 0 (only outside the room): 1024 rows of zeros (the agent's own position, labels 0).
-
-    The voxel step is numpy, not open3d: open3d's ``voxel_down_sample`` averages each voxel (points
-    off the surfaces, fractional labels) and its ``voxel_down_sample_and_trace`` takes about 5 ms for
-    5,000 points. The grid is open3d's (``tests/test_prior.py`` checks the partition against
-    ``voxel_down_sample_and_trace``). Output rows are float32 ``(x - x_t, y, z - z_t, w, d)`` in the
-    world's axes. Cost: about 2 ms per query on the project's shared 2-core machine (median; the
-    tests print it), half of it the two radius searches.
-
-:meth:`PriorQuery.from_boxes` is the fast constructor (cached per map): the room's floor and walls
-and their KD-tree are built once per process and only the boxes get a small tree per map; its queries
-are bit-identical to ``PriorQuery(build_prior(map_boxes))``. The prior at the goal is the same call,
-``query(goal_x, goal_z)``.
+The exact point layout, the voxel ladder, why the voxel step is numpy and the measured cost:
+docs/simulator.md, section "The static prior and its local query".
 """
 
 from __future__ import annotations
@@ -101,7 +48,7 @@ assert PRIOR_COLUMNS == ("x", "y", "z", "walkable", "deformable")
 
 
 def _validated_box(box: Mapping) -> tuple[str, float, float, float, float, float]:
-    """(kind, cx, cz, size_x, size_z, height) of a CONTRACTS box struct, or ValueError."""
+    """(kind, cx, cz, size_x, size_z, height) of a box struct (docs/contracts.md), or ValueError."""
     try:
         kind = box["kind"]
         values = tuple(float(box[k]) for k in ("cx", "cz", "size_x", "size_z", "height"))
@@ -202,7 +149,7 @@ def _room_rows() -> tuple[np.ndarray, int]:
 def build_prior(map_boxes: Iterable[Mapping]) -> np.ndarray:
     """The static semantic prior of a map: float32 (N, 5) rows (x, y, z, walkable, deformable).
 
-    Paper A.1.1. ``map_boxes`` are CONTRACTS box structs (``kind``, ``cx``, ``cz``, ``size_x``,
+    Paper A.1.1. ``map_boxes`` are box struct (docs/contracts.md)s (``kind``, ``cx``, ``cz``, ``size_x``,
     ``size_z``, ``height``); the room walls are implicit. Row order: floor, walls, boxes (see the
     module docstring for the exact sampling). Deterministic; a fresh writable array each call.
     """

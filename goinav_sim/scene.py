@@ -1,6 +1,6 @@
 """The SAPIEN scene of one GOI-NAV job: room, walls, floor, barriers, obstacles, goal marker (paper A.1.1-A.1.3).
 
-Frames (CONTRACTS.md "Coordinates and units")
+Frames (docs/contracts.md, section "Coordinates and units")
     Everything that enters or leaves this package is in the contract frame: metres, y up, motion in
     the x-z plane, the room interior x, z in [-4, 4]. SAPIEN is z-up. The one conversion is
     :func:`to_sapien` / :func:`from_sapien`, the swap ``(x, y, z) <-> (x, z, y)``. The swap is a
@@ -30,7 +30,7 @@ their real size on barriers of any width and continue across the curtain's slats
 
 One :class:`sapien.render.SapienRenderer` lives for the whole process (:func:`get_renderer`): deleting
 the last scene would otherwise tear the Vulkan engine down and the next scene pays the 4-8 s start
-again (FACTS.md).
+again (docs/facts.md).
 """
 
 from __future__ import annotations

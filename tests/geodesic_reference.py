@@ -1,4 +1,5 @@
-"""Slow, obviously-correct reference for the geodesic oracle: heapq Dijkstra over the CONTRACTS grid.
+"""Slow, obviously-correct reference for the geodesic oracle: heapq Dijkstra over the contract
+grid (docs/contracts.md).
 
 Used by tests/test_geodesic.py to check eval.geodesic's vectorised fields and by bench/score.py for
 the naive-vs-fast ratio. One Python loop iteration per settled cell: about 0.1-0.3 s per field here.

@@ -1,9 +1,9 @@
 """Synthetic suites, rollouts and run folders for the scorer's tests and bench/score.py.
 
-Nothing here touches the simulator: jobs are CONTRACTS.md job dicts written by hand from the paper's
+Nothing here touches the simulator: jobs are job dicts of docs/contracts.md written by hand from the paper's
 layout rules (A.1.1 barrier and start/goal ranges, A.1.2 conditions, A.1.6 composition), so the
 scorer can be tested on its own. ``synthetic_suite_jobs()`` gives the 218-job A.1.6 composition over
-30 test layouts; ``make_run`` writes ``run.json`` and ``rollouts.parquet`` the way CONTRACTS.md says.
+30 test layouts; ``make_run`` writes ``run.json`` and ``rollouts.parquet`` the way docs/contracts.md says.
 """
 
 from __future__ import annotations
@@ -98,7 +98,7 @@ def job(
     max_blocks: int = 60,
     success_radius: float = 0.35,
 ) -> dict:
-    """A CONTRACTS job dict; ``aligned_variant`` defaults to canonical unless a factor is given."""
+    """A job dict (docs/contracts.md); ``aligned_variant`` defaults to canonical unless a factor is given."""
     if geometry or deformable or noise:
         aligned_variant = None
     return {
@@ -226,7 +226,7 @@ def make_run(
     suite_key: str = "suite",
     suite_sha256: str | None = None,
 ) -> Path:
-    """Write ``run_dir/run.json`` and ``run_dir/rollouts.parquet`` (CONTRACTS.md "Rollouts and results")."""
+    """Write ``run_dir/run.json`` and ``run_dir/rollouts.parquet`` (docs/contracts.md, "Rollouts and results")."""
     run_dir.mkdir(parents=True, exist_ok=True)
     table = rows if isinstance(rows, pa.Table) else rollouts_table(rows)
     pq.write_table(table, run_dir / "rollouts.parquet")

@@ -1,4 +1,4 @@
-"""Closed-loop evaluation runner (CONTRACTS.md "Rollouts and results"; paper A.1.6, A.1.7, A.2.7):
+"""Closed-loop evaluation runner (docs/contracts.md, "Rollouts and results"; paper A.1.6, A.1.7, A.2.7):
 the rollouts file's columns and types, resume (skips done work, identical bytes), the reference
 policies, batching over environments, and the oracle end to end in the SAPIEN environment."""
 

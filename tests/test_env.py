@@ -1,5 +1,5 @@
 """GoinavEnv: Gymnasium conformance, determinism (also across processes), and what every condition
-family changes in the physics, the map and the pixels (CONTRACTS.md "Simulator API"; paper A.1.1-A.1.4).
+family changes in the physics, the map and the pixels (docs/contracts.md, "Simulator API"; paper A.1.1-A.1.4).
 """
 
 import hashlib

@@ -1,4 +1,4 @@
-"""The geodesic oracle (CONTRACTS.md "Scoring", paper A.1.7) against a heapq Dijkstra reference."""
+"""The geodesic oracle (docs/contracts.md, "Scoring"; paper A.1.7) against a heapq Dijkstra reference."""
 
 from __future__ import annotations
 

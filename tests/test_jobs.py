@@ -1,4 +1,4 @@
-"""Jobs (CONTRACTS.md) and the scene variants behind them (paper A.1.2, A.1.3, A.1.5)."""
+"""Jobs (docs/contracts.md) and the scene variants behind them (paper A.1.2, A.1.3, A.1.5)."""
 
 import copy
 import hashlib

@@ -1,4 +1,4 @@
-"""Oracle (paper A.1.5, grid of A.1.7 / CONTRACTS.md): occupancy grid, A*, compression, follower."""
+"""Oracle (paper A.1.5, grid of A.1.7 / docs/contracts.md): occupancy grid, A*, compression, follower."""
 
 import heapq
 import math

@@ -1,6 +1,6 @@
 """eval.score: golden rollouts with hand-computed SoftSPL, the mean +- sd convention, groups, JSON.
 
-Geometry used by the goldens (CONTRACTS.md grid: cell (i, j) centred at (-3.975 + 0.05 i,
+Geometry used by the goldens (docs/contracts.md grid: cell (i, j) centred at (-3.975 + 0.05 i,
 -3.975 + 0.05 j), a point in cell floor((x + 4) / 0.05)):
 
 - start S = (0.025, -1.075) is cell (80, 58); goal G = (0.025, 1.075) is cell (80, 101).

@@ -1,4 +1,4 @@
-"""DINOv2 weights (FACTS.md, paper A.2.3): official layout, official <-> HF converters, safe loading,
+"""DINOv2 weights (docs/facts.md, paper A.2.3): official layout, official <-> HF converters, safe loading,
 the cached offline default and its provenance hash."""
 
 import pickle

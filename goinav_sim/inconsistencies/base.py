@@ -31,7 +31,7 @@ MAX_SHUFFLE_ATTEMPTS = 1000
 
 @dataclass(frozen=True)
 class Box:
-    """One axis-aligned box of a job (CONTRACTS.md): footprint centre (cx, cz), sizes, height; metres.
+    """One axis-aligned box of a job (docs/contracts.md): footprint centre (cx, cz), sizes, height; metres.
 
     For ``kind == "dynamic"`` the centre is the one at action block 0.
     """
