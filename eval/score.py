@@ -28,16 +28,10 @@ import pyarrow.parquet as pq
 
 from eval.geodesic import ROOM_HALF, GeodesicOracle
 
-# Mirrors of goinav_sim.condition's vocabularies (tests assert they agree; goinav_sim may import SAPIEN).
-ALIGNED_VARIANTS = ("canonical", "matched_shuffled_barrier", "matched_static_obstacle")
-GEOMETRIES = (
-    "shuffled_physical_barrier",
-    "shuffled_map_barrier",
-    "surprise_static_obstacle",
-    "phantom_static_obstacle",
-    "surprise_dynamic_obstacle",
-)
-NOISES = ("gaussian", "occlusion", "distortion")
+# The condition vocabulary is the simulator's registry, read at call time; importing it loads numpy
+# only (no SAPIEN, torch or open3d: tests/test_score.py checks in a fresh process).
+from goinav_sim.condition import aligned_variants, all_conditions, geometries, noises
+
 BOX_KINDS = ("rigid", "deformable", "dynamic")
 
 #: The reported groups, in Table 1's order (docs/contracts.md, section "Groups").
@@ -224,17 +218,9 @@ def condition_name(
 
 
 def condition_order() -> list[str]:
-    """All 50 condition names in report order: the three aligned variants, then the 47 inconsistent
-    conditions by factor count and name (the order of ``goinav_sim.condition.all_conditions``)."""
-    aligned = [condition_name(v, None, False, None) for v in ALIGNED_VARIANTS]
-    inc = []
-    for g in (None, *GEOMETRIES):
-        for d in (False, True):
-            for n in (None, *NOISES):
-                factors = (g is not None) + d + (n is not None)
-                if factors:
-                    inc.append((factors, condition_name(None, g, d, n)))
-    return aligned + [name for _, name in sorted(inc)]
+    """All condition names in report order: the aligned variants, then the inconsistent conditions by
+    factor count and name (``goinav_sim.condition.all_conditions``; 3 + 47 = 50 for the built-ins)."""
+    return [c.name for c in all_conditions()]
 
 
 def with_conditions(jobs: pl.DataFrame) -> pl.DataFrame:
@@ -354,14 +340,15 @@ def validate_suite_table(table: pa.Table, name: str) -> list[str]:
     grp = df["group"].to_list()
     av, geo, dfm, noi = (df[c].to_list() for c in ("aligned_variant", "geometry", "deformable", "noise"))
     bad = []
+    known_aligned, known_geometries, known_noises = aligned_variants(), geometries(), noises()
     for k, job_id in enumerate(ids):
         if grp[k] == "aligned":
-            ok = av[k] in ALIGNED_VARIANTS and geo[k] is None and not dfm[k] and noi[k] is None
+            ok = av[k] in known_aligned and geo[k] is None and not dfm[k] and noi[k] is None
         elif grp[k] == "inconsistent":
             ok = (
                 av[k] is None
-                and (geo[k] is None or geo[k] in GEOMETRIES)
-                and (noi[k] is None or noi[k] in NOISES)
+                and (geo[k] is None or geo[k] in known_geometries)
+                and (noi[k] is None or noi[k] in known_noises)
                 and (geo[k] is not None or dfm[k] or noi[k] is not None)
             )
         else:

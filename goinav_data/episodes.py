@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from goinav_data.recipe import Recipe, SourceSpec, map_variant, physical_kind
-from goinav_sim.condition import ALIGNED_VARIANTS, Condition, all_conditions
+from goinav_data.recipe import Recipe, SourceSpec, family_name, map_variant, physical_kind
+from goinav_sim.condition import Condition, aligned_variants, all_conditions
 
 # The kind of behaviour a policy name realises (A.1.5's five behaviours, the probe's three approaches).
 POLICY_KIND = {
@@ -35,12 +35,12 @@ POLICY_KIND = {
     "probe_left": "probe",
     "probe_right": "probe",
 }
-# Source family of each aligned variant's physical scene (A.1.5 matched aligned pretraining set).
-ALIGNED_FAMILY = {
-    "canonical": "aligned-rigid",
-    "matched_shuffled_barrier": "shuffled_barrier-rigid",
-    "matched_static_obstacle": "static_obstacle-rigid",
-}
+
+
+def aligned_family(variant: str) -> str:
+    """Source family of an aligned variant's physical scene (A.1.5 matched aligned pretraining set),
+    e.g. ``matched_shuffled_barrier`` -> ``shuffled_barrier-rigid``."""
+    return family_name(*physical_kind(Condition(aligned_variant=variant)))
 
 
 def derive_seed(base: int, kind: str, ident: str) -> int:
@@ -148,14 +148,15 @@ def aligned_set(recipe: Recipe, episodes: list[EpisodeSpec]) -> list[tuple[Episo
     by_family_layout: dict[tuple[str, int], list[EpisodeSpec]] = defaultdict(list)
     for e in episodes:
         by_family_layout[(e.family, e.layout_id)].append(e)
-    canonical = ALIGNED_FAMILY["canonical"]
+    canonical = aligned_family("canonical")
+    variants = aligned_variants()
     layouts = sorted({e.layout_id for e in episodes if e.family == canonical})
     out = []
     for k, layout_id in enumerate(layouts):
         slots = sorted(by_family_layout[(canonical, layout_id)], key=lambda e: e.slot)
         for j, slot_ep in enumerate(slots[: recipe.aligned_set.slots_per_layout]):
-            variant = ALIGNED_VARIANTS[(k + j) % len(ALIGNED_VARIANTS)]
-            family = ALIGNED_FAMILY[variant]
+            variant = variants[(k + j) % len(variants)]
+            family = aligned_family(variant)
             if family == canonical:
                 ep = slot_ep
             else:

@@ -19,15 +19,21 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from goinav_sim.condition import ALIGNED_VARIANTS, Condition, inconsistent_conditions
+from goinav_sim import registry
+from goinav_sim.condition import Condition, aligned_variants, inconsistent_conditions
 
 RECIPE_SCHEMA = 1
 """Version of the recipe file layout itself (the ``schema`` key)."""
 
 SPLITS = ("train", "val", "test")
-GEOMETRY_KINDS = ("aligned", "shuffled_barrier", "static_obstacle", "dynamic_obstacle")
 IMAGE_ENCODINGS = ("png", "raw")
 CHUNK_COMPRESSIONS = ("none", "lz4", "zstd")
+
+
+def geometry_kinds() -> tuple[str, ...]:
+    """The physical source families a source's ``geometry`` may name, from the condition registry:
+    ``aligned``, ``shuffled_barrier``, ``static_obstacle``, ``dynamic_obstacle`` for the built-ins."""
+    return registry.source_families()
 
 
 class RecipeError(ValueError):
@@ -40,23 +46,13 @@ def physical_kind(condition: Condition) -> tuple[str, bool]:
     Conditions that alter only the map (shuffled map barrier, phantom obstacle) or only the pixels
     (noise) share the physical scene of the aligned source (A.1.5 "trajectories are reused"); the
     matched aligned variants share the physical scene of the shuffled-barrier and static-obstacle sources.
+    The family is the scene variant's (:meth:`~goinav_sim.inconsistencies.base.SceneVariant.physical_family`).
     """
     if condition.aligned_variant is not None:
-        kind = {
-            "canonical": "aligned",
-            "matched_shuffled_barrier": "shuffled_barrier",
-            "matched_static_obstacle": "static_obstacle",
-        }[condition.aligned_variant]
-        return kind, False
-    kind = {
-        None: "aligned",
-        "shuffled_map_barrier": "aligned",
-        "phantom_static_obstacle": "aligned",
-        "shuffled_physical_barrier": "shuffled_barrier",
-        "surprise_static_obstacle": "static_obstacle",
-        "surprise_dynamic_obstacle": "dynamic_obstacle",
-    }[condition.geometry]
-    return kind, condition.deformable
+        return registry.scene_variant(condition.aligned_variant).physical_family(), False
+    if condition.geometry is None:
+        return registry.ALIGNED_FAMILY, condition.deformable
+    return registry.scene_variant(condition.geometry).physical_family(), condition.deformable
 
 
 def family_name(kind: str, deformable: bool) -> str:
@@ -242,22 +238,7 @@ def _positive(r: _Reader, key: str, value: int) -> int:
     return value
 
 
-def parse_recipe(data: dict[str, Any], origin: str = "<recipe>") -> Recipe:
-    """Build and validate a :class:`Recipe` from parsed TOML data."""
-    r = _Reader(origin, data)
-    schema = r.get("schema", int)
-    if schema != RECIPE_SCHEMA:
-        raise r.fail("schema", f"unsupported recipe schema {schema} (this goinav reads {RECIPE_SCHEMA})")
-    name = r.get("name", str)
-    if not name or any(c in name for c in "/\\ ") or name.startswith("."):
-        raise r.fail("name", f"must be a plain file-name-like id, got {name!r}")
-    description = r.get("description", str, "")
-    license_ = r.get("license", str, "CC-BY-4.0")
-    seed = r.get("seed", int)
-    if not 0 <= seed < 2**32:
-        raise r.fail("seed", "must be in [0, 2**32)")
-    max_blocks = _positive(r, "max_blocks_per_episode", r.get("max_blocks_per_episode", int, 60))
-
+def _parse_splits(r: _Reader) -> dict[str, SplitSpec]:
     sr = r.sub("splits", default_empty=False)
     splits: dict[str, SplitSpec] = {}
     for s in SPLITS:
@@ -272,51 +253,63 @@ def parse_recipe(data: dict[str, Any], origin: str = "<recipe>") -> Recipe:
     for (_, a_stop, a), (b_start, _, b) in zip(spans, spans[1:], strict=False):
         if b_start < a_stop:
             raise sr.fail(b, f"layouts overlap split {a!r} (splits are by layout, A.1.5)")
+    return splits
 
-    raw_sources = r.get("source", list, [])
+
+def _parse_policies(t: _Reader) -> tuple[tuple[str, ...], ...]:
+    slots = t.get("policies", list)
+    if not slots:
+        raise t.fail("policies", "needs at least one slot")
+    policies = []
+    for j, slot in enumerate(slots):
+        slot = [slot] if isinstance(slot, str) else slot
+        if not isinstance(slot, list) or not slot or not all(isinstance(p, str) and p for p in slot):
+            raise t.fail(f"policies[{j}]", "expected a policy name or a non-empty list of names")
+        policies.append(tuple(slot))
+    return tuple(policies)
+
+
+def _parse_source(t: _Reader) -> SourceSpec:
+    geometry = t.get("geometry", str)
+    kinds = geometry_kinds()
+    if geometry not in kinds:
+        raise t.fail("geometry", f"must be one of {kinds}, got {geometry!r}")
+    deformable = t.get("deformable", bool)
+    family = t.get("family", str, family_name(geometry, deformable))
+    if family != family_name(geometry, deformable):
+        raise t.fail("family", f"must be {family_name(geometry, deformable)!r} for this geometry")
+    job = t.get("job", str)
+    try:
+        cond = Condition.parse(job)
+    except ValueError as e:
+        raise t.fail("job", str(e)) from None
+    if cond.noise is not None:
+        raise t.fail("job", "a physical job carries no noise (corruptions are applied at load time)")
+    if physical_kind(cond) != (geometry, deformable):
+        raise t.fail("job", f"{job!r} is not a {family} physical scene")
+    src_splits = _str_list(t, "splits", ("train", "val"))
+    for s in src_splits:
+        if s not in SPLITS:
+            raise t.fail("splits", f"unknown split {s!r}")
+    policies = _parse_policies(t)
+    t.done()
+    return SourceSpec(family, geometry, deformable, job, src_splits, policies)
+
+
+def _parse_sources(r: _Reader) -> tuple[SourceSpec, ...]:
     sources: list[SourceSpec] = []
-    for i, table in enumerate(raw_sources):
+    for i, table in enumerate(r.get("source", list, [])):
         if not isinstance(table, dict):
             raise r.fail(f"source[{i}]", "expected a table")
-        t = _Reader(origin, table, f"source[{i}].")
-        geometry = t.get("geometry", str)
-        if geometry not in GEOMETRY_KINDS:
-            raise t.fail("geometry", f"must be one of {GEOMETRY_KINDS}, got {geometry!r}")
-        deformable = t.get("deformable", bool)
-        family = t.get("family", str, family_name(geometry, deformable))
-        if family != family_name(geometry, deformable):
-            raise t.fail("family", f"must be {family_name(geometry, deformable)!r} for this geometry")
-        job = t.get("job", str)
-        try:
-            cond = Condition.parse(job)
-        except ValueError as e:
-            raise t.fail("job", str(e)) from None
-        if cond.noise is not None:
-            raise t.fail("job", "a physical job carries no noise (corruptions are applied at load time)")
-        if physical_kind(cond) != (geometry, deformable):
-            raise t.fail("job", f"{job!r} is not a {family} physical scene")
-        src_splits = _str_list(t, "splits", ("train", "val"))
-        for s in src_splits:
-            if s not in SPLITS:
-                raise t.fail("splits", f"unknown split {s!r}")
-        slots = t.get("policies", list)
-        if not slots:
-            raise t.fail("policies", "needs at least one slot")
-        policies = []
-        for j, slot in enumerate(slots):
-            slot = [slot] if isinstance(slot, str) else slot
-            if not isinstance(slot, list) or not slot or not all(isinstance(p, str) and p for p in slot):
-                raise t.fail(f"policies[{j}]", "expected a policy name or a non-empty list of names")
-            policies.append(tuple(slot))
-        t.done()
-        if any(s.family == family for s in sources):
-            raise t.fail("family", f"duplicate source family {family!r}")
-        sources.append(SourceSpec(family, geometry, deformable, job, src_splits, tuple(policies)))
+        t = _Reader(r.origin, table, f"source[{i}].")
+        source = _parse_source(t)
+        if any(s.family == source.family for s in sources):
+            raise t.fail("family", f"duplicate source family {source.family!r}")
+        sources.append(source)
+    return tuple(sources)
 
-    ar = r.sub("aligned_set")
-    aligned_set = AlignedSetSpec(_positive(ar, "slots_per_layout", ar.get("slots_per_layout", int, 5)))
-    ar.done()
 
+def _parse_suite(r: _Reader, splits: dict[str, SplitSpec]) -> SuiteSpec:
     su = r.sub("suite")
     suite_split = su.get("split", str, "test")
     if suite_split not in SPLITS:
@@ -325,7 +318,7 @@ def parse_recipe(data: dict[str, Any], origin: str = "<recipe>") -> Recipe:
     known = {c.name for c in inconsistent_conditions()}
     for n in names:
         if n not in known:
-            raise su.fail("conditions", f"{n!r} is not one of the 47 inconsistent conditions")
+            raise su.fail("conditions", f"{n!r} is not one of the {len(known)} inconsistent conditions")
     if len(set(names)) != len(names):
         raise su.fail("conditions", "lists a condition twice")
     suite = SuiteSpec(
@@ -344,11 +337,16 @@ def parse_recipe(data: dict[str, Any], origin: str = "<recipe>") -> Recipe:
         raise su.fail(
             "layouts_per_condition", f"exceeds the {n_suite_layouts} layouts of split {suite.split!r}"
         )
-    if suite.aligned_layouts_per_variant * len(ALIGNED_VARIANTS) > n_suite_layouts:
+    n_aligned = len(aligned_variants())
+    if suite.aligned_layouts_per_variant * n_aligned > n_suite_layouts:
         raise su.fail(
-            "aligned_layouts_per_variant", f"3 x it exceeds the {n_suite_layouts} layouts of {suite.split!r}"
+            "aligned_layouts_per_variant",
+            f"{n_aligned} x it exceeds the {n_suite_layouts} layouts of {suite.split!r}",
         )
+    return suite
 
+
+def _parse_mix(r: _Reader) -> MixSpec:
     mr = r.sub("mix")
     mix = MixSpec(
         aligned_fraction=float(mr.get("aligned_fraction", (int, float), 0.9)),
@@ -360,7 +358,10 @@ def parse_recipe(data: dict[str, Any], origin: str = "<recipe>") -> Recipe:
     mr.done()
     if not 0.0 < mix.aligned_fraction < 1.0:
         raise mr.fail("aligned_fraction", "must be strictly between 0 and 1")
+    return mix
 
+
+def _parse_format(r: _Reader) -> FormatSpec:
     fr = r.sub("format")
     fmt = FormatSpec(
         image_encoding=fr.get("image_encoding", str, "raw"),
@@ -375,8 +376,34 @@ def parse_recipe(data: dict[str, Any], origin: str = "<recipe>") -> Recipe:
         raise fr.fail("chunk_compression", f"must be one of {CHUNK_COMPRESSIONS}")
     if not 0 <= fmt.png_compress_level <= 9:
         raise fr.fail("png_compress_level", "must be in 0..9")
-    r.done()
+    return fmt
 
+
+def parse_recipe(data: dict[str, Any], origin: str = "<recipe>") -> Recipe:
+    """Build and validate a :class:`Recipe` from parsed TOML data (tables in file order: the header,
+    ``splits``, ``source``, ``aligned_set``, ``suite``, ``mix``, ``format``)."""
+    r = _Reader(origin, data)
+    schema = r.get("schema", int)
+    if schema != RECIPE_SCHEMA:
+        raise r.fail("schema", f"unsupported recipe schema {schema} (this goinav reads {RECIPE_SCHEMA})")
+    name = r.get("name", str)
+    if not name or any(c in name for c in "/\\ ") or name.startswith("."):
+        raise r.fail("name", f"must be a plain file-name-like id, got {name!r}")
+    description = r.get("description", str, "")
+    license_ = r.get("license", str, "CC-BY-4.0")
+    seed = r.get("seed", int)
+    if not 0 <= seed < 2**32:
+        raise r.fail("seed", "must be in [0, 2**32)")
+    max_blocks = _positive(r, "max_blocks_per_episode", r.get("max_blocks_per_episode", int, 60))
+    splits = _parse_splits(r)
+    sources = _parse_sources(r)
+    ar = r.sub("aligned_set")
+    aligned_set = AlignedSetSpec(_positive(ar, "slots_per_layout", ar.get("slots_per_layout", int, 5)))
+    ar.done()
+    suite = _parse_suite(r, splits)
+    mix = _parse_mix(r)
+    fmt = _parse_format(r)
+    r.done()
     return Recipe(
         name=name,
         description=description,
@@ -384,7 +411,7 @@ def parse_recipe(data: dict[str, Any], origin: str = "<recipe>") -> Recipe:
         seed=seed,
         max_blocks_per_episode=max_blocks,
         splits=splits,
-        sources=tuple(sources),
+        sources=sources,
         aligned_set=aligned_set,
         suite=suite,
         mix=mix,

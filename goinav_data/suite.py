@@ -24,7 +24,7 @@ from typing import Any
 import polars as pl
 
 from goinav_data.recipe import Recipe
-from goinav_sim.condition import ALIGNED_VARIANTS, Condition
+from goinav_sim.condition import Condition, aligned_variants
 
 BOX_STRUCT = pl.Struct(
     {
@@ -65,10 +65,9 @@ def suite_assignment(recipe: Recipe) -> list[tuple[int, Condition]]:
     layouts = list(recipe.splits[spec.split].layouts)
     n = len(layouts)
     pairs: list[tuple[int, Condition]] = []
-    for v, variant in enumerate(ALIGNED_VARIANTS):
-        positions = sorted(
-            {(v + len(ALIGNED_VARIANTS) * r) % n for r in range(spec.aligned_layouts_per_variant)}
-        )
+    variants = aligned_variants()
+    for v, variant in enumerate(variants):
+        positions = sorted({(v + len(variants) * r) % n for r in range(spec.aligned_layouts_per_variant)})
         pairs += [(layouts[p], Condition(aligned_variant=variant)) for p in positions]
     per = spec.layouts_per_condition
     for c, cond in enumerate(spec.inconsistent()):

@@ -2,6 +2,8 @@
 
 A condition is one point of the grid  aligned variant  |  geometry x deformable x noise.
 Its ``name`` is stable and human readable; it is what job ids, dataset views and score tables use.
+The names of each axis come from :mod:`goinav_sim.registry` (one file per entry), read at call time,
+so an entry registered later is part of every vocabulary from then on.
 """
 
 from __future__ import annotations
@@ -9,15 +11,26 @@ from __future__ import annotations
 import itertools
 from dataclasses import dataclass
 
-ALIGNED_VARIANTS = ("canonical", "matched_shuffled_barrier", "matched_static_obstacle")
-GEOMETRIES = (
-    "shuffled_physical_barrier",
-    "shuffled_map_barrier",
-    "surprise_static_obstacle",
-    "phantom_static_obstacle",
-    "surprise_dynamic_obstacle",
-)
-NOISES = ("gaussian", "occlusion", "distortion")
+from goinav_sim.registry import DEFORMABLE, aligned_variants, geometries, noises
+
+__all__ = [
+    "Condition",
+    "aligned_conditions",
+    "aligned_variants",
+    "all_conditions",
+    "geometries",
+    "inconsistent_conditions",
+    "noises",
+]
+
+# The axis vocabularies under their former constant names, read from the registry on access.
+_VOCABULARIES = {"ALIGNED_VARIANTS": aligned_variants, "GEOMETRIES": geometries, "NOISES": noises}
+
+
+def __getattr__(name: str):
+    if name in _VOCABULARIES:
+        return _VOCABULARIES[name]()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass(frozen=True, order=True)
@@ -31,14 +44,14 @@ class Condition:
 
     def __post_init__(self) -> None:
         if self.aligned_variant is not None:
-            if self.aligned_variant not in ALIGNED_VARIANTS:
+            if self.aligned_variant not in aligned_variants():
                 raise ValueError(f"unknown aligned variant {self.aligned_variant!r}")
             if self.geometry or self.deformable or self.noise:
                 raise ValueError("an aligned condition carries no inconsistency")
             return
-        if self.geometry is not None and self.geometry not in GEOMETRIES:
+        if self.geometry is not None and self.geometry not in geometries():
             raise ValueError(f"unknown geometry {self.geometry!r}")
-        if self.noise is not None and self.noise not in NOISES:
+        if self.noise is not None and self.noise not in noises():
             raise ValueError(f"unknown noise {self.noise!r}")
         if self.geometry is None and not self.deformable and self.noise is None:
             raise ValueError("an inconsistent condition needs at least one factor")
@@ -56,7 +69,7 @@ class Condition:
     def name(self) -> str:
         if self.aligned_variant is not None:
             return f"aligned-{self.aligned_variant}"
-        parts = [p for p in (self.geometry, "deformable" if self.deformable else None, self.noise) if p]
+        parts = [p for p in (self.geometry, DEFORMABLE if self.deformable else None, self.noise) if p]
         return "+".join(parts)
 
     @classmethod
@@ -66,12 +79,13 @@ class Condition:
             return cls(aligned_variant=name.removeprefix("aligned-"))
         geometry = noise = None
         deformable = False
+        known_geometries, known_noises = geometries(), noises()
         for part in name.split("+"):
-            if part in GEOMETRIES and geometry is None:
+            if part in known_geometries and geometry is None:
                 geometry = part
-            elif part == "deformable" and not deformable:
+            elif part == DEFORMABLE and not deformable:
                 deformable = True
-            elif part in NOISES and noise is None:
+            elif part in known_noises and noise is None:
                 noise = part
             else:
                 raise ValueError(f"unknown condition {name!r}")
@@ -80,13 +94,15 @@ class Condition:
 
 def aligned_conditions() -> list[Condition]:
     """The three aligned conditions of the matched pretraining set (A.1.5)."""
-    return [Condition(aligned_variant=v) for v in ALIGNED_VARIANTS]
+    return [Condition(aligned_variant=v) for v in aligned_variants()]
 
 
 def inconsistent_conditions() -> list[Condition]:
     """The 47 inconsistent combinations of one, two or three axes (A.1.6), in a fixed order."""
     out = []
-    for geometry, deformable, noise in itertools.product((None, *GEOMETRIES), (False, True), (None, *NOISES)):
+    for geometry, deformable, noise in itertools.product(
+        (None, *geometries()), (False, True), (None, *noises())
+    ):
         if geometry is None and not deformable and noise is None:
             continue
         out.append(Condition(geometry=geometry, deformable=deformable, noise=noise))

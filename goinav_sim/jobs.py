@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from goinav_sim import constants as C
-from goinav_sim.condition import ALIGNED_VARIANTS, GEOMETRIES, NOISES, Condition
+from goinav_sim.condition import Condition, aligned_variants, geometries, noises
 from goinav_sim.inconsistencies import build_scene
 from goinav_sim.inconsistencies.base import Box
 from goinav_sim.layout import sample_layout
@@ -187,9 +187,9 @@ def validate_job(job: dict) -> dict:
     out = dict(job)
     if not isinstance(job["job_id"], str) or not job["job_id"].strip():
         raise ValueError(f"job column 'job_id' must be a non-empty string, got {job['job_id']!r}")
-    aligned = _opt_str(job, "aligned_variant", ALIGNED_VARIANTS)
-    geometry = _opt_str(job, "geometry", GEOMETRIES)
-    noise = _opt_str(job, "noise", NOISES)
+    aligned = _opt_str(job, "aligned_variant", aligned_variants())
+    geometry = _opt_str(job, "geometry", geometries())
+    noise = _opt_str(job, "noise", noises())
     if not isinstance(job["deformable"], bool | np.bool_):
         raise ValueError(f"job column 'deformable' must be a bool, got {job['deformable']!r}")
     deformable = bool(job["deformable"])

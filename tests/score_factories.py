@@ -17,15 +17,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-ALIGNED_VARIANTS = ("canonical", "matched_shuffled_barrier", "matched_static_obstacle")
-GEOMETRIES = (
-    "shuffled_physical_barrier",
-    "shuffled_map_barrier",
-    "surprise_static_obstacle",
-    "phantom_static_obstacle",
-    "surprise_dynamic_obstacle",
-)
-NOISES = ("gaussian", "occlusion", "distortion")
+# The vocabulary is the condition registry's (numpy only, no simulator), read at call time.
+from goinav_sim.condition import aligned_variants, geometries, noises
+
 TEST_LAYOUTS = tuple(range(90, 120))
 
 BOX_TYPE = pa.struct(
@@ -166,9 +160,9 @@ def synthetic_job(layout_id: int, aligned_variant=None, geometry=None, deformabl
 
 def inconsistent_combinations() -> list[tuple[str | None, bool, str | None]]:
     out = []
-    for g in (None, *GEOMETRIES):
+    for g in (None, *geometries()):
         for d in (False, True):
-            for n in (None, *NOISES):
+            for n in (None, *noises()):
                 if g is not None or d or n is not None:
                     out.append((g, d, n))
     return out
@@ -177,7 +171,7 @@ def inconsistent_combinations() -> list[tuple[str | None, bool, str | None]]:
 def synthetic_suite_jobs() -> list[dict]:
     """The A.1.6 composition: 10 layouts per aligned variant, 4 layouts per inconsistent condition."""
     jobs = []
-    for v, variant in enumerate(ALIGNED_VARIANTS):
+    for v, variant in enumerate(aligned_variants()):
         for lay in TEST_LAYOUTS[10 * v : 10 * v + 10]:
             jobs.append(synthetic_job(lay, aligned_variant=variant))
     for c, (g, d, n) in enumerate(inconsistent_combinations()):

@@ -221,14 +221,20 @@ def test_condition_names_match_simulator_vocabulary():
     from goinav_sim.constants import BOX_KINDS
 
     assert sc.BOX_KINDS == BOX_KINDS
-    assert sc.ALIGNED_VARIANTS == C.ALIGNED_VARIANTS
-    assert sc.GEOMETRIES == C.GEOMETRIES
-    assert sc.NOISES == C.NOISES
     conds = C.all_conditions()
     assert len(conds) == 50
     for c in conds:
         assert sc.condition_name(c.aligned_variant, c.geometry, c.deformable, c.noise) == c.name
     assert sc.condition_order() == [c.name for c in conds]
+    # The paper's report order (A.1.6): aligned variants first, then by factor count, then by name.
+    order = sc.condition_order()
+    assert order[:4] == [
+        "aligned-canonical",
+        "aligned-matched_shuffled_barrier",
+        "aligned-matched_static_obstacle",
+        "deformable",
+    ]
+    assert order[-1] == "surprise_static_obstacle+deformable+occlusion"
 
 
 def test_constants_mirror_the_simulator():
@@ -240,9 +246,16 @@ def test_constants_mirror_the_simulator():
 
 
 def test_import_is_pure():
+    # eval.score reads the condition vocabulary from goinav_sim's registry; scoring must still load
+    # neither SAPIEN, torch nor open3d, nor any goinav_sim module outside the registry's numpy-only
+    # closure (condition, registry, the entry packages and what their entries import).
     code = (
         "import sys, eval.score, eval.geodesic\n"
-        "bad = [m for m in ('torch', 'sapien', 'open3d', 'goinav_sim', 'geomamba', 'goinav_data', 'scipy', 'matplotlib') if m in sys.modules]\n"
+        "eval.score.condition_order()\n"
+        "bad = [m for m in ('torch', 'sapien', 'open3d', 'geomamba', 'goinav_data', 'scipy', 'matplotlib') if m in sys.modules]\n"
+        "light = ('goinav_sim', 'goinav_sim.condition', 'goinav_sim.registry', 'goinav_sim.constants', 'goinav_sim.layout')\n"
+        "bad += [m for m in sys.modules if m.startswith('goinav_sim') and m not in light\n"
+        "        and not m.startswith(('goinav_sim.inconsistencies', 'goinav_sim.noises'))]\n"
         "print(','.join(bad))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -31,7 +31,9 @@ def assert_paper_composition(suite: sc.Suite) -> None:
         "three-factor": 60,
     }
     aligned = jobs.filter(pl.col("group") == "aligned")
-    assert dict(aligned["aligned_variant"].value_counts().iter_rows()) == {v: 10 for v in sc.ALIGNED_VARIANTS}
+    assert dict(aligned["aligned_variant"].value_counts().iter_rows()) == {
+        v: 10 for v in ("canonical", "matched_shuffled_barrier", "matched_static_obstacle")
+    }
     masks = sc.group_masks(jobs)
     counts = {g: int(masks[g].sum()) for g in sc.GROUPS}
     assert counts == {

@@ -1,6 +1,7 @@
 """Scene variants of GOI-NAV: the aligned variants (A.1.5), the five geometric inconsistencies (A.1.2)
 and the deformable barrier (A.1.3), one module each with its task card, behind
-:class:`~goinav_sim.inconsistencies.base.SceneVariant` and registered by name.
+:class:`~goinav_sim.inconsistencies.base.SceneVariant`. Each registers itself by name in
+:mod:`goinav_sim.registry`, which discovers every module of this package: a new variant is one file.
 
 :func:`build_scene` turns a layout and a condition into the job's ``(physical_boxes, map_boxes)``.
 Visual noise (A.1.4) changes pixels only and has no scene variant here.
@@ -9,17 +10,6 @@ Visual noise (A.1.4) changes pixels only and has no scene variant here.
 from __future__ import annotations
 
 from goinav_sim.condition import Condition
-from goinav_sim.inconsistencies import (  # noqa: F401  (importing registers each variant)
-    canonical,
-    deformable,
-    matched_shuffled_barrier,
-    matched_static_obstacle,
-    phantom_static_obstacle,
-    shuffled_map_barrier,
-    shuffled_physical_barrier,
-    surprise_dynamic_obstacle,
-    surprise_static_obstacle,
-)
 from goinav_sim.inconsistencies.base import (
     REGISTRY,
     Box,
@@ -32,6 +22,7 @@ from goinav_sim.inconsistencies.base import (
     static_obstacle_side,
 )
 from goinav_sim.layout import Layout
+from goinav_sim.registry import DEFORMABLE
 
 __all__ = [
     "REGISTRY",
@@ -61,7 +52,7 @@ def build_scene(layout: Layout, condition: Condition) -> tuple[list[Box], list[B
     if condition.geometry is not None:
         stages.append(get(condition.geometry))
     if condition.deformable:
-        stages.append(get("deformable"))
+        stages.append(get(DEFORMABLE))
     for stage in stages:
         physical, mapped = stage.physical(layout, physical), stage.map(layout, mapped)
     return physical, mapped

@@ -10,19 +10,21 @@ Both start from the canonical scene: one box, the primary barrier of the layout,
 each list (``boxes[0]``) so later hooks (the deformable one) and the simulator can find it. Hooks are
 pure: they return new lists and never draw from global random state; anything randomised is a
 deterministic function of ``layout.layout_id`` (helpers below). Variants register by name with
-:func:`register`; :func:`get` returns the registered instance. ``build_scene`` in
+:func:`register` (into :mod:`goinav_sim.registry`); :func:`get` returns the registered instance. ``build_scene`` in
 ``goinav_sim.inconsistencies`` composes a geometry (or aligned) variant with the deformable one.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from typing import ClassVar
 
 import numpy as np
 
 from goinav_sim import constants as C
+from goinav_sim import registry
 from goinav_sim.layout import Layout, routes_around_both_ends
 
 SHUFFLE_SALT = 0x5F0FF1E  # the per-layout barrier displacement stream (A.1.2), independent of layouts
@@ -73,10 +75,18 @@ class Box:
 
 
 class SceneVariant:
-    """Base of every registered variant. Subclasses set ``name``/``axis`` and override the hooks they need."""
+    """Base of every registered variant. Subclasses set ``name``/``axis`` and override the hooks they need.
+
+    ``order`` places the variant in its axis's vocabulary (the built-ins follow the paper's listing;
+    ties go by name). ``family`` is the recipe's physical source family the variant's physical scene
+    belongs to (``goinav_data.recipe.physical_kind``); a variant that keeps the canonical physical
+    scene (it overrides only ``map``) belongs to the aligned family and may leave it unset.
+    """
 
     name: ClassVar[str] = ""
     axis: ClassVar[str] = ""  # "aligned", "geometry" or "deformable"
+    order: ClassVar[int] = 1000
+    family: ClassVar[str | None] = None
 
     def physical(self, layout: Layout, boxes: list[Box]) -> list[Box]:
         """What the simulator builds. Default: unchanged."""
@@ -86,23 +96,38 @@ class SceneVariant:
         """What the static prior contains. Default: unchanged."""
         return list(boxes)
 
+    @classmethod
+    def physical_family(cls) -> str | None:
+        """``family``, or the aligned family when the physical hook is the base's (None otherwise)."""
+        if cls.family is not None:
+            return cls.family
+        return registry.ALIGNED_FAMILY if cls.physical is SceneVariant.physical else None
 
-REGISTRY: dict[str, SceneVariant] = {}
+
+class _RegistryView(Mapping):
+    """Read-only name -> instance view of the registered scene variants (the registry holds them)."""
+
+    def __getitem__(self, name: str) -> SceneVariant:
+        return registry.scene_variant(name)
+
+    def __iter__(self):
+        return iter([v.name for v in registry.scene_variants()])
+
+    def __len__(self) -> int:
+        return len(registry.scene_variants())
+
+
+REGISTRY: Mapping[str, SceneVariant] = _RegistryView()
 
 
 def register(cls: type[SceneVariant]) -> type[SceneVariant]:
-    """Class decorator: register one instance under ``cls.name`` (names are unique)."""
-    if not cls.name or cls.name in REGISTRY:
-        raise ValueError(f"scene variant name {cls.name!r} is empty or already registered")
-    REGISTRY[cls.name] = cls()
+    """Class decorator: register one instance under ``cls.name`` in :mod:`goinav_sim.registry`."""
+    registry.register_scene_variant(cls())
     return cls
 
 
 def get(name: str) -> SceneVariant:
-    try:
-        return REGISTRY[name]
-    except KeyError:
-        raise ValueError(f"unknown scene variant {name!r}; registered: {sorted(REGISTRY)}") from None
+    return registry.scene_variant(name)
 
 
 # ---- shared, deterministic placements --------------------------------------------------------------

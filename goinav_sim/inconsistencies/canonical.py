@@ -15,3 +15,4 @@ from goinav_sim.inconsistencies.base import SceneVariant, register
 class Canonical(SceneVariant):
     name = "canonical"
     axis = "aligned"
+    order = 0

@@ -26,6 +26,7 @@ def _soften(boxes):
 class Deformable(SceneVariant):
     name = "deformable"
     axis = "deformable"
+    order = 0
 
     def physical(self, layout, boxes):
         return _soften(boxes)

@@ -18,6 +18,8 @@ from goinav_sim.inconsistencies.base import SceneVariant, register, shuffle_disp
 class MatchedShuffledBarrier(SceneVariant):
     name = "matched_shuffled_barrier"
     axis = "aligned"
+    order = 1
+    family = "shuffled_barrier"
 
     def physical(self, layout, boxes):
         dx, dz = shuffle_displacement(layout)

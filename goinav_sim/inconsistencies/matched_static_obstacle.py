@@ -17,6 +17,8 @@ from goinav_sim.inconsistencies.base import SceneVariant, register, static_obsta
 class MatchedStaticObstacle(SceneVariant):
     name = "matched_static_obstacle"
     axis = "aligned"
+    order = 2
+    family = "static_obstacle"
 
     def physical(self, layout, boxes):
         return [*boxes, static_obstacle(layout)]

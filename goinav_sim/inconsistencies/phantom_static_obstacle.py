@@ -16,6 +16,7 @@ from goinav_sim.inconsistencies.base import SceneVariant, register, static_obsta
 class PhantomStaticObstacle(SceneVariant):
     name = "phantom_static_obstacle"
     axis = "geometry"
+    order = 3
 
     def map(self, layout, boxes):
         return [*boxes, static_obstacle(layout)]

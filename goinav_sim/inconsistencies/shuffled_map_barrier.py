@@ -16,6 +16,7 @@ from goinav_sim.inconsistencies.base import SceneVariant, register, shuffle_disp
 class ShuffledMapBarrier(SceneVariant):
     name = "shuffled_map_barrier"
     axis = "geometry"
+    order = 1
 
     def map(self, layout, boxes):
         dx, dz = shuffle_displacement(layout)

@@ -19,6 +19,8 @@ from goinav_sim.inconsistencies.base import SceneVariant, register, shuffle_disp
 class ShuffledPhysicalBarrier(SceneVariant):
     name = "shuffled_physical_barrier"
     axis = "geometry"
+    order = 0
+    family = "shuffled_barrier"
 
     def physical(self, layout, boxes):
         dx, dz = shuffle_displacement(layout)

@@ -35,6 +35,8 @@ def dynamic_obstacle() -> Box:
 class SurpriseDynamicObstacle(SceneVariant):
     name = "surprise_dynamic_obstacle"
     axis = "geometry"
+    order = 4
+    family = "dynamic_obstacle"
 
     def physical(self, layout, boxes):
         return [*boxes, dynamic_obstacle()]

@@ -19,6 +19,8 @@ from goinav_sim.inconsistencies.base import SceneVariant, register, static_obsta
 class SurpriseStaticObstacle(SceneVariant):
     name = "surprise_static_obstacle"
     axis = "geometry"
+    order = 2
+    family = "static_obstacle"
 
     def physical(self, layout, boxes):
         return [*boxes, static_obstacle(layout)]
