@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from goinav_sim import corruptions as cr
+from goinav_sim.condition import noises
 from goinav_sim.corruptions import (
     CorruptionParams,
     apply_corruption,
@@ -26,6 +27,8 @@ from goinav_sim.corruptions import (
 
 H = W = 256
 KINDS = ("gaussian", "occlusion", "distortion")
+# The conformance tests below run over every registered noise, so a new noise file is covered by them.
+REGISTERED = noises()
 
 
 def _image(seed: int = 0, h: int = H, w: int = W) -> np.ndarray:
@@ -94,7 +97,7 @@ def test_bad_sampling_arguments(args):
 
 
 def test_params_round_trip_through_stored_types():
-    for kind in KINDS:
+    for kind in REGISTERED:
         p = sample_corruption(kind, 42, 7)
         d = dataclasses.asdict(p)
         stored = {
@@ -338,7 +341,7 @@ def test_distortion_matches_torch_grid_sample():
 # Determinism, batches, speed
 
 
-@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("kind", REGISTERED)
 def test_batch_equals_frame_by_frame(kind):
     frames = np.stack([_image(t, 64, 80) for t in range(4)])
     p = sample_corruption(kind, 42, 7)
@@ -348,7 +351,7 @@ def test_batch_equals_frame_by_frame(kind):
     assert apply_corruption_batch(frames, p, 10).tobytes() == batch.tobytes()
 
 
-@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("kind", REGISTERED)
 def test_every_kind_changes_pixels_and_is_deterministic(kind):
     img = _image(8)
     p = sample_corruption(kind, 42, 7)

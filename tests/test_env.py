@@ -15,27 +15,22 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from goinav_sim import constants as C
+from goinav_sim.condition import aligned_variants, geometries, noises
 from goinav_sim.jobs import default_job, make_job, validate_job
 from goinav_sim.prior import PriorQuery
+from goinav_sim.registry import DEFORMABLE
 
 ACTIONS = [(0.0, 0.4), (0.3, 0.2), (-0.1, 0.4), (0.6, 0.6), (0.0, -0.2)]
 DET_JOB = (5, "surprise_static_obstacle+deformable+gaussian")
 
-# One condition per family and axis value (A.1.2-A.1.6): each aligned variant, each geometry, the
-# curtain, each noise, and a three-factor combination.
+# One condition per family and axis value (A.1.2-A.1.6), over every registered entry (so a new variant
+# or noise file is checked too): each aligned variant, each geometry, the curtain, each noise, and a
+# three-factor combination.
 FAMILIES = [
-    "aligned-canonical",
-    "aligned-matched_shuffled_barrier",
-    "aligned-matched_static_obstacle",
-    "shuffled_physical_barrier",
-    "shuffled_map_barrier",
-    "surprise_static_obstacle",
-    "phantom_static_obstacle",
-    "surprise_dynamic_obstacle",
-    "deformable",
-    "gaussian",
-    "occlusion",
-    "distortion",
+    *(f"aligned-{v}" for v in aligned_variants()),
+    *geometries(),
+    DEFORMABLE,
+    *noises(),
     "shuffled_physical_barrier+deformable+distortion",
 ]
 

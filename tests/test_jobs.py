@@ -13,7 +13,7 @@ import pytest
 
 from goinav_sim import constants as C
 from goinav_sim import inconsistencies as inc
-from goinav_sim.condition import Condition, all_conditions
+from goinav_sim.condition import Condition, aligned_variants, all_conditions, geometries
 from goinav_sim.jobs import (
     JOB_COLUMNS,
     check_job_feasible,
@@ -166,15 +166,10 @@ def test_shuffle_displacement_is_bounded_spread_and_shared():
         assert phys == mp == both["physical_boxes"][0] == both["map_boxes"][0]
 
 
+# Every registered aligned variant and geometry (so a new variant file is checked too), and a curtain.
 GEOMETRY_CONDITIONS = [
-    "aligned-canonical",
-    "aligned-matched_shuffled_barrier",
-    "aligned-matched_static_obstacle",
-    "shuffled_physical_barrier",
-    "shuffled_map_barrier",
-    "surprise_static_obstacle",
-    "phantom_static_obstacle",
-    "surprise_dynamic_obstacle",
+    *(f"aligned-{v}" for v in aligned_variants()),
+    *geometries(),
     "shuffled_physical_barrier+deformable",
 ]
 

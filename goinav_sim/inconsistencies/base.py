@@ -10,8 +10,9 @@ Both start from the canonical scene: one box, the primary barrier of the layout,
 each list (``boxes[0]``) so later hooks (the deformable one) and the simulator can find it. Hooks are
 pure: they return new lists and never draw from global random state; anything randomised is a
 deterministic function of ``layout.layout_id`` (helpers below). Variants register by name with
-:func:`register` (into :mod:`goinav_sim.registry`); :func:`get` returns the registered instance. ``build_scene`` in
-``goinav_sim.inconsistencies`` composes a geometry (or aligned) variant with the deformable one.
+:func:`register` (into :mod:`goinav_sim.registry`, which also orders them by ``order``); :func:`get`
+returns the registered instance. ``build_scene`` in ``goinav_sim.inconsistencies`` composes a
+geometry (or aligned) variant with the deformable one.
 """
 
 from __future__ import annotations
