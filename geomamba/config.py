@@ -194,7 +194,7 @@ class GeoMambaConfig:
     """The whole model and its training; ``dim`` is the latent width (384 = DINOv2-S; smaller only in tiny)."""
 
     name: str = "paper"
-    model: str = "geomamba"  #: "geomamba" or "dino_wm" (RGB-only patch-token baseline, A.3.3)
+    model: str = "geomamba"  #: registered world model: "geomamba", "dino_wm" (RGB-only baseline, A.3.3), ...
     dim: int = VISION_DIM
     vision: VisionConfig = field(default_factory=VisionConfig)
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
@@ -214,8 +214,11 @@ class GeoMambaConfig:
 
     def validate(self) -> GeoMambaConfig:
         """Raise ValueError on inconsistent settings; returns self."""
+        from geomamba.world_model import available_models, is_model_name  # the registry imports torch
+
+        if not is_model_name(self.model):
+            raise ValueError(f"model={self.model!r}: expected one of {', '.join(available_models())}")
         choices = {
-            "model": (self.model, ("geomamba", "dino_wm")),
             "fusion.kind": (self.fusion.kind, ("cross_attention", "adaln", "concat")),
             "geometry.input": (self.geometry.input, ("local", "full_world", "full_agent")),
             "train.curriculum": (

@@ -31,6 +31,7 @@ import torch
 from geomamba.config import GeoMambaConfig
 from geomamba.drift import episode_drift
 from geomamba.pointenc import full_map_input, full_map_sample, select_points
+from geomamba.world_model import get_model_class
 from goinav_sim.constants import PRIOR_QUERY_POINTS
 
 SALT_POINTS = 0x50545331  # "PTS1"
@@ -218,7 +219,7 @@ class TrainData:
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.log = log or (lambda msg: None)
         g = cfg.geometry
-        self.cache_z_g = cfg.model == "geomamba" and g.frozen and not cfg.corrector.observation_only
+        self.cache_z_g = get_model_class(cfg.model).uses_cached_geometry(cfg)
         self._geo = None  # the frozen geometry encoder, once stage 0 has written it
         self._zg: dict[tuple[str, str], torch.Tensor] = {}
         self._zg_lock = threading.Lock()

@@ -12,21 +12,19 @@ The batch contract and the objective in full: docs/model.md, section "GeoMamba-W
 
 from __future__ import annotations
 
-import copy
-
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from geomamba.aux import AuxHead, hidden_target
-from geomamba.config import VISION_DIM, GeoMambaConfig
+from geomamba.config import GeoMambaConfig
 from geomamba.corrector import GeometryCorrector
 from geomamba.ema import EMA
 from geomamba.fusion import build_fusion, pool
-from geomamba.layers import count_parameters
 from geomamba.pointenc import GeometryEncoder, select_points
 from geomamba.predictor import KVCache, Predictor
-from geomamba.vit import VisionEncoder, pool_patch_tokens
+from geomamba.vit import VisionEncoder
+from geomamba.world_model import WorldModel, register_model
 
 
 def masked_mean(per_sample: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -61,20 +59,16 @@ def teacher_loss(
     return masked_mean(per, aligned)
 
 
-class GeoMambaWM(nn.Module):
-    """The world model. ``cfg`` selects the paper's model or any ablation (``geomamba.config.ABLATIONS``)."""
+@register_model("geomamba")
+class GeoMambaWM(WorldModel):
+    """The world model. ``cfg`` selects the paper's model or any ablation (``geomamba.config.ABLATIONS``);
+    DINO-WM + Geometry is the ``no_ssm`` ablation."""
+
+    reads_geometry = True
 
     def __init__(self, cfg: GeoMambaConfig, vision: VisionEncoder | None = None) -> None:
-        super().__init__()
-        cfg.validate()
-        if cfg.model != "geomamba":
-            raise ValueError(f"GeoMambaWM builds model=geomamba; use geomamba.baselines for {cfg.model!r}")
-        self.cfg = cfg
+        super().__init__(cfg, vision)  # the frozen visual path first: parameter order = RNG draw order
         d, g = cfg.dim, cfg.geometry
-        self.vision = vision
-        # tiny preset only: a frozen random projection of the 384-wide DINO tokens to a narrow width.
-        self.obs_proj = nn.Identity() if d == VISION_DIM else nn.Linear(VISION_DIM, d, bias=False)
-        self.obs_proj.requires_grad_(False)
         self.geometry = GeometryEncoder(
             d, g.tokens, g.layers, g.heads, g.mlp_ratio, g.features, g.deformable_label
         )
@@ -102,21 +96,26 @@ class GeoMambaWM(nn.Module):
         )
         self.aux_head = AuxHead(d, cfg.aux.hidden, d) if cfg.aux.enabled else None
 
+    @classmethod
+    def frozen_geometry(cls, cfg: GeoMambaConfig) -> bool:
+        return cfg.geometry.frozen
+
+    @classmethod
+    def uses_cached_geometry(cls, cfg: GeoMambaConfig) -> bool:
+        # the observation-only SSM reads no map at all, so there is nothing to cache
+        return cfg.geometry.frozen and not cfg.corrector.observation_only
+
     # --- frozen parts stay frozen ----------------------------------------------------------------
     def train(self, mode: bool = True) -> GeoMambaWM:
         super().train(mode)
         if self.cfg.geometry.frozen:
             self.geometry.eval()
-        if self.vision is not None:
-            self.vision.eval()
         return self
 
     def frozen_modules(self) -> dict[str, nn.Module]:
-        out = {"obs_proj": self.obs_proj}
+        out = super().frozen_modules()
         if self.cfg.geometry.frozen:
             out["geometry"] = self.geometry
-        if self.vision is not None:
-            out["vision"] = self.vision
         return out
 
     def load_geometry_encoder(self, state: dict[str, torch.Tensor]) -> None:
@@ -124,26 +123,7 @@ class GeoMambaWM(nn.Module):
         state = {k.removeprefix("encoder."): v for k, v in state.items() if not k.startswith("decoder.")}
         self.geometry.load_state_dict(state, strict=True)
 
-    def parameter_counts(self) -> dict[str, int]:
-        """Loaded (all, incl. frozen encoders and EMA copies) and trainable parameter counts (A.2.7, A.2.8)."""
-        return {"loaded": count_parameters(self), "trainable": count_parameters(self, trainable_only=True)}
-
     # --- inputs ----------------------------------------------------------------------------------
-    def _visual(self, obs: torch.Tensor) -> torch.Tensor:
-        """(..., 256, 384) tokens or uint8 (..., 256, 256, 3) images -> (..., N, d)."""
-        if obs.dtype == torch.uint8:
-            if self.vision is None:
-                raise ValueError(
-                    "raw RGB needs a vision encoder: GeoMambaWM(cfg, vision=load_vision_encoder())"
-                )
-            lead = obs.shape[:-3]
-            tokens = self.vision(obs.reshape(-1, *obs.shape[-3:])).reshape(*lead, -1, VISION_DIM)
-        else:
-            tokens = obs.float()
-        if tokens.shape[-1] != VISION_DIM:
-            raise ValueError(f"visual tokens must be {VISION_DIM} wide, got {tuple(tokens.shape)}")
-        return self.obs_proj(pool_patch_tokens(tokens, self.cfg.vision.patch_pool))
-
     def _geometry(
         self, prior: torch.Tensor | None, z_g: torch.Tensor | None, lead: tuple[int, ...]
     ) -> torch.Tensor:
@@ -170,7 +150,7 @@ class GeoMambaWM(nn.Module):
         if obs is None:
             raise ValueError("batch needs 'tokens' or 'rgb'")
         actions = batch["actions"].float()
-        z_o = self._visual(obs)
+        z_o = self.encode_visual(obs)
         b, t = z_o.shape[:2]
         if actions.shape[:2] != (b, t - 1):
             raise ValueError(f"actions must be (B, T-1, 2) = ({b}, {t - 1}, 2), got {tuple(actions.shape)}")
@@ -251,25 +231,6 @@ class GeoMambaWM(nn.Module):
         if self.corrector_ema is not None:
             self.corrector_ema.update(self.corrector)
 
-    def make_teacher(self) -> GeoMambaWM:
-        """A frozen copy (eval mode, no gradients) for stage 2 (5.1); the vision encoder is shared."""
-        return frozen_copy(self)
-
-    def trainable_parameters(self) -> list[nn.Parameter]:
-        return [p for p in self.parameters() if p.requires_grad]
-
-    def checkpoint_state_dict(self) -> dict[str, torch.Tensor]:
-        """Everything but the vision encoder (recorded by its hash instead)."""
-        return {k: v for k, v in self.state_dict().items() if not k.startswith("vision.")}
-
-    def load_checkpoint_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        missing, unexpected = self.load_state_dict(state, strict=False)
-        missing = [k for k in missing if not k.startswith("vision.")]
-        if missing or unexpected:
-            raise ValueError(
-                f"checkpoint does not match the config (missing {missing[:4]}, unexpected {unexpected[:4]})"
-            )
-
     # --- planning (3.6, A.2.6) -------------------------------------------------------------------
     @torch.no_grad()
     def encode_obs(
@@ -283,7 +244,7 @@ class GeoMambaWM(nn.Module):
         """One environment step: obs (B, 256, 384) tokens or uint8 (B, 256, 256, 3), the local prior
         (B, P, 5) or cached z_g (B, K, d), the SSM ``state`` from the previous call (None at the
         episode start) and the action executed since (B, 2). Returns z_f (B, d) and the new state."""
-        z_o = self._visual(obs)
+        z_o = self.encode_visual(obs)
         b = z_o.shape[0]
         geo = self._geometry(prior, z_g, (b,))
         new_state: dict = {}
@@ -308,7 +269,7 @@ class GeoMambaWM(nn.Module):
     ) -> torch.Tensor:
         """z_goal (B, d): the goal observation fused with the static-map query at the goal (A.2.6),
         uncorrected, by the online fusion (or its EMA copy when planning.goal_fusion = ema)."""
-        z_o = self._visual(goal_obs)
+        z_o = self.encode_visual(goal_obs)
         geo = self._geometry(goal_prior, goal_z_g, (z_o.shape[0],))
         fusion = self.fusion_ema if self.cfg.planning.goal_fusion == "ema" else self.fusion
         return pool(fusion(z_o, geo))
@@ -325,23 +286,5 @@ class GeoMambaWM(nn.Module):
         or (B, d) (B = 1 broadcasts to the candidates); see ``Predictor.rollout``."""
         return self.predictor.rollout(z_context, actions, context_actions, use_cache)
 
-    @staticmethod
-    def planning_cost(z_final: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
-        """C(zhat_H) = ||zhat_H - z_goal||^2 per candidate (3.6)."""
-        return (z_final - z_goal).pow(2).flatten(1).sum(1)
-
 
 __all__ = ["GeoMambaWM", "KVCache", "masked_mean", "teacher_loss"]
-
-
-def frozen_copy(model: nn.Module) -> nn.Module:
-    """A frozen copy (eval mode, no gradients) of a world model that shares, rather than copies, its
-    frozen vision encoder: the stage-2 teacher (5.1, A.2.5)."""
-    vision, model.vision = model.vision, None
-    try:
-        teacher = copy.deepcopy(model)
-    finally:
-        model.vision = vision
-    teacher.vision = vision
-    teacher.requires_grad_(False)
-    return teacher.eval()

@@ -24,9 +24,9 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-from geomamba.baselines import build_model
 from geomamba.config import GeoMambaConfig
 from geomamba.pointenc import LATENT_USE_FLOOR, PointAutoencoder, latent_probe
+from geomamba.world_model import build_model
 
 Batches = Callable[[dict, int], Iterable[dict]]
 FORMAT_VERSION = "1"
@@ -158,8 +158,13 @@ def load_model(path: str | Path, vision=None, device=None):
     cfg = GeoMambaConfig.from_dict(meta["config"])
     with torch.random.fork_rng(devices=[]):  # loading a model must not shift the training RNG stream
         model = build_model(cfg, vision)
-    model.load_checkpoint_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    model.load_checkpoint_state_dict(_model_state(tensors))
     return model.to(_device(device)).eval()
+
+
+def _model_state(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The model's tensors of a checkpoint (stored under ``model.``)."""
+    return {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
 
 
 class MetricsLog:
@@ -277,8 +282,35 @@ def train(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     dev = _device(device)
+    _start_run_dir(cfg, out, resume, run_info, vision, dist)
+    torch.manual_seed(cfg.train.seed)
+    model = build_model(cfg, vision).to(dev)
+    geometry_source = _load_frozen_geometry(model, cfg, point_batches, out, dev, log, dist)
+    dist.broadcast_module(model)
+    model.train()
+    phases = cfg.stages()
+    runner = _Curriculum(cfg, model, out, dev, dist, log, checkpoint_every, stop_after_steps)
+    start = runner.resume() if resume else (None, None)
+    summary: dict = {"phases": [], "geometry_encoder": geometry_source}
+    for pi in range(runner.position["phase"], len(phases)):
+        done = runner.run_phase(pi, phases, start, (train_batches, val_batches), vision)
+        start = (None, None)
+        if done is None:
+            break
+        summary["phases"].append(done)
+    summary["stopped"] = runner.stopped
+    summary["steps"] = runner.position["step"]
+    try:
+        if dist.main:
+            plot_metrics(out)
+    except Exception as exc:  # a plot must never fail a finished run
+        log(f"loss curve not written: {exc}")
+    return summary
+
+
+def _start_run_dir(cfg: GeoMambaConfig, out: Path, resume: bool, run_info: dict | None, vision, dist) -> None:
+    """Refuse a resume with another config or a fresh start over checkpoints; write ``config.json``."""
     ckpt_dir = out / "checkpoints"
-    metrics = MetricsLog(out / "metrics.jsonl")
     config_path = out / "config.json"
     if resume and config_path.exists():
         saved = json.loads(config_path.read_text())
@@ -299,137 +331,156 @@ def train(
             json.dumps({"config": json.loads(cfg.to_json()), "run_info": run_info}, indent=2) + "\n"
         )
 
-    def save(name: str) -> None:
-        if dist.main:
-            save_checkpoint(ckpt_dir / f"{name}.safetensors", model, opt, position, cfg)
-        dist.barrier()  # other ranks may read it next (phase start, teacher)
 
-    def write_metrics(record: dict) -> None:
-        if dist.main:
-            metrics.write(record)
+def _load_frozen_geometry(model, cfg: GeoMambaConfig, point_batches, out: Path, dev, log, dist) -> str:
+    """Give a model with a frozen geometry encoder its weights (``geometry.weights``, else stage 0);
+    returns where they came from ("random" when nowhere)."""
+    if not model.frozen_geometry(cfg):
+        return "random"
+    if cfg.geometry.weights:
+        with safe_open(cfg.geometry.weights, framework="pt") as f:
+            model.load_geometry_encoder({k: f.get_tensor(k) for k in f.keys()})
+        return cfg.geometry.weights
+    if point_batches is not None:
+        model.load_geometry_encoder(pretrain_geometry(cfg, point_batches, out, dev, log, dist))
+        return str(out / "geometry_encoder.safetensors")
+    log("warning: frozen geometry encoder left at its random init (no geometry.weights, no point batches);")
+    log("         fine only when every batch carries cached z_g")
+    return "random"
 
-    torch.manual_seed(cfg.train.seed)
-    model = build_model(cfg, vision).to(dev)
-    geometry_source = "random"
-    if cfg.model == "geomamba" and cfg.geometry.frozen:
-        if cfg.geometry.weights:
-            with safe_open(cfg.geometry.weights, framework="pt") as f:
-                model.load_geometry_encoder({k: f.get_tensor(k) for k in f.keys()})
-            geometry_source = cfg.geometry.weights
-        elif point_batches is not None:
-            model.load_geometry_encoder(pretrain_geometry(cfg, point_batches, out, dev, log, dist))
-            geometry_source = str(out / "geometry_encoder.safetensors")
-        else:
-            log(
-                "warning: frozen geometry encoder left at its random init (no geometry.weights, no point batches);"
+
+class _Curriculum:
+    """The phase loop's state: the model, its optimizer and the ``position`` (phase, epoch, batch,
+    step, best validation loss) that every checkpoint records and a resume continues from."""
+
+    def __init__(self, cfg, model, out: Path, dev, dist: _Dist, log, checkpoint_every: int, stop_after_steps):
+        self.cfg, self.model, self.dev, self.dist, self.log = cfg, model, dev, dist, log
+        self.ckpt_dir = out / "checkpoints"
+        self.metrics = MetricsLog(out / "metrics.jsonl")
+        self.checkpoint_every, self.stop_after_steps = checkpoint_every, stop_after_steps
+        self.position = {"phase": 0, "epoch": 0, "batch": 0, "step": 0, "best_val": None}
+        self.opt = None
+        self.stopped = False
+
+    def save(self, name: str) -> None:
+        if self.dist.main:
+            save_checkpoint(
+                self.ckpt_dir / f"{name}.safetensors", self.model, self.opt, self.position, self.cfg
             )
-            log("         fine only when every batch carries cached z_g")
-    dist.broadcast_module(model)
-    model.train()
-    phases = cfg.stages()
+        self.dist.barrier()  # other ranks may read it next (phase start, teacher)
 
-    position = {"phase": 0, "epoch": 0, "batch": 0, "step": 0, "best_val": None}
-    opt = None
-    start_tensors = None
-    if resume:
-        latest = _latest_checkpoint(ckpt_dir)
-        if latest is not None:
-            start_tensors, meta = read_checkpoint(latest)
-            position = meta["position"]
-            model.load_checkpoint_state_dict(
-                {k[6:]: v for k, v in start_tensors.items() if k.startswith("model.")}
-            )
-            if dist.main:
-                metrics.truncate_after(position["step"])
-            dist.barrier()
-            torch.set_rng_state(start_tensors["rng.torch"])
-            if "rng.cuda" in start_tensors and torch.cuda.is_available():
-                torch.cuda.set_rng_state(start_tensors["rng.cuda"])
-            log(
-                f"resuming from {latest.name} at phase {position['phase']} epoch {position['epoch']} batch {position['batch']}"
-            )
+    def write_metrics(self, record: dict) -> None:
+        if self.dist.main:
+            self.metrics.write(record)
 
-    summary: dict = {"phases": [], "geometry_encoder": geometry_source}
-    stopped = False
-    for pi in range(position["phase"], len(phases)):
-        phase = phases[pi]
-        teacher = None
-        # A checkpoint taken at a phase boundary (epoch 0, batch 0) resumes as a fresh phase.
-        resumed_inside = position["epoch"] > 0 or position["batch"] > 0
-        fresh_phase = not (start_tensors is not None and pi == position["phase"] and resumed_inside)
-        if fresh_phase and pi > 0:
-            src = ckpt_dir / f"{phases[pi - 1]['name']}_{'best' if phase['teacher'] else 'last'}.safetensors"
-            tensors, _ = read_checkpoint(src)
-            model.load_checkpoint_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
-        if phase["teacher"]:
-            teacher = load_model(ckpt_dir / f"{phases[pi - 1]['name']}_best.safetensors", vision, dev)
-        opt = torch.optim.AdamW(
-            model.trainable_parameters(), lr=phase["lr"], weight_decay=cfg.train.weight_decay
+    def resume(self) -> tuple[dict | None, dict | None]:
+        """Load the newest checkpoint (model, position, RNG); (its tensors, metadata) or (None, None)."""
+        latest = _latest_checkpoint(self.ckpt_dir)
+        if latest is None:
+            return None, None
+        tensors, meta = read_checkpoint(latest)
+        pos = self.position = meta["position"]
+        self.model.load_checkpoint_state_dict(_model_state(tensors))
+        if self.dist.main:
+            self.metrics.truncate_after(pos["step"])
+        self.dist.barrier()
+        torch.set_rng_state(tensors["rng.torch"])
+        if "rng.cuda" in tensors and torch.cuda.is_available():
+            torch.cuda.set_rng_state(tensors["rng.cuda"])
+        self.log(
+            f"resuming from {latest.name} at phase {pos['phase']} epoch {pos['epoch']} batch {pos['batch']}"
         )
-        if not fresh_phase:
-            _load_optimizer(
-                opt, {k: v for k, v in start_tensors.items() if k.startswith("optim.")}, meta["optimizer"]
+        return tensors, meta
+
+    def _begin_phase(self, pi: int, phases: list[dict], start: tuple, vision):
+        """Starting weights, teacher and optimizer of phase ``pi``; (teacher, epoch0, skip, best)."""
+        phase, (start_tensors, meta) = phases[pi], start
+        # A checkpoint taken at a phase boundary (epoch 0, batch 0) resumes as a fresh phase.
+        resumed_inside = self.position["epoch"] > 0 or self.position["batch"] > 0
+        fresh_phase = not (start_tensors is not None and pi == self.position["phase"] and resumed_inside)
+        if fresh_phase and pi > 0:
+            src = (
+                self.ckpt_dir
+                / f"{phases[pi - 1]['name']}_{'best' if phase['teacher'] else 'last'}.safetensors"
             )
-            epoch0, skip, best = position["epoch"], position["batch"], position["best_val"]
-        else:
-            epoch0, skip, best = 0, 0, None
-        start_tensors = None
-        phase_for_source = dict(phase, rank=dist.rank, world_size=dist.world)
+            tensors, _ = read_checkpoint(src)
+            self.model.load_checkpoint_state_dict(_model_state(tensors))
+        teacher = None
+        if phase["teacher"]:
+            teacher = load_model(
+                self.ckpt_dir / f"{phases[pi - 1]['name']}_best.safetensors", vision, self.dev
+            )
+        self.opt = torch.optim.AdamW(
+            self.model.trainable_parameters(), lr=phase["lr"], weight_decay=self.cfg.train.weight_decay
+        )
+        if fresh_phase:
+            return teacher, 0, 0, None
+        _load_optimizer(
+            self.opt, {k: v for k, v in start_tensors.items() if k.startswith("optim.")}, meta["optimizer"]
+        )
+        return teacher, self.position["epoch"], self.position["batch"], self.position["best_val"]
+
+    def run_phase(self, pi: int, phases: list[dict], start: tuple, batches: tuple, vision) -> dict | None:
+        """Phase ``pi`` to its end (its summary) or to ``stop_after_steps`` (None)."""
+        phase = phases[pi]
+        teacher, epoch0, skip, best = self._begin_phase(pi, phases, start, vision)
+        source_phase = dict(phase, rank=self.dist.rank, world_size=self.dist.world)
         for epoch in range(epoch0, phase["epochs"]):
             t0 = time.perf_counter()
-            for bi, batch in enumerate(train_batches(phase_for_source, epoch)):
-                if bi < skip:
-                    continue  # resume inside an epoch: the source is deterministic, replay to the same batch
-                batch = _to(batch, dev)
-                with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=cfg.train.bf16):
-                    losses = model.compute_losses(batch, teacher=teacher)
-                opt.zero_grad(set_to_none=True)
-                losses["loss"].backward()
-                dist.average_gradients(model.trainable_parameters())
-                if cfg.train.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(model.trainable_parameters(), cfg.train.grad_clip)
-                opt.step()
-                model.update_ema()
-                position["step"] += 1
-                write_metrics(
-                    {"stage": phase["name"], "epoch": epoch, "step": position["step"], "lr": phase["lr"]}
-                    | {k: float(v.detach()) for k, v in losses.items()}
-                )
-                position.update(phase=pi, epoch=epoch, batch=bi + 1, best_val=best)
-                if checkpoint_every and position["step"] % checkpoint_every == 0:
-                    save(f"{phase['name']}_last")
-                if stop_after_steps is not None and position["step"] >= stop_after_steps:
-                    save(f"{phase['name']}_last")
-                    stopped = True
-                    break
-            if stopped:
-                break
+            if not self._updates(pi, source_phase, epoch, skip, best, teacher, batches[0]):
+                return None
             skip = 0
-            val = _validate(model, val_batches, phase_for_source, epoch, dev, dist)
-            write_metrics(
-                {"stage": phase["name"], "epoch": epoch, "step": position["step"], "split": "val", "wm": val}
+            val = _validate(self.model, batches[1], source_phase, epoch, self.dev, self.dist)
+            self.write_metrics(
+                {
+                    "stage": phase["name"],
+                    "epoch": epoch,
+                    "step": self.position["step"],
+                    "split": "val",
+                    "wm": val,
+                }
             )
             improved = val is None or best is None or val < best
             if improved:
                 best = val
-            position.update(phase=pi, epoch=epoch + 1, batch=0, best_val=best)
-            save(f"{phase['name']}_last")
+            self.position.update(phase=pi, epoch=epoch + 1, batch=0, best_val=best)
+            self.save(f"{phase['name']}_last")
             if improved:
-                save(f"{phase['name']}_best")
-            log(f"{phase['name']} epoch {epoch}: val wm {val} ({time.perf_counter() - t0:.1f} s)")
-        if stopped:
-            break
-        position.update(phase=pi + 1, epoch=0, batch=0, best_val=None)
-        save(f"{phase['name']}_last")
-        summary["phases"].append({"name": phase["name"], "best_val": best, "steps": position["step"]})
-    summary["stopped"] = stopped
-    summary["steps"] = position["step"]
-    try:
-        if dist.main:
-            plot_metrics(out)
-    except Exception as exc:  # a plot must never fail a finished run
-        log(f"loss curve not written: {exc}")
-    return summary
+                self.save(f"{phase['name']}_best")
+            self.log(f"{phase['name']} epoch {epoch}: val wm {val} ({time.perf_counter() - t0:.1f} s)")
+        self.position.update(phase=pi + 1, epoch=0, batch=0, best_val=None)
+        self.save(f"{phase['name']}_last")
+        return {"name": phase["name"], "best_val": best, "steps": self.position["step"]}
+
+    def _updates(self, pi: int, phase: dict, epoch: int, skip: int, best, teacher, train_batches) -> bool:
+        """One epoch of updates; False when ``stop_after_steps`` stopped it (after a checkpoint)."""
+        model, opt, cfg, pos = self.model, self.opt, self.cfg, self.position
+        for bi, batch in enumerate(train_batches(phase, epoch)):
+            if bi < skip:
+                continue  # resume inside an epoch: the source is deterministic, replay to the same batch
+            batch = _to(batch, self.dev)
+            with torch.autocast(self.dev.type, dtype=torch.bfloat16, enabled=cfg.train.bf16):
+                losses = model.compute_losses(batch, teacher=teacher)
+            opt.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            self.dist.average_gradients(model.trainable_parameters())
+            if cfg.train.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.trainable_parameters(), cfg.train.grad_clip)
+            opt.step()
+            model.update_ema()
+            pos["step"] += 1
+            self.write_metrics(
+                {"stage": phase["name"], "epoch": epoch, "step": pos["step"], "lr": phase["lr"]}
+                | {k: float(v.detach()) for k, v in losses.items()}
+            )
+            pos.update(phase=pi, epoch=epoch, batch=bi + 1, best_val=best)
+            if self.checkpoint_every and pos["step"] % self.checkpoint_every == 0:
+                self.save(f"{phase['name']}_last")
+            if self.stop_after_steps is not None and pos["step"] >= self.stop_after_steps:
+                self.save(f"{phase['name']}_last")
+                self.stopped = True
+                return False
+        return True
 
 
 def _latest_checkpoint(ckpt_dir: Path) -> Path | None:
