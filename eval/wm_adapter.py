@@ -9,9 +9,9 @@
   blocks, four heads, expansion four, AdaLN action conditioning, 256 -> 384) with that interface. It
   exists so the planner can be tested and benchmarked without ``geomamba``; evaluation of a trained
   model uses ``geomamba``'s predictor through the same adapter.
-- :class:`WorldModelPlanning` runs a trained ``geomamba`` world model in the loop; it also realises the
-  checkpoint config's geometry-input ablations at planning time (A.5.3 full map, A.5.4 odometry drift,
-  see the class docstring).
+- :class:`WorldModelPlanning` runs a trained world model (any ``geomamba.world_model.WorldModel``,
+  through that interface only) in the loop; it also realises the checkpoint config's geometry-input
+  ablations at planning time (A.5.3 full map, A.5.4 odometry drift, see the class docstring).
 """
 
 from __future__ import annotations
@@ -213,8 +213,10 @@ def goal_prior_query(job: Any, geometry_input: str = "local"):
 
 
 class WorldModelPlanning(PredictorPlanningModel):
-    """A ``geomamba`` world model (``GeoMambaWM`` or the ``DinoWM`` baseline, both with
-    ``encode_obs``/``encode_goal``/``predictor``) as the closed-loop planner's model.
+    """A ``geomamba.world_model.WorldModel`` (GeoMamba-WM, DINO-WM, a registered third-party model) as
+    the closed-loop planner's model, used only through that interface: ``encode_obs``,
+    ``encode_goal``, ``rollout`` (``use_cache=False`` for the naive planner), ``planning_cost``,
+    ``reads_geometry`` and ``cfg``.
 
     Per episode it keeps the SSM corrector's state and the action executed since the last
     observation (3.3, A.2.1), so each real observation is encoded exactly once: DINOv2, the geometry
@@ -239,8 +241,11 @@ class WorldModelPlanning(PredictorPlanningModel):
     """
 
     def __init__(self, wm: nn.Module) -> None:
-        super().__init__(wm.predictor)
+        # no super().__init__: the rollouts go through wm.rollout, not through a bare predictor
         self.wm = wm.eval()
+        p = next(wm.parameters())
+        self.device = p.device
+        self.action_dtype = p.dtype
         self._mem: dict[Any, dict] = {}
         cfg = getattr(wm, "cfg", None)
         geo = getattr(cfg, "geometry", None)
@@ -249,12 +254,31 @@ class WorldModelPlanning(PredictorPlanningModel):
         self.drift_radius = float(getattr(odo, "infer_radius", 0.0))
         self.drift_sigma = float(getattr(odo, "sigma", 0.0))
         # only a model that reads geometry gets the built inputs (DINO-WM ignores them)
-        self.builds_geometry = getattr(cfg, "model", "geomamba") == "geomamba" and (
+        self.builds_geometry = bool(wm.reads_geometry) and (
             self.geometry_input != "local" or self.drift_radius > 0.0
         )
 
     def modules(self) -> list[nn.Module]:
         return [self.wm]
+
+    @torch.no_grad()
+    def rollout(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        e, n, h, _ = actions.shape
+        z = self.wm.rollout(self._repeat(state, n), actions.reshape(e * n, h, -1), use_cache=True)[:, -1]
+        return z.view(e, n, *z.shape[1:])
+
+    @torch.no_grad()
+    def rollout_naive(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        e, n, h, _ = actions.shape
+        z = self.wm.rollout(self._repeat(state, n), actions.reshape(e * n, h, -1), use_cache=False)[:, -1]
+        return z.view(e, n, *z.shape[1:])
+
+    def cost(self, z_h: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
+        """The model's planning cost of final latents (E, N, ...) against goals (E, ...): (E, N) in
+        float64, as ``eval.cem`` ranks candidates."""
+        e, n = z_h.shape[:2]
+        goal = self._repeat(z_goal.to(torch.float64), n)
+        return self.wm.planning_cost(z_h.to(torch.float64).flatten(0, 1), goal).view(e, n)
 
     def _images(self, arrays) -> torch.Tensor:
         import numpy as np

@@ -173,112 +173,33 @@ def train_command(
     ),
 ) -> None:
     """Train GeoMamba-WM (or a baseline / ablation) on a dataset: stage 0, stage 1, stage 2."""
-    from geomamba.config import ABLATIONS, describe_fields, preset
+    from geomamba.config import describe_fields
 
     if overrides == ["help"]:
         for key, doc in describe_fields().items():
             typer.echo(f"{key}: {doc}" if doc else key)
         return
-    if stage not in STAGES:
-        _fail(f"--stage {stage!r}: expected one of {', '.join(STAGES)}")
-    if device_name not in ("auto", "cpu", "cuda"):
-        _fail(f"--device {device_name!r}: expected auto, cpu or cuda")
-    if ablation is not None and ablation not in ABLATIONS:
-        _fail(f"unknown ablation {ablation!r}; choose from {', '.join(ABLATIONS)}")
-    if stop_after_steps is not None and stop_after_steps < 1:
-        _fail("--stop-after-steps must be >= 1")
-    if epoch_clips is not None and epoch_clips < 1:
-        _fail("--epoch-clips must be >= 1")
-    if not (dataset / "dataset.json").is_file():
-        _fail(f"{dataset}: not a dataset root (no dataset.json)")
-    try:
-        cfg = preset(preset_name, list(overrides) + (["train.bf16=true"] if bf16 else []), ablation=ablation)
-    except ValueError as e:
-        _fail(str(e))
-
+    cfg = _config(
+        dataset, preset_name, overrides, ablation, bf16, stage, device_name, stop_after_steps, epoch_clips
+    )
     phases = cfg.stages()
-    if stage == "2" and len(phases) < 2:
-        _fail(f"curriculum {cfg.train.curriculum} has one phase: there is no stage 2")
-    ckpt_dir = out / "checkpoints"
-    has_ckpt = ckpt_dir.is_dir() and any(ckpt_dir.glob("*.safetensors"))
-    config_path = out / "config.json"
-    if config_path.is_file():
-        try:
-            saved = json.loads(config_path.read_text())["config"]
-        except (OSError, ValueError, KeyError):
-            _fail(f"{config_path}: not a goinav training config")
-        if saved != json.loads(cfg.to_json()):
-            _fail(
-                f"{out} holds a run with a different config; use the same --preset/--set/--ablation or a new --out"
-            )
-    if stage == "2":
-        first = ckpt_dir / f"{phases[0]['name']}_best.safetensors"
-        if not first.is_file():
-            _fail(f"--stage 2 needs the stage-1 checkpoint {first}: run --stage 1 first")
-        resume = True
-    elif has_ckpt and not resume:
-        _fail(f"{out} already holds checkpoints: pass --resume or choose a new --out")
+    resume = _check_out_dir(out, cfg, phases, stage, resume)
 
     import torch
-
-    from geomamba.data import DataError, TrainData
-    from goinav_data.dataset import DatasetError, read_dataset_sha256
-    from goinav_data.encoders import EncoderError, load_encoder
-    from goinav_data.manifest import git_commit
+    import torch.distributed as dist
 
     if threads:
         torch.set_num_threads(threads)
     dev = _init_distributed(device_name)
-    import torch.distributed as dist
-
     rank = dist.get_rank() if dist.is_initialized() else 0
     world = dist.get_world_size() if dist.is_initialized() else 1
-    main = rank == 0
-
-    def say(msg: str) -> None:
-        if main:
-            (bar.console.print if bar is not None else typer.echo)(msg)
-
-    bar = None
-    # --- the visual input: a feature cache of the chosen encoder, else raw RGB for the frozen ViT
-    vision = None
-    enc = None
-    encoder_info: dict = {}
-    try:
-        if features != RGB:
-            enc = _dinov2(cfg, "cpu") if features == "dinov2" else load_encoder(features)
-            if not _find_cache(dataset, enc, cache_root):
-                if features != "dinov2":
-                    _fail(
-                        f"no feature cache for encoder {features} in {dataset}; run `goinav encode {dataset} --encoder {features}`"
-                    )
-                enc = None
-        if enc is None:
-            from geomamba.vit import load_vision_encoder
-
-            vision = load_vision_encoder(
-                cfg.vision.weights, cfg.vision.image_size, cfg.vision.resize, device=dev
-            )
-            encoder_info = dict(vision.info, source="encoded on the fly from RGB")
-        data = TrainData(dataset, cfg, features=enc, cache_root=cache_root, epoch_clips=epoch_clips,
-                         run_dir=out, device=dev, log=say)  # fmt: skip
-        if enc is not None:
-            fc = data.datasets["train"].features
-            encoder_info = {"encoder_id": enc.encoder_id, "weights_sha256": enc.weight_sha256(),
-                            "source": f"feature cache {fc.dir}"}  # fmt: skip
-            if features == "dinov2":
-                encoder_info.update({k: v for k, v in enc.info.items() if k not in encoder_info})
-        dataset_sha = read_dataset_sha256(dataset)
-    except (DataError, DatasetError, EncoderError) as e:
-        _fail(str(e))
-    except (OSError, ValueError) as e:  # weights file named in the config
-        _fail(f"vision encoder: {e}")
-    if vision is not None and dev.type == "cpu":
-        why = "--features rgb" if features == RGB else "no feature cache for dinov2"
-        say(f"note: {why}: encoding RGB on the fly with the frozen ViT, slow on CPU "
-            f"(run `goinav encode {dataset} --encoder dinov2` once to train from cached tokens)")  # fmt: skip
-    say(f"visual tokens: {encoder_info.get('encoder_id')} weights {str(encoder_info.get('weights_sha256'))[:12]} "
-        f"({encoder_info.get('source')}); device {dev}" + (f", {world} processes" if world > 1 else ""))  # fmt: skip
+    con = _Console(rank == 0)
+    data, vision, encoder_info, dataset_sha = _open_data(
+        dataset, cfg, features, cache_root, epoch_clips, out, dev, con
+    )
+    con.say(f"visual tokens: {encoder_info.get('encoder_id')} weights {str(encoder_info.get('weights_sha256'))[:12]} "
+            f"({encoder_info.get('source')}); device {dev}" + (f", {world} processes" if world > 1 else ""))  # fmt: skip
+    from goinav_data.manifest import git_commit
 
     run_info = {
         "dataset": str(dataset.resolve()),
@@ -301,64 +222,187 @@ def train_command(
     run_phases = phases[1:] if stage == "2" else phases[:1] if stage == "1" else phases
     for ph in run_phases:
         totals[ph["name"]] = ph["epochs"] * data.batches_per_epoch("train", ph["variational_fraction"], world)
-
-    if progress and main:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        bar = Progress(TextColumn("[bold]{task.description:<11}"), BarColumn(bar_width=12),
-                       MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("{task.fields[losses]}"))  # fmt: skip
-    follower = _MetricsFollower(out / "metrics.jsonl", bar, totals)
+    if progress and con.main:
+        con.bar = _progress_bar()
+    follower = _MetricsFollower(out / "metrics.jsonl", con.bar, totals)
     data.on_batch = follower
-    summary: dict = {}
     t0 = time.perf_counter()
-    from geomamba.train import pretrain_geometry, train
-
-    try:
-        if bar is not None:
-            bar.start()
-        point_batches = (
-            data.point_source(rank, world)
-            if cfg.model == "geomamba" and cfg.geometry.frozen and not cfg.geometry.weights
-            else None
-        )
-        if stage == "0":
-            if point_batches is None:
-                _fail("stage 0 trains the frozen geometry encoder; this config has none to pretrain")
-            if main:
-                out.mkdir(parents=True, exist_ok=True)
-                config_path.write_text(
-                    json.dumps({"config": json.loads(cfg.to_json()), "run_info": run_info}, indent=2) + "\n"
-                )
-            pretrain_geometry(cfg, point_batches, out, dev, say)
-        else:
-            summary = train(cfg, out, data.train_batches, data.val_batches if data.has_val else None,
-                            point_batches, resume=resume, run_info=run_info, device=dev, vision=vision,
-                            checkpoint_every=checkpoint_every, stop_after_steps=stop_after_steps, log=say)  # fmt: skip
-        follower()
-    except (DataError, DatasetError) as e:
-        if bar is not None:
-            bar.stop()
-        _fail(str(e))
-    except FileExistsError as e:
-        if bar is not None:
-            bar.stop()
-        _fail(str(e))
-    finally:
-        if bar is not None:
-            bar.stop()
-        data.close()
-    wall = time.perf_counter() - t0
-    share = data.stats.wait_s / wall if wall > 0 else 0.0
-    if main:
-        for ph in summary.get("phases", []):
-            typer.echo(f"{ph['name']}: best val wm {ph['best_val']}, {ph['steps']} updates so far")
-        if data.zg_seconds:
-            typer.echo(
-                f"geometry tokens: {len(data._zg)} query sequences encoded once in {data.zg_seconds:.1f} s"
-            )
-        typer.echo(
-            f"{out}: {wall:.1f} s, data wait {data.stats.wait_s:.1f} s ({100 * share:.1f}% of wall time)"
-        )
+    job = dict(out=out, stage=stage, run_info=run_info, dev=dev, vision=vision, resume=resume,
+               checkpoint_every=checkpoint_every, stop_after_steps=stop_after_steps)  # fmt: skip
+    summary = _run_stages(cfg, data, con, follower, rank, world, **job)
+    _report(out, summary, data, time.perf_counter() - t0, con.main)
     if dist.is_initialized():
         dist.destroy_process_group()
     sys.stdout.flush()
+
+
+class _Console:
+    """Where rank 0's messages go: above the progress bar while it runs, else stdout."""
+
+    def __init__(self, main: bool) -> None:
+        self.main = main
+        self.bar = None
+
+    def say(self, msg: str) -> None:
+        if self.main:
+            (self.bar.console.print if self.bar is not None else typer.echo)(msg)
+
+    def stop(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def _progress_bar():
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(TextColumn("[bold]{task.description:<11}"), BarColumn(bar_width=12),
+                    MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("{task.fields[losses]}"))  # fmt: skip
+
+
+def _config(dataset: Path, preset_name: str, overrides: list[str], ablation: str | None, bf16: bool,
+            stage: str, device_name: str, stop_after_steps: int | None, epoch_clips: int | None):  # fmt: skip
+    """The run's config from the options, after checking each option (one line and exit 2 if not)."""
+    from geomamba.config import ABLATIONS, preset
+
+    if stage not in STAGES:
+        _fail(f"--stage {stage!r}: expected one of {', '.join(STAGES)}")
+    if device_name not in ("auto", "cpu", "cuda"):
+        _fail(f"--device {device_name!r}: expected auto, cpu or cuda")
+    if ablation is not None and ablation not in ABLATIONS:
+        _fail(f"unknown ablation {ablation!r}; choose from {', '.join(ABLATIONS)}")
+    if stop_after_steps is not None and stop_after_steps < 1:
+        _fail("--stop-after-steps must be >= 1")
+    if epoch_clips is not None and epoch_clips < 1:
+        _fail("--epoch-clips must be >= 1")
+    if not (dataset / "dataset.json").is_file():
+        _fail(f"{dataset}: not a dataset root (no dataset.json)")
+    try:
+        return preset(preset_name, list(overrides) + (["train.bf16=true"] if bf16 else []), ablation=ablation)
+    except ValueError as e:
+        _fail(str(e))
+
+
+def _check_out_dir(out: Path, cfg, phases: list[dict], stage: str, resume: bool) -> bool:
+    """Refuse an --out that holds another run or checkpoints without --resume; --stage 2 resumes."""
+    if stage == "2" and len(phases) < 2:
+        _fail(f"curriculum {cfg.train.curriculum} has one phase: there is no stage 2")
+    ckpt_dir = out / "checkpoints"
+    has_ckpt = ckpt_dir.is_dir() and any(ckpt_dir.glob("*.safetensors"))
+    config_path = out / "config.json"
+    if config_path.is_file():
+        try:
+            saved = json.loads(config_path.read_text())["config"]
+        except (OSError, ValueError, KeyError):
+            _fail(f"{config_path}: not a goinav training config")
+        if saved != json.loads(cfg.to_json()):
+            _fail(
+                f"{out} holds a run with a different config; use the same --preset/--set/--ablation or a new --out"
+            )
+    if stage == "2":
+        first = ckpt_dir / f"{phases[0]['name']}_best.safetensors"
+        if not first.is_file():
+            _fail(f"--stage 2 needs the stage-1 checkpoint {first}: run --stage 1 first")
+        return True
+    if has_ckpt and not resume:
+        _fail(f"{out} already holds checkpoints: pass --resume or choose a new --out")
+    return resume
+
+
+def _open_data(dataset: Path, cfg, features: str, cache_root: Path | None, epoch_clips: int | None,
+               out: Path, dev, con: _Console):  # fmt: skip
+    """(TrainData, vision encoder or None, the encoder record of run_info, dataset sha256): the visual
+    input is a feature cache of the chosen encoder, else raw RGB for the frozen ViT."""
+    from geomamba.data import DataError, TrainData
+    from goinav_data.dataset import DatasetError, read_dataset_sha256
+    from goinav_data.encoders import EncoderError, load_encoder
+
+    vision = None
+    enc = None
+    encoder_info: dict = {}
+    try:
+        if features != RGB:
+            enc = _dinov2(cfg, "cpu") if features == "dinov2" else load_encoder(features)
+            if not _find_cache(dataset, enc, cache_root):
+                if features != "dinov2":
+                    _fail(
+                        f"no feature cache for encoder {features} in {dataset}; run `goinav encode {dataset} --encoder {features}`"
+                    )
+                enc = None
+        if enc is None:
+            from geomamba.vit import load_vision_encoder
+
+            vision = load_vision_encoder(
+                cfg.vision.weights, cfg.vision.image_size, cfg.vision.resize, device=dev
+            )
+            encoder_info = dict(vision.info, source="encoded on the fly from RGB")
+        data = TrainData(dataset, cfg, features=enc, cache_root=cache_root, epoch_clips=epoch_clips,
+                         run_dir=out, device=dev, log=con.say)  # fmt: skip
+        if enc is not None:
+            fc = data.datasets["train"].features
+            encoder_info = {"encoder_id": enc.encoder_id, "weights_sha256": enc.weight_sha256(),
+                            "source": f"feature cache {fc.dir}"}  # fmt: skip
+            if features == "dinov2":
+                encoder_info.update({k: v for k, v in enc.info.items() if k not in encoder_info})
+        dataset_sha = read_dataset_sha256(dataset)
+    except (DataError, DatasetError, EncoderError) as e:
+        _fail(str(e))
+    except (OSError, ValueError) as e:  # weights file named in the config
+        _fail(f"vision encoder: {e}")
+    if vision is not None and dev.type == "cpu":
+        why = "--features rgb" if features == RGB else "no feature cache for dinov2"
+        con.say(f"note: {why}: encoding RGB on the fly with the frozen ViT, slow on CPU "
+                f"(run `goinav encode {dataset} --encoder dinov2` once to train from cached tokens)")  # fmt: skip
+    return data, vision, encoder_info, dataset_sha
+
+
+def _run_stages(cfg, data, con: _Console, follower, rank: int, world: int, *, out: Path, stage: str,
+                run_info: dict, dev, vision, resume: bool, checkpoint_every: int,
+                stop_after_steps: int | None) -> dict:  # fmt: skip
+    """Stage 0 alone (--stage 0) or the curriculum phases through ``geomamba.train.train``; the
+    trainer's summary. Data errors become one line and exit 2; the data workers always stop."""
+    from geomamba.data import DataError
+    from geomamba.train import pretrain_geometry, train
+    from geomamba.world_model import get_model_class
+    from goinav_data.dataset import DatasetError
+
+    summary: dict = {}
+    try:
+        if con.bar is not None:
+            con.bar.start()
+        # stage 0 pretrains a frozen geometry encoder the config does not name weights for
+        pretrains = get_model_class(cfg.model).frozen_geometry(cfg) and not cfg.geometry.weights
+        point_batches = data.point_source(rank, world) if pretrains else None
+        if stage == "0":
+            if point_batches is None:
+                _fail("stage 0 trains the frozen geometry encoder; this config has none to pretrain")
+            if con.main:
+                out.mkdir(parents=True, exist_ok=True)
+                (out / "config.json").write_text(
+                    json.dumps({"config": json.loads(cfg.to_json()), "run_info": run_info}, indent=2) + "\n"
+                )
+            pretrain_geometry(cfg, point_batches, out, dev, con.say)
+        else:
+            summary = train(cfg, out, data.train_batches, data.val_batches if data.has_val else None,
+                            point_batches, resume=resume, run_info=run_info, device=dev, vision=vision,
+                            checkpoint_every=checkpoint_every, stop_after_steps=stop_after_steps, log=con.say)  # fmt: skip
+        follower()
+    except (DataError, DatasetError, FileExistsError) as e:
+        con.stop()
+        _fail(str(e))
+    finally:
+        con.stop()
+        data.close()
+    return summary
+
+
+def _report(out: Path, summary: dict, data, wall: float, main: bool) -> None:
+    share = data.stats.wait_s / wall if wall > 0 else 0.0
+    if not main:
+        return
+    for ph in summary.get("phases", []):
+        typer.echo(f"{ph['name']}: best val wm {ph['best_val']}, {ph['steps']} updates so far")
+    if data.zg_seconds:
+        typer.echo(
+            f"geometry tokens: {len(data._zg)} query sequences encoded once in {data.zg_seconds:.1f} s"
+        )
+    typer.echo(f"{out}: {wall:.1f} s, data wait {data.stats.wait_s:.1f} s ({100 * share:.1f}% of wall time)")
