@@ -112,8 +112,8 @@ def per_action(
     the simulator is not involved (a fixed synthetic observation of a real job). Random init."""
     import numpy as np
 
-    from eval.closed_loop import PlannerPolicy
     from eval.costs import CostMeter, count_params
+    from eval.policies import PlannerPolicy
     from eval.wm_adapter import WorldModelPlanning, goal_prior_query
     from geomamba.baselines import build_model
     from geomamba.config import preset as config_preset

@@ -14,6 +14,13 @@ _EXPORTS = {
     "GeodesicOracle": "eval.geodesic",
     "evaluate": "eval.closed_loop",
     "evaluate_model": "eval.closed_loop",
+    "load_suite": "eval.closed_loop",
+    "PlannerPolicy": "eval.policies",
+    "Planner": "eval.planners",
+    "register_planner": "eval.planners",
+    "make_planner": "eval.planners",
+    "planner_names": "eval.planners",
+    "ROLLOUT_COLUMNS": "eval.rollouts",
     "CEMConfig": "eval.cem",
     "RecedingHorizonCEM": "eval.cem",
 }

@@ -284,7 +284,8 @@ def solve_naive(
 
 
 class RecedingHorizonCEM:
-    """Receding-horizon control over a changing set of environments (paper 3.6, A.2.6).
+    """Receding-horizon control over a changing set of environments (paper 3.6, A.2.6); the
+    ``cem`` planner of :mod:`eval.planners`.
 
     Keeps, per episode key, its generator and (with ``warm_start``) the previous plan. Each call of
     :meth:`act` solves all given episodes in one batch (or one at a time with ``naive=True``) and
@@ -309,6 +310,15 @@ class RecedingHorizonCEM:
     def end(self, key: Any) -> None:
         for d in (self._gen, self._plan, self._z_goal):
             d.pop(key, None)
+
+    def describe(self) -> dict[str, Any]:
+        """run.json ``planner``: the configuration."""
+        return self.cfg.to_dict()
+
+    @property
+    def model_evals_per_action(self) -> int:
+        """Transition predictions per action (A.2.7)."""
+        return self.cfg.model_evals_per_action
 
     def act(self, keys: Sequence[Any], obs: Sequence[Any], trace: TraceFn | None = None) -> torch.Tensor:
         """First actions (E, 2) for the episodes ``keys`` given their current observations."""

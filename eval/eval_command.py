@@ -179,8 +179,13 @@ def eval_command(
     seeds: list[int] | None = typer.Option(
         None, "--seeds", help="Evaluation seeds, e.g. --seeds 42 43 44 (the default, A.1.6)."
     ),
-    planner_preset: str = typer.Option(
-        "cpu", "--planner-preset", help="CEM preset: paper (A.2.6 exactly), cpu (2 cores) or tiny."
+    planner: str = typer.Option(
+        "cem", "--planner", help="Planner over the world model, by registered name (eval/planners/)."
+    ),
+    planner_preset: str | None = typer.Option(
+        None,
+        "--planner-preset",
+        help="The planner's preset; for cem: paper (A.2.6 exactly), cpu (2 cores, the default) or tiny.",
     ),
     resume: bool = typer.Option(
         False,
@@ -221,15 +226,9 @@ def eval_command(
     ),
 ) -> None:
     """Play every (job, seed) of a suite in the simulator and write the rollouts (docs/contracts.md)."""
-    from eval.cem import PRESETS, get_preset
-    from eval.closed_loop import (
-        POLICY_NAMES,
-        SUITES,
-        ReferencePolicyFactory,
-        dataset_suite_path,
-        evaluate,
-        evaluate_model,
-    )
+    from eval.closed_loop import SUITES, dataset_suite_path, evaluate, evaluate_model
+    from eval.planners import PlannerError, get_planner
+    from eval.policies import POLICY_NAMES, ReferencePolicyFactory
 
     seed_list = _seeds(seeds, list(ctx.args))
     if (checkpoint is None) == (policy is None):
@@ -238,8 +237,14 @@ def eval_command(
         _fail(f"unknown --policy {policy!r} (choose from {', '.join(POLICY_NAMES)})")
     if suite not in SUITES:
         _fail(f"unknown --suite {suite!r} (choose from {', '.join(SUITES)})")
-    if planner_preset not in PRESETS:
-        _fail(f"unknown --planner-preset {planner_preset!r} (choose from {', '.join(PRESETS)})")
+    try:
+        spec = get_planner(planner)
+    except PlannerError as exc:
+        _fail(f"--planner: {exc}")
+    try:
+        planner_cfg = spec.config(planner_preset)
+    except PlannerError as exc:
+        _fail(f"--planner-preset: {exc}")
     suite_file = dataset_suite_path(dataset)
     if not suite_file.is_file():
         _fail(f"{dataset} is not a dataset root (no suite.parquet); run `goinav generate` first")
@@ -268,7 +273,7 @@ def eval_command(
                 wm.cfg = apply_overrides(wm.cfg, overrides)
                 common["meta"] = {"overrides": overrides}
             res = evaluate_model(
-                wm, get_preset(planner_preset), suite_file, seed_list, out, checkpoint=checkpoint, **common
+                wm, planner_cfg, suite_file, seed_list, out, checkpoint=checkpoint, planner=planner, **common
             )
     except (CheckpointError, FileExistsError, FileNotFoundError, ValueError) as exc:
         _fail(str(exc))

@@ -27,6 +27,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from eval.geodesic import ROOM_HALF, GeodesicOracle
+from eval.rollouts import SCORED_COLUMNS
 
 # The condition vocabulary is the simulator's registry, read at call time; importing it loads numpy
 # only (no SAPIEN, torch or open3d: tests/test_score.py checks in a fresh process).
@@ -80,7 +81,7 @@ BOX_FIELDS = {
     "size_z": "float64",
     "height": "float64",
 }
-ROLLOUT_COLUMNS = {"job_id": "str", "seed": "int64", "positions": "positions", "success": "bool"}
+ROLLOUT_COLUMNS = SCORED_COLUMNS  # the columns a rollouts file must have: one definition, eval.rollouts
 
 
 class ScoreInputError(Exception):

@@ -13,14 +13,9 @@ import pytest
 import torch
 
 from eval.cem import PointMassModel, get_preset
-from eval.closed_loop import (
-    SIDE_CAR,
-    OraclePolicy,
-    PlannerPolicy,
-    RandomPolicy,
-    ReferencePolicyFactory,
-    evaluate,
-)
+from eval.closed_loop import evaluate
+from eval.policies import OraclePolicy, PlannerPolicy, RandomPolicy, ReferencePolicyFactory
+from eval.rollouts import SIDE_CAR
 from goinav_sim import constants as C
 from goinav_sim.jobs import make_job
 
