@@ -785,6 +785,54 @@ def resolve_suite_path(run_dir: Path, meta: dict, override: Path | None) -> tupl
     )
 
 
+def _load_run(
+    run_dir: Path,
+    override: Path | None,
+    partial: bool,
+    suites: dict[Path, Suite | None],
+    names: dict[str, Path],
+) -> tuple[tuple | None, list[str]]:
+    """(run_dir, meta, suite, rollouts, jobs covered) of one run folder, or None, and its problems.
+    ``suites`` caches the suites read so far (None: unreadable); ``names`` the run names taken."""
+    meta, problems = read_run_json(run_dir / "run.json")
+    if problems:
+        return None, problems
+    if meta["name"] in names:
+        return None, [
+            f"{run_dir / 'run.json'}: run name {meta['name']!r} is also used by {names[meta['name']] / 'run.json'}"
+        ]
+    names[meta["name"]] = run_dir
+    spath, err = resolve_suite_path(run_dir, meta, override)
+    if err:
+        return None, [err]
+    assert spath is not None
+    key = spath.resolve() if spath.exists() else spath
+    if key not in suites:
+        try:
+            suites[key] = read_suite(spath)
+        except ScoreInputError as exc:
+            problems += exc.problems
+            suites[key] = None
+    st = suites[key]
+    if st is None:
+        return None, problems
+    if st.sha256 != meta["suite_sha256"].lower():
+        return None, [
+            f"{run_dir / 'run.json'}: suite_sha256 {meta['suite_sha256']} does not match {spath} (sha256 {st.sha256})"
+        ]
+    if not (run_dir / "rollouts.parquet").is_file():
+        return None, problems  # already reported by find_runs
+    rname = str(run_dir / "rollouts.parquet")
+    try:
+        ro = rollouts_from_table(_read_parquet(run_dir / "rollouts.parquet", rname), rname)
+    except ScoreInputError as exc:
+        return None, problems + exc.problems
+    ro_problems, covered = validate_rollouts(ro, st, rname, meta["seeds"], partial)
+    if ro_problems:
+        return None, problems + ro_problems
+    return (run_dir, meta, st, ro, covered), problems
+
+
 def score_directory(root: str | Path, suite: str | Path | None = None, partial: bool = False) -> ScoreReport:
     """Score every run at or below ``root`` (docs/contracts.md, sections "Rollouts and results", "Scoring").
 
@@ -798,48 +846,10 @@ def score_directory(root: str | Path, suite: str | Path | None = None, partial: 
     loaded = []
     names: dict[str, Path] = {}
     for run_dir in run_dirs:
-        meta, run_problems = read_run_json(run_dir / "run.json")
+        run, run_problems = _load_run(run_dir, override, partial, suites, names)
         problems += run_problems
-        if run_problems:
-            continue
-        if meta["name"] in names:
-            problems.append(
-                f"{run_dir / 'run.json'}: run name {meta['name']!r} is also used by {names[meta['name']] / 'run.json'}"
-            )
-            continue
-        names[meta["name"]] = run_dir
-        spath, err = resolve_suite_path(run_dir, meta, override)
-        if err:
-            problems.append(err)
-            continue
-        assert spath is not None
-        key = spath.resolve() if spath.exists() else spath
-        if key not in suites:
-            try:
-                suites[key] = read_suite(spath)
-            except ScoreInputError as exc:
-                problems += exc.problems
-                suites[key] = None
-        st = suites[key]
-        if st is None:
-            continue
-        if st.sha256 != meta["suite_sha256"].lower():
-            problems.append(
-                f"{run_dir / 'run.json'}: suite_sha256 {meta['suite_sha256']} does not match {spath} (sha256 {st.sha256})"
-            )
-            continue
-        if not (run_dir / "rollouts.parquet").is_file():
-            continue  # already reported by find_runs
-        rname = str(run_dir / "rollouts.parquet")
-        try:
-            ro = rollouts_from_table(_read_parquet(run_dir / "rollouts.parquet", rname), rname)
-        except ScoreInputError as exc:
-            problems += exc.problems
-            continue
-        ro_problems, covered = validate_rollouts(ro, st, rname, meta["seeds"], partial)
-        problems += ro_problems
-        if not ro_problems:
-            loaded.append((run_dir, meta, st, ro, covered))
+        if run is not None:
+            loaded.append(run)
     if problems:
         raise ScoreInputError(problems)
     oracle = GeodesicOracle()
