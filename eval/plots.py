@@ -63,16 +63,9 @@ def _bounds(job: dict, paths: Sequence[np.ndarray]) -> tuple[float, float, float
     return x0, x1, z0, z1
 
 
-def draw_job(
-    ax, job: dict, runs: Sequence[tuple[str, str, Sequence[tuple[int, np.ndarray, int, bool]]]]
-) -> None:
-    """Draw one job on a matplotlib axis.
-
-    ``runs``: (name, colour, [(seed, positions (n, 2), K, success)]). The scored part of a path
-    (blocks 0..K) is solid; what the agent did after the first success or past ``max_blocks`` is thin
-    and dotted, since the score ignores it.
-    """
-    from matplotlib.patches import Circle, Rectangle
+def _draw_boxes(ax, job: dict) -> None:
+    """The physical boxes (with the dynamic obstacle's sweep), the map's boxes and the room."""
+    from matplotlib.patches import Rectangle
 
     used = set()
     for b in job["physical_boxes"]:
@@ -127,6 +120,10 @@ def draw_job(
             (-ROOM_HALF, -ROOM_HALF), 2 * ROOM_HALF, 2 * ROOM_HALF, fill=False, edgecolor="black", linewidth=2
         )
     )
+
+
+def _draw_paths(ax, runs) -> list[np.ndarray]:
+    """Each run's paths (scored part solid, the rest dotted, the end marked); returns the scored parts."""
     paths = []
     for name, colour, seeds in runs:
         for n, (_seed, pos, k, ok) in enumerate(seeds):
@@ -154,6 +151,13 @@ def draw_job(
                 markeredgewidth=0.4,
                 zorder=5,
             )
+    return paths
+
+
+def _draw_start_goal(ax, job: dict) -> None:
+    """The start, and the goal with its success-radius circle."""
+    from matplotlib.patches import Circle
+
     ax.plot(
         job["start_x"],
         job["start_z"],
@@ -179,6 +183,20 @@ def draw_job(
     ax.plot(
         job["goal_x"], job["goal_z"], marker="X", color="#c62828", markersize=9, linestyle="none", zorder=6
     )
+
+
+def draw_job(
+    ax, job: dict, runs: Sequence[tuple[str, str, Sequence[tuple[int, np.ndarray, int, bool]]]]
+) -> None:
+    """Draw one job on a matplotlib axis.
+
+    ``runs``: (name, colour, [(seed, positions (n, 2), K, success)]). The scored part of a path
+    (blocks 0..K) is solid; what the agent did after the first success or past ``max_blocks`` is thin
+    and dotted, since the score ignores it.
+    """
+    _draw_boxes(ax, job)
+    paths = _draw_paths(ax, runs)
+    _draw_start_goal(ax, job)
     x0, x1, z0, z1 = _bounds(job, paths)
     ax.set_xlim(x0, x1)
     ax.set_ylim(z0, z1)
