@@ -6,7 +6,8 @@ executed block), ``success`` (as the simulator reported it), ``blocks``, ``colli
 per block, ``collisions``, and the per-block timings ``policy_ms`` and ``sim_ms``. The scorer needs
 only the four marked ``scored``; the rest are diagnostics.
 
-Imports only pyarrow (no torch, no SAPIEN): :mod:`eval.score` reads its columns from here.
+Imports only pyarrow (no torch, no SAPIEN): :mod:`eval.score` reads its columns from here. The
+format: docs/contracts.md, section "Rollouts and results".
 """
 
 from __future__ import annotations

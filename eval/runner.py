@@ -8,7 +8,8 @@ one policy call per block for all of them; ``workers`` processes each own one si
 With ``record``, each rollout is also written as MCAP (``goinav_data.mcap_io``) for Foxglove.
 
 Resume: a run directory holds ``run.json`` (written first) and the side-car of finished rows; a
-resumed run must agree on :data:`RESUME_IDENTITY` and keep every finished rollout in its selection.
+resumed run must agree on :data:`RESUME_IDENTITY` and keep every finished rollout in its selection
+(docs/evaluation.md, section "Closed-loop evaluation").
 """
 
 from __future__ import annotations

@@ -7,7 +7,8 @@ The contract's decisions for d0 = 0, an unreachable start and infinite distances
 are taken here. :func:`score_directory` reads and checks every run below a folder before scoring any;
 :func:`contract_json` is the JSON.
 
-This module imports only numpy, pyarrow and polars (and the numpy-only :mod:`eval.geodesic`), so
+This module imports only numpy, pyarrow and polars (and :mod:`eval.geodesic`, numpy only, and
+:mod:`eval.rollouts`, the rollout columns, pyarrow only), so
 another lab can score its rollouts without SAPIEN or torch; a subprocess test keeps it so.
 """
 

@@ -7,6 +7,7 @@ it. A third-party package registers through the ``goinav.planners`` entry point 
 name, value = the decorated class or a plain factory). CEM (:mod:`eval.cem`) is ``cem``.
 
 Importing this package is light: no planner module (nor torch) is imported before a lookup.
+The interface and an example: docs/evaluation.md, section "Planners".
 """
 
 from __future__ import annotations
