@@ -30,7 +30,7 @@ from eval.planners import DEFAULT_PLANNER
 from eval.policies import EpisodeKey, PlannerPolicy, Policy
 from eval.rollouts import FORMAT, SIDE_CAR, write_rollouts
 from eval.runner import check_selection, load_finished, run_episodes, run_parallel
-from eval.score import sha256_file  # the suite hash the scorer checks, computed by the scorer's own code
+from goinav_sim.files import sha256_file, write_atomic  # the suite hash the scorer checks, by the same code
 
 # ------------------------------------------------------------------------------------------- suite
 
@@ -321,8 +321,6 @@ def evaluate(
 
 
 def _write_json(path: Path, obj: Mapping) -> None:
-    from goinav_data.generate import write_atomic
-
     write_atomic(path, (json.dumps(obj, indent=2) + "\n").encode())
 
 

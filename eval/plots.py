@@ -12,13 +12,13 @@ and ``index.md`` list every plot with thumbnails, grouped by condition.
 from __future__ import annotations
 
 import html
-import os
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from eval.score import ScoreReport
+from goinav_sim.files import atomic_path
 
 DYNAMIC_OBSTACLE_AMPLITUDE = 0.85  # A.1.2, mirrors goinav_sim.constants (tests check it)
 ROOM_HALF = 4.0
@@ -256,9 +256,8 @@ def write_plots(report: ScoreReport, out_dir: Path, dpi: int = 90) -> list[Path]
             ax.set_title(f"{job['job_id']}\n{cond}", fontsize=9)
             ax.legend(loc="upper left", fontsize=6, framealpha=0.8)
             path = sub / f"{_safe_name(job['job_id'])}.png"
-            tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.png")
-            fig.savefig(tmp, dpi=dpi)  # a fixed layout: bbox_inches="tight" would draw every figure twice
-            os.replace(tmp, path)
+            with atomic_path(path, suffix=".png") as tmp:  # matplotlib picks the format by extension
+                fig.savefig(tmp, dpi=dpi)  # a fixed layout: bbox_inches="tight" would draw every figure twice
             written.append(path)
             entries.append((cond, job["job_id"], path.relative_to(out_dir).as_posix()))
     plt.close(fig)

@@ -17,7 +17,6 @@ Files written next to the scored runs (``DIR`` of ``goinav score DIR``):
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 from typing import TextIO
@@ -33,6 +32,7 @@ from eval.score import (
     contract_json,
     score_directory,
 )
+from goinav_sim.files import write_atomic
 
 GROUP_LABELS = {
     "aligned": "Aligned",
@@ -233,12 +233,6 @@ def markdown(report: ScoreReport, by_condition: bool = False) -> str:
     return "\n".join(out) + "\n"
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def write_outputs(report: ScoreReport, out_dir: Path, by_condition: bool = False) -> list[Path]:
     """Write scores.json, scores.csv, scores.md (and scores_by_condition.csv) into ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -249,10 +243,10 @@ def write_outputs(report: ScoreReport, out_dir: Path, by_condition: bool = False
         ("scores.csv", scores_frame(report).write_csv()),
         ("scores.md", markdown(report, by_condition)),
     ):
-        _atomic_write(out_dir / name, text)
+        write_atomic(out_dir / name, text.encode())
         written.append(out_dir / name)
     if by_condition:
-        _atomic_write(out_dir / "scores_by_condition.csv", conditions_frame(report).write_csv())
+        write_atomic(out_dir / "scores_by_condition.csv", conditions_frame(report).write_csv().encode())
         written.append(out_dir / "scores_by_condition.csv")
     return written
 

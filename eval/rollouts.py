@@ -22,6 +22,8 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from goinav_sim.files import write_atomic  # stdlib only: the scorer imports this module
+
 FORMAT = "goinav-rollouts/1"
 SIDE_CAR = "rollouts.partial.jsonl"
 """Finished rollouts of an unfinished run, one JSON row a line (appended and flushed each)."""
@@ -118,8 +120,6 @@ def validate_row(row: Any) -> dict:
 
 def write_rollouts(path: Path, rows: Sequence[dict]) -> None:
     """rollouts.parquet, atomically (write to a temporary file, then rename)."""
-    from goinav_data.generate import write_atomic  # lazily: the scorer imports this module
-
     table = pa.Table.from_pylist(list(rows), schema=rollouts_schema())
     buf = io.BytesIO()
     pq.write_table(table, buf, compression="zstd", compression_level=3)

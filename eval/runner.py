@@ -26,6 +26,7 @@ import numpy as np
 from eval.policies import EpisodeKey, Policy, xz
 from eval.rollouts import SIDE_CAR, Rollout, read_rollouts, read_sidecar, validate_row
 from goinav_sim import constants as C
+from goinav_sim.files import write_atomic
 
 # ----------------------------------------------------------------------------------------- the loop
 
@@ -56,7 +57,6 @@ def _recorder_frames(slot: _Slot) -> None:
 
 
 def _write_recording(out_dir: Path, slot: _Slot, policy_desc: Mapping) -> None:
-    from goinav_data.generate import write_atomic
     from goinav_data.mcap_io import FORMAT_VERSION, EpisodeData, display_prior, encode_episode
     from goinav_sim.prior import build_prior
 

@@ -14,7 +14,6 @@ another lab can score its rollouts without SAPIEN or torch; a subprocess test ke
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 from collections.abc import Iterable, Sequence
@@ -33,6 +32,7 @@ from eval.rollouts import SCORED_COLUMNS
 # The condition vocabulary is the simulator's registry, read at call time; importing it loads numpy
 # only (no SAPIEN, torch or open3d: tests/test_score.py checks in a fresh process).
 from goinav_sim.condition import aligned_variants, all_conditions, geometries, noises
+from goinav_sim.files import sha256_file  # stdlib only: the scorer stays numpy, pyarrow and polars
 
 BOX_KINDS = ("rigid", "deformable", "dynamic")
 
@@ -170,14 +170,6 @@ def _read_parquet(path: Path, name: str) -> pa.Table:
 def _examples(items: Sequence, limit: int = 3) -> str:
     shown = ", ".join(str(x) for x in items[:limit])
     return shown + (f" and {len(items) - limit} more" if len(items) > limit else "")
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 # ----------------------------------------------------------------------------------------- suite

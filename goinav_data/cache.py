@@ -26,9 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from goinav_data.dataset import DatasetError, DatasetTables, corruption_of, read_dataset_sha256
 from goinav_data.encoders import check_encoder, encode_batch, load_encoder
-from goinav_data.manifest import file_sha256
+from goinav_data.tables import DatasetError, DatasetTables, corruption_of, read_dataset_sha256
+from goinav_sim.files import sha256_file
 
 CACHE_FORMAT_VERSION = "1.0.0"
 CACHE_MANIFEST = "cache.json"
@@ -218,7 +218,7 @@ def build_feature_cache(
                 {
                     "file": f"shard-{i:05d}.npy",
                     "rows": rows,
-                    "sha256": file_sha256(tmp / f"shard-{i:05d}.npy"),
+                    "sha256": sha256_file(tmp / f"shard-{i:05d}.npy"),
                 }
                 for i, rows in enumerate(shards)
             ],
@@ -409,6 +409,6 @@ def verify_feature_cache(directory: str | Path) -> list[str]:
         p = directory / sh["file"]
         if not p.is_file():
             problems.append(f"{p}: missing")
-        elif file_sha256(p) != sh["sha256"]:
+        elif sha256_file(p) != sh["sha256"]:
             problems.append(f"{p}: sha256 differs from {CACHE_MANIFEST} (the tokens changed)")
     return problems

@@ -29,24 +29,14 @@ from typing import Any
 import numpy as np
 
 from goinav_data.episodes import EpisodeSpec, episode_specs
-from goinav_data.mcap_io import FORMAT_VERSION, EpisodeData, display_prior, encode_episode, sha256_bytes
+from goinav_data.manifest import STATE_FILE, generator_version, git_commit, write_manifest_and_card
+from goinav_data.mcap_io import FORMAT_VERSION, EpisodeData, display_prior, encode_episode
 from goinav_data.recipe import FormatSpec, Recipe
-
-STATE_FILE = ".goinav-generate.json"
-"""Written when a generation starts; ``--resume`` refuses a directory made from another recipe."""
+from goinav_sim.files import sha256_bytes, write_atomic
 
 
 class GenerateError(RuntimeError):
     """A generation that cannot start or continue (the message is one line for the user)."""
-
-
-def generator_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return f"goinav {version('goinav')}"
-    except Exception:  # not installed (a source checkout on sys.path)
-        return "goinav (unknown version)"
 
 
 # ------------------------------------------------------------------------------------- the task
@@ -182,17 +172,6 @@ def assemble_episode(
     )
 
 
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same directory and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def run_episode_task(spec: dict, root: str, fmt: dict) -> dict:
     """The unit of work: simulate, encode and atomically write one episode; returns a small summary.
 
@@ -287,8 +266,6 @@ def _check_state(root: Path, recipe: Recipe, resume: bool, n_missing: Callable[[
     The simulator's code decides an episode's bytes, so each invocation's git commit is kept and the
     manifest lists them (``generation_runs``): a dataset whose runs differ was made by mixed code.
     """
-    from goinav_data.manifest import git_commit
-
     state = root / STATE_FILE
     runs: list = []
     if root.exists() and any(root.iterdir()):
@@ -362,8 +339,6 @@ def generate(
     )
     dataset_sha = ""
     if not missing_episodes(root, specs):
-        from goinav_data.manifest import write_manifest_and_card
-
         dataset_sha = write_manifest_and_card(root, recipe, specs)
     return GenerateResult(root, len(specs), len(todo), time.perf_counter() - t0, dataset_sha)
 

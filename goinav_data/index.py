@@ -17,10 +17,11 @@ from pathlib import Path
 import polars as pl
 
 from goinav_data.episodes import EpisodeSpec, ViewSpec, mix_rows, view_specs
-from goinav_data.mcap_io import EpisodeScan, scan_episode, sha256_bytes
+from goinav_data.mcap_io import EpisodeScan, scan_episode
 from goinav_data.recipe import Recipe
 from goinav_data.suite import BOX_STRUCT, _box, scene_columns, write_parquet_atomic
 from goinav_sim.condition import Condition
+from goinav_sim.files import sha256_bytes
 
 INDEX_FILES = {
     "episodes": "episodes.parquet",

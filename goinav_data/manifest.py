@@ -20,25 +20,30 @@ import polars as pl
 from goinav_data.episodes import EpisodeSpec
 from goinav_data.mcap_io import FORMAT_VERSION
 from goinav_data.recipe import Recipe
+from goinav_sim.files import sha256_file, write_atomic
 
 MANIFEST = "dataset.json"
 CARD = "README.md"
 SUITE = "suite.parquet"
+STATE_FILE = ".goinav-generate.json"
+"""Written by ``goinav generate`` when it starts; ``--resume`` refuses a directory made from another
+recipe, and the manifest lists the invocations it records (``generation_runs``)."""
 PAPER_UNIQUE_TRANSITIONS = 11048  # paper Table 8 / docs/facts.md
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def dataset_sha256(files: list[tuple[str, str]]) -> str:
     """The dataset identity from (relative path, sha256) pairs (see the module docstring)."""
     text = "".join(f"{p}\t{s}\n" for p, s in sorted(files))
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def generator_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return f"goinav {version('goinav')}"
+    except Exception:  # not installed (a source checkout on sys.path)
+        return "goinav (unknown version)"
 
 
 def git_commit() -> str | None:
@@ -111,13 +116,12 @@ def list_files(root: Path) -> list[dict[str, Any]]:
         if rel in (MANIFEST, CARD) or any(part.startswith(".") for part in Path(rel).parts):
             continue
         if p.is_file():
-            out.append({"path": rel, "sha256": file_sha256(p), "bytes": p.stat().st_size})
+            out.append({"path": rel, "sha256": sha256_file(p), "bytes": p.stat().st_size})
     return out
 
 
 def write_manifest_and_card(root: str | Path, recipe: Recipe, specs: list[EpisodeSpec]) -> str:
     """Build the indexes and the suite, then write dataset.json and README.md; returns dataset_sha256."""
-    from goinav_data.generate import generator_version, write_atomic
     from goinav_data.index import INDEX_FILES, build_indexes, write_indexes
     from goinav_data.suite import write_suite
 
@@ -155,8 +159,6 @@ def write_manifest_and_card(root: str | Path, recipe: Recipe, specs: list[Episod
 
 def _runs(root: Path) -> list:
     """The invocations recorded by ``goinav generate`` (commit and missing episodes of each)."""
-    from goinav_data.generate import STATE_FILE
-
     try:
         return list(json.loads((root / STATE_FILE).read_text()).get("runs", []))
     except (OSError, json.JSONDecodeError, AttributeError):

@@ -14,7 +14,6 @@ docs/facts.md, section "MCAP from Python".
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import struct
@@ -653,7 +652,3 @@ def read_episode(path: str | Path) -> EpisodeData:
         local_priors=local,
         static_prior=decode_points(static.data).copy(),
     )
-
-
-def sha256_bytes(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()

@@ -17,7 +17,6 @@ of the written file depend on nothing but the recipe and the simulator version.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +24,7 @@ import polars as pl
 
 from goinav_data.recipe import Recipe
 from goinav_sim.condition import Condition, aligned_variants
+from goinav_sim.files import atomic_path
 
 BOX_STRUCT = pl.Struct(
     {
@@ -138,11 +138,9 @@ def build_suite(recipe: Recipe) -> pl.DataFrame:
 def write_parquet_atomic(df: pl.DataFrame, path: str | Path) -> Path:
     """Write ``df`` to ``path`` through a temporary file and a rename (a kill leaves no half file)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    # Fixed compression and no statistics that depend on anything but the data keep the bytes stable.
-    df.write_parquet(tmp, compression="zstd", compression_level=3, statistics=True)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        # Fixed compression and no statistics that depend on anything but the data keep the bytes stable.
+        df.write_parquet(tmp, compression="zstd", compression_level=3, statistics=True)
     return path
 
 

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from goinav_data.index import INDEX_FILES
-from goinav_data.manifest import CARD, MANIFEST, SUITE, dataset_sha256, file_sha256
+from goinav_data.manifest import CARD, MANIFEST, SUITE, dataset_sha256
 from goinav_data.mcap_io import (
     BLOCK_NS,
     FORMAT_VERSION,
@@ -30,6 +30,7 @@ from goinav_data.mcap_io import (
     EpisodeFormatError,
     scan_episode,
 )
+from goinav_sim.files import sha256_file
 
 PER_FRAME_TOPICS = (TOPIC_RGB, TOPIC_POSE)
 
@@ -123,7 +124,7 @@ def check_manifest(root: Path, problems: list[str]) -> dict | None:
                 f"{rel}: {size} bytes, the manifest says {entry.get('bytes')} (truncated or replaced)"
             )
             continue
-        sha = file_sha256(full)
+        sha = sha256_file(full)
         if sha != entry.get("sha256"):
             problems.append(f"{rel}: sha256 {sha[:12]}... differs from the manifest's (the content changed)")
         pairs.append((rel, entry.get("sha256")))

@@ -57,7 +57,7 @@ class Curtain:
     ) -> None:
         import sapien
 
-        from goinav_sim.scene import textured_box_shape
+        from goinav_sim.meshes import textured_box_shape
 
         p = params or CurtainParams()
         self.params = p

@@ -44,6 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from goinav_sim import constants as C
+from goinav_sim.meshes import TEXTURE_TILE_M, textured_box_shape
 
 # ---- frames ---------------------------------------------------------------------------------------
 
@@ -133,8 +134,6 @@ def get_renderer():
 
 # ---- textures and meshes --------------------------------------------------------------------------
 
-TEXTURE_TILE_M = 0.5
-"""Metres covered by one texture tile (bricks and floor)."""
 BRICK_SIZE_M = (0.25, 0.0625)  # (length, course height): 2 bricks x 8 courses per tile
 _TEXTURE_SEED = 20240613
 
@@ -185,57 +184,6 @@ def floor_texture(size: int = 256) -> np.ndarray:
     rgb = np.where(grout[..., None], 0.3, rgb)
     rgba = np.concatenate([np.clip(rgb, 0, 1), np.ones((size, size, 1))], axis=-1)
     return np.round(rgba * 255).astype(np.uint8)
-
-
-def box_mesh(half_size, uv_origin=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Vertices, triangles, normals and UVs of an axis-aligned box in SAPIEN axes, centred at 0.
-
-    UVs are world metres over :data:`TEXTURE_TILE_M` measured from ``-uv_origin`` (the box's position in
-    the texture's world frame), so adjacent boxes (curtain slats) continue the pattern. Side faces use
-    (horizontal, vertical) as (u, v); top and bottom use (x, y).
-    """
-    hx, hy, hz = (float(h) for h in half_size)
-    ox, oy, oz = (float(o) for o in uv_origin)
-    # (normal axis, sign, a-axis, b-axis) with a x b = sign * normal, so (0,1,2),(0,2,3) is CCW outside.
-    faces = [(0, 1, 1, 2), (0, -1, 2, 1), (1, 1, 2, 0), (1, -1, 0, 2), (2, 1, 0, 1), (2, -1, 1, 0)]
-    half = np.array([hx, hy, hz])
-    origin = np.array([ox, oy, oz])
-    verts, norms, uvs, tris = [], [], [], []
-    for n, (axis, sign, a, b) in enumerate(faces):
-        corners = []
-        for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
-            p = np.zeros(3)
-            p[axis] = sign * half[axis]
-            p[a] = sa * half[a]
-            p[b] = sb * half[b]
-            corners.append(p)
-        corners = np.array(corners)
-        normal = np.zeros(3)
-        normal[axis] = sign
-        world = corners + origin
-        if axis == 2:  # top/bottom: (x, y)
-            uv = world[:, [0, 1]]
-        else:  # sides: horizontal axis then z (up)
-            horizontal = 1 if axis == 0 else 0
-            uv = np.stack([world[:, horizontal], world[:, 2]], axis=1)
-        verts.append(corners)
-        norms.append(np.repeat(normal[None], 4, axis=0))
-        uvs.append(uv / TEXTURE_TILE_M)
-        tris.append(np.array([[0, 1, 2], [0, 2, 3]]) + 4 * n)
-    return (
-        np.concatenate(verts).astype(np.float32),
-        np.concatenate(tris).astype(np.uint32),
-        np.concatenate(norms).astype(np.float32),
-        np.concatenate(uvs).astype(np.float32),
-    )
-
-
-def textured_box_shape(half_size, material, uv_origin=(0.0, 0.0, 0.0)):
-    """A RenderShapeTriangleMesh box (SAPIEN axes) whose texture is laid out in world metres."""
-    import sapien
-
-    v, t, n, uv = box_mesh(half_size, uv_origin)
-    return sapien.render.RenderShapeTriangleMesh(v, t, n, uv, material)
 
 
 class Materials:

@@ -91,9 +91,9 @@ def make_synthetic_dataset(root: str | Path, recipe: Recipe | None = None) -> Pa
     from dataclasses import asdict
 
     from goinav_data.episodes import episode_specs
-    from goinav_data.generate import write_atomic
     from goinav_data.manifest import write_manifest_and_card
     from goinav_data.mcap_io import encode_episode
+    from goinav_sim.files import write_atomic
 
     recipe = recipe or tiny_recipe()
     root = Path(root)

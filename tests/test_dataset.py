@@ -47,10 +47,10 @@ def loader_recipe_dict() -> dict:
 def make_loader_dataset(root: Path) -> Path:
     """A synthetic root for the loader tests (tests.data_factories.synthetic_episode, varied lengths)."""
     from goinav_data.episodes import episode_specs
-    from goinav_data.generate import write_atomic
     from goinav_data.manifest import write_manifest_and_card
     from goinav_data.mcap_io import encode_episode
     from goinav_data.recipe import parse_recipe
+    from goinav_sim.files import write_atomic
     from tests.data_factories import synthetic_episode
 
     recipe = parse_recipe(loader_recipe_dict(), origin="<loader-test>")

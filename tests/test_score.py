@@ -246,14 +246,16 @@ def test_constants_mirror_the_simulator():
 
 
 def test_import_is_pure():
-    # eval.score reads the condition vocabulary from goinav_sim's registry; scoring must still load
-    # neither SAPIEN, torch nor open3d, nor any goinav_sim module outside the registry's numpy-only
-    # closure (condition, registry, the entry packages and what their entries import).
+    # eval.score reads the condition vocabulary from goinav_sim's registry and hashes files with
+    # goinav_sim.files (stdlib only); scoring must still load neither SAPIEN, torch nor open3d, nor any
+    # goinav_sim module outside that numpy-only closure (condition, registry, the entry packages and
+    # what their entries import, files).
     code = (
         "import sys, eval.score, eval.geodesic\n"
         "eval.score.condition_order()\n"
         "bad = [m for m in ('torch', 'sapien', 'open3d', 'geomamba', 'goinav_data', 'scipy', 'matplotlib') if m in sys.modules]\n"
-        "light = ('goinav_sim', 'goinav_sim.condition', 'goinav_sim.registry', 'goinav_sim.constants', 'goinav_sim.layout')\n"
+        "light = ('goinav_sim', 'goinav_sim.condition', 'goinav_sim.registry', 'goinav_sim.constants', 'goinav_sim.layout',\n"
+        "         'goinav_sim.files')\n"
         "bad += [m for m in sys.modules if m.startswith('goinav_sim') and m not in light\n"
         "        and not m.startswith(('goinav_sim.inconsistencies', 'goinav_sim.noises'))]\n"
         "print(','.join(bad))\n"
