@@ -1,8 +1,9 @@
 """Model-core measurements: parameter counts (A.2.7, A.2.8), ViT latency, predictor rollout latency.
 
 ``python -m geomamba.benchmark [--preset paper] [--threads N] [--device cpu|cuda] [--skip-vit] [--train-step]``
-prints one JSON object. The rollout is the CEM inner loop (A.2.6): 256 candidates x horizon 8 from one
-encoded observation, with the KV cache and by recomputing the whole sequence at each step.
+prints one JSON object. The rollout is the CEM inner loop at the paper's protocol (A.2.6, ``eval.cem``'s
+``paper`` preset): 256 candidates x horizon 8 from one encoded observation, with the KV cache and by
+recomputing the whole sequence at each step, 5 iterations per action.
 """
 
 from __future__ import annotations
@@ -18,6 +19,9 @@ from geomamba.config import preset
 from geomamba.layers import count_parameters
 from geomamba.model import GeoMambaWM
 from geomamba.vit import DinoV2ViTS14
+
+# The paper's CEM protocol (A.2.6), as eval.cem's "paper" preset; geomamba may not import eval.
+CEM_CANDIDATES, CEM_HORIZON, CEM_ITERATIONS = 256, 8, 5
 
 
 def _sync(device: torch.device) -> None:
@@ -71,17 +75,17 @@ def measure(
         for b in (1, 8):
             x = torch.randn(b, 3, 224, 224, device=dev)
             out[f"vit_ms_per_image_batch{b}"] = _time(lambda x=x: vit_net(x), dev, repeats) / b
-    p = cfg.planning
     z0 = torch.randn(1, cfg.dim, device=dev)
-    acts = torch.randn(p.candidates, p.horizon, 2, device=dev) * 0.1
-    out["rollout_shape"] = [p.candidates, p.horizon]
+    acts = torch.randn(CEM_CANDIDATES, CEM_HORIZON, 2, device=dev) * 0.1
+    out["rollout_shape"] = [CEM_CANDIDATES, CEM_HORIZON]
     out["rollout_ms_cache"] = _time(lambda: model.rollout(z0, acts, use_cache=True), dev, repeats)
     out["rollout_ms_no_cache"] = _time(lambda: model.rollout(z0, acts, use_cache=False), dev, repeats)
     obs = torch.randn(1, 256, 384, device=dev)
     prior = torch.randn(1, cfg.geometry.points, 5, device=dev)
     out["encode_obs_ms_raw_prior"] = _time(lambda: model.encode_obs(obs, prior=prior), dev, repeats)
-    iters = p.iterations
-    out["cem_model_ms_per_action_estimate"] = iters * out["rollout_ms_cache"] + out["encode_obs_ms_raw_prior"]
+    out["cem_model_ms_per_action_estimate"] = (
+        CEM_ITERATIONS * out["rollout_ms_cache"] + out["encode_obs_ms_raw_prior"]
+    )
     if train_step:
         out.update(_train_step(cfg, dev, batch_size or cfg.train.batch_size, repeats))
     return out

@@ -284,6 +284,8 @@ def _config(dataset: Path, preset_name: str, overrides: list[str], ablation: str
 
 def _check_out_dir(out: Path, cfg, phases: list[dict], stage: str, resume: bool) -> bool:
     """Refuse an --out that holds another run or checkpoints without --resume; --stage 2 resumes."""
+    from geomamba.config import strip_retired
+
     if stage == "2" and len(phases) < 2:
         _fail(f"curriculum {cfg.train.curriculum} has one phase: there is no stage 2")
     ckpt_dir = out / "checkpoints"
@@ -294,7 +296,7 @@ def _check_out_dir(out: Path, cfg, phases: list[dict], stage: str, resume: bool)
             saved = json.loads(config_path.read_text())["config"]
         except (OSError, ValueError, KeyError):
             _fail(f"{config_path}: not a goinav training config")
-        if saved != json.loads(cfg.to_json()):
+        if strip_retired(saved) != json.loads(cfg.to_json()):
             _fail(
                 f"{out} holds a run with a different config; use the same --preset/--set/--ablation or a new --out"
             )

@@ -5,7 +5,8 @@ section), ``cpu`` (reduced for the 2-core machines) and ``tiny`` (unit tests). O
 ``apply_overrides(cfg, ["corrector.enabled=false", "fusion.kind=adaln"])``, parsed by the type of the
 field they replace. ``ABLATIONS`` maps each ablation row of the paper to the overrides that produce it.
 
-Field comments (``#:``) are the help text of ``--set`` keys; ``describe_fields()`` lists them.
+Field docstrings (the string under each field) are the help text of ``--set`` keys;
+``describe_fields()`` lists them (``goinav train --set help``).
 """
 
 from __future__ import annotations
@@ -27,65 +28,95 @@ VISION_TOKENS = 256  # 224 / 14 = 16 -> 16 x 16 patch tokens
 class VisionConfig:
     """Frozen DINOv2 ViT-S/14 (3.1, A.2.3)."""
 
-    image_size: int = 224  #: encoder input side; 256 x 256 renders are resized to it (A.2.3)
-    resize: str = "bicubic"  #: resize filter 256 -> 224: "bicubic" or "bilinear" (antialiased)
-    patch_pool: int = (
-        1  #: average-pool the 16 x 16 patch grid by this factor (1 = off, 2 -> 64, 4 -> 16 tokens)
-    )
-    weights: str | None = (
-        None  #: checkpoint (.pth official / .safetensors official or HF); None = offline default
-    )
+    image_size: int = 224
+    """Encoder input side; 256 x 256 renders are resized to it (A.2.3)."""
+    resize: str = "bicubic"
+    """Resize filter 256 -> 224: "bicubic" or "bilinear" (antialiased)."""
+    patch_pool: int = 1
+    """Average-pool the 16 x 16 patch grid by this factor (1 = off, 2 -> 64, 4 -> 16 tokens)."""
+    weights: str | None = None
+    """Checkpoint (.pth official / .safetensors official or HF); None = offline default."""
 
 
 @dataclass
 class GeometryConfig:
     """Point-cloud geometry encoder and its autoencoder (3.2, A.2.2, A.2.3, A.5.2, A.5.3, A.5.5)."""
 
-    points: int = C.PRIOR_QUERY_POINTS  #: points per prior query (1024, A.2.2)
-    features: int = len(C.PRIOR_COLUMNS)  #: x, y, z, walkable, deformable
-    tokens: int = 16  #: learned queries -> Z_g tokens (3.2)
-    layers: int = 2  #: transformer layers over the points (A.2.3)
-    heads: int = 4  #: attention heads (A.2.3)
+    points: int = C.PRIOR_QUERY_POINTS
+    """Points per prior query (1024, A.2.2)."""
+    features: int = len(C.PRIOR_COLUMNS)
+    """Columns per prior point: x, y, z, walkable, deformable."""
+    tokens: int = 16
+    """Learned queries -> Z_g tokens (3.2)."""
+    layers: int = 2
+    """Transformer layers over the points (A.2.3)."""
+    heads: int = 4
+    """Attention heads (A.2.3)."""
     mlp_ratio: int = 4
-    decoder_queries: int = 100  #: autoencoder reconstruction points (A.2.2)
-    decoder_layers: int = 2  #: decoder layers (self-attn, cross-attn, FFN each)
-    lambda_walk: float = 0.1  #: BCE(walkable) weight (A.2.3)
-    lambda_deform: float = 0.01  #: BCE(deformable) weight (A.2.3)
-    pretrain_epochs: int = 20  #: autoencoder epochs (A.2.3)
+    """Feed-forward width of the point transformer layers, as a multiple of the latent width."""
+    decoder_queries: int = 100
+    """Autoencoder reconstruction points (A.2.2)."""
+    decoder_layers: int = 2
+    """Decoder layers (self-attn, cross-attn, FFN each)."""
+    lambda_walk: float = 0.1
+    """BCE(walkable) weight (A.2.3)."""
+    lambda_deform: float = 0.01
+    """BCE(deformable) weight (A.2.3)."""
+    pretrain_epochs: int = 20
+    """Autoencoder epochs (A.2.3)."""
     pretrain_lr: float = 3e-4
+    """AdamW learning rate of the stage-0 autoencoder (A.2.3)."""
     pretrain_weight_decay: float = 1e-4
+    """AdamW weight decay of the stage-0 autoencoder (A.2.3)."""
     pretrain_batch: int = 64
-    pretrain_clouds: int = (
-        0  #: distinct local queries per stage-0 epoch; 0 = all (the paper), else a fixed subset
-    )
-    frozen: bool = True  #: False = jointly trained, randomly initialised encoder (A.5.2)
-    input: str = "local"  #: "local" (1 m query), "full_world" (full map, world frame), "full_agent" (full map, agent-centred) (A.5.3)
-    deformable_label: bool = True  #: False zeroes the deformability column (A.5.5)
-    weights: str | None = None  #: stage-0 encoder checkpoint (.safetensors)
+    """Point clouds per stage-0 update (the global batch; split across ranks)."""
+    pretrain_clouds: int = 0
+    """Distinct local queries per stage-0 epoch; 0 = all (the paper), else a fixed subset."""
+    frozen: bool = True
+    """False = jointly trained, randomly initialised encoder (A.5.2)."""
+    input: str = "local"
+    """Geometry input (A.5.3): "local" (the 1 m query), "full_world" (the full map, world frame) or
+    "full_agent" (the full map, agent-centred)."""
+    deformable_label: bool = True
+    """False zeroes the deformability column (A.5.5)."""
+    weights: str | None = None
+    """Stage-0 encoder checkpoint (.safetensors)."""
 
 
 @dataclass
 class CorrectorConfig:
     """SSM geometry corrector (3.3, A.2.1, Table 2)."""
 
-    enabled: bool = True  #: False = no SSM, i.e. DINO-WM + Geometry (Table 2 "No SSM")
-    observation_only: bool = False  #: True = SSM without geometry input (Table 2 "Observation-Only SSM")
+    enabled: bool = True
+    """False = no SSM, i.e. DINO-WM + Geometry (Table 2 "No SSM")."""
+    observation_only: bool = False
+    """True = SSM without geometry input (Table 2 "Observation-Only SSM")."""
     heads: int = 4
+    """Attention heads of the observation-to-geometry cross-attention (A.2.1)."""
     mlp_ratio: int = 4
+    """Feed-forward width of the cross-attention block, as a multiple of the latent width."""
     dropout: float = 0.1
-    alpha_init: float = 0.1  #: initial value of the learned observation gate alpha (A.2.1)
-    gamma: float = 0.05  #: fixed correction bound, not learned (A.2.1)
-    reset_state: bool = False  #: re-initialise the hidden state at every step (A.8 reset-state ablation)
+    """Dropout in the cross-attention block (A.2.1)."""
+    alpha_init: float = 0.1
+    """Initial value of the learned observation gate alpha (A.2.1)."""
+    gamma: float = 0.05
+    """Fixed correction bound, not learned (A.2.1)."""
+    reset_state: bool = False
+    """Re-initialise the hidden state at every step (A.8 reset-state ablation)."""
 
 
 @dataclass
 class FusionConfig:
     """Latent fusion of visual and corrected geometry tokens (3.4, A.2.3, A.5.1)."""
 
-    kind: str = "cross_attention"  #: "cross_attention" (ours), "adaln" or "concat" (Table 12)
+    kind: str = "cross_attention"
+    """Fusion operator: "cross_attention" (ours), "adaln" or "concat" (Table 12)."""
     heads: int = 4
+    """Attention heads of the fusion block (A.2.3)."""
     mlp_ratio: int = 4
+    """Feed-forward width of the fusion block, as a multiple of the latent width."""
     dropout: float = 0.1
+    """Dropout in the fusion block (A.2.3)."""
 
 
 @dataclass
@@ -93,28 +124,33 @@ class PredictorConfig:
     """Action-conditioned causal transformer predictor (3.1, A.2.3)."""
 
     layers: int = 4
+    """Causal transformer blocks (A.2.3)."""
     heads: int = 4
-    dim: int = 256  #: inner width; 384 -> 256 -> 384 (A.2.3)
+    """Attention heads per block (A.2.3)."""
+    dim: int = 256
+    """Inner width; 384 -> 256 -> 384 (A.2.3)."""
     mlp_ratio: int = 4
+    """Feed-forward width as a multiple of the inner width (A.2.3)."""
     dropout: float = 0.1
-    window: int = (
-        3  #: frames of context (4-frame clips = 3 transitions, A.2.3); older frames drop out of the KV cache
-    )
+    """Dropout in attention and feed-forward parts (A.2.3)."""
+    window: int = 3
+    """Frames of context (4-frame clips = 3 transitions, A.2.3); older frames drop out of the KV cache."""
 
 
 @dataclass
 class AuxConfig:
     """Hidden-state auxiliary head (3.5, A.2.3, A.6)."""
 
-    enabled: bool = True  #: False = "SSM, No Aux Head" (Tables 2, 20)
-    coupled: bool = (
-        False  #: True = the encoded aux gradient also updates fusion and SSM (A.6.1 "Coupled Aux Heads")
-    )
+    enabled: bool = True
+    """False = "SSM, No Aux Head" (Tables 2, 20)."""
+    coupled: bool = False
+    """True = the encoded aux gradient also updates fusion and SSM (A.6.1 "Coupled Aux Heads")."""
     hidden: int = 256
-    weight: float = 0.05  #: lambda_A on L_aux^pred (A.2.3)
-    coupled_weight: float = (
-        0.05  #: lambda_A1 on L_aux^enc into the fusion objective (A.6.1; value not given, = lambda_A)
-    )
+    """Hidden width of the auxiliary head's MLP."""
+    weight: float = 0.05
+    """lambda_A on L_aux^pred (A.2.3)."""
+    coupled_weight: float = 0.05
+    """lambda_A1 on L_aux^enc into the fusion objective (A.6.1; value not given, = lambda_A)."""
 
 
 @dataclass
@@ -122,14 +158,17 @@ class EMAConfig:
     """EMA target copies (3.4, A.2.3)."""
 
     fusion_rate: float = 0.999
+    """EMA decay of the target fusion module, per update (A.2.3)."""
     hidden_rate: float = 0.999
+    """EMA decay of the target SSM corrector, per update (A.2.3)."""
 
 
 @dataclass
 class TargetConfig:
     """World-model target (3.4, A.9)."""
 
-    corrected: bool = False  #: True = the EMA SSM corrects the target geometry (A.9 "Corrected Target")
+    corrected: bool = False
+    """True = the EMA SSM corrects the target geometry (A.9 "Corrected Target")."""
 
 
 @dataclass
@@ -140,62 +179,86 @@ class OdometryConfig:
     ``geomamba.drift.drift_offsets`` with these values; the model core only sees the resulting points.
     """
 
-    train_radius: float = 0.0  #: drift clip radius r in metres during training (0 = off; paper 0.1 and 0.4)
-    infer_radius: float = 0.0  #: drift clip radius r at inference (0 = off; paper 0.1 and 0.4)
-    sigma: float = 0.05  #: per-step Gaussian sd in metres (not given by the paper; our choice)
+    train_radius: float = 0.0
+    """Drift clip radius r in metres during training (0 = off; paper 0.1 and 0.4)."""
+    infer_radius: float = 0.0
+    """Drift clip radius r at inference (0 = off; paper 0.1 and 0.4)."""
+    sigma: float = 0.05
+    """Per-step Gaussian sd in metres (not given by the paper; our choice)."""
 
 
 @dataclass
 class TrainConfig:
     """Two-stage curriculum (5.1, A.2.4, A.2.5) and its ablations (A.10)."""
 
-    curriculum: str = (
-        "two_stage"  #: "two_stage" (ours), "aligned_only", "direct_variational", "ladder" (A.10)
-    )
-    clip_frames: int = 4  #: frames per clip = 3 transitions (A.2.3)
+    curriculum: str = "two_stage"
+    """Curriculum: "two_stage" (ours), "aligned_only", "direct_variational" or "ladder" (A.10)."""
+    clip_frames: int = 4
+    """Frames per clip = 3 transitions (A.2.3)."""
     batch_size: int = 64
+    """Clips per update (the global batch; split across ranks)."""
     stage1_epochs: int = 20
+    """Epochs of the aligned stage 1 (A.2.5)."""
     stage1_lr: float = 3e-4
+    """AdamW learning rate of stage 1 (A.2.5)."""
     stage2_epochs: int = 2
+    """Epochs of the variational stage 2 (A.2.5)."""
     stage2_lr: float = 3e-5
+    """AdamW learning rate of stage 2 (A.2.5)."""
     weight_decay: float = 1e-4
-    variational_fraction: float = 0.1  #: share of inconsistent clips in the stage-2 cycle (90/10)
-    ladder: tuple[tuple[int, float], ...] = (
-        (5, 0.0),
-        (5, 0.1),
-        (5, 0.2),
-        (5, 0.3),
-    )  #: (epochs, variational share) of the from-scratch ladder (A.10)
-    teacher: bool = True  #: frozen stage-1 teacher in stage 2 (5.1)
+    """AdamW weight decay of stages 1 and 2."""
+    variational_fraction: float = 0.1
+    """Share of inconsistent clips in the stage-2 cycle (90/10)."""
+    ladder: tuple[tuple[int, float], ...] = ((5, 0.0), (5, 0.1), (5, 0.2), (5, 0.3))
+    """(epochs, variational share) of each phase of the from-scratch ladder curriculum (A.10)."""
+    teacher: bool = True
+    """Frozen stage-1 teacher in stage 2 (5.1)."""
     lambda_e: float = 1.0
+    """Teacher-loss weight on the fused latent z_f (5.1)."""
     lambda_p: float = 1.0
+    """Teacher-loss weight on the predicted latent zhat (5.1)."""
     lambda_h: float = 0.1
-    grad_clip: float = 0.0  #: max gradient norm (0 = off, as in the paper)
-    bf16: bool = False  #: autocast to bfloat16
+    """Teacher-loss weight on the SSM hidden state H (5.1)."""
+    grad_clip: float = 0.0
+    """Max gradient norm (0 = off, as in the paper)."""
+    bf16: bool = False
+    """Autocast to bfloat16."""
     seed: int = 0
+    """Seed of initialisation, sampling and dropout (the run is a function of it)."""
 
 
 @dataclass
 class PlanningConfig:
-    """CEM planning protocol (3.6, A.2.6, A.2.7)."""
+    """How the world model serves planning (3.6, A.2.6). The CEM protocol itself (candidates, elites,
+    iterations, horizon, std) is ``eval.cem.CEMConfig``, chosen by ``goinav eval --planner-preset``."""
 
-    horizon: int = 8
-    candidates: int = 256
-    elites: int = 25
-    iterations: int = 5
-    init_std: float = 0.15
-    min_std: float = 0.01
+    RETIRED: typing.ClassVar[tuple[str, ...]] = (
+        "horizon",
+        "candidates",
+        "elites",
+        "iterations",
+        "init_std",
+        "min_std",
+    )
+    """CEM fields this section held until nothing read them (``eval.cem.CEMConfig`` is the planner's
+    config): a config.json written before their removal still loads, and they are dropped."""
+
     max_action: float = C.MAX_ACTION
-    goal_fusion: str = "online"  #: "online" fusion module (A.2.6) or its "ema" copy for z_goal
+    """Action bound a_max in metres (A.1.1): the predictor and corrector normalise actions by it."""
+    goal_fusion: str = "online"
+    """Fusion module that encodes the goal latent z_goal: "online" (A.2.6) or its "ema" copy."""
 
 
 @dataclass
 class GeoMambaConfig:
-    """The whole model and its training; ``dim`` is the latent width (384 = DINOv2-S; smaller only in tiny)."""
+    """The whole model and its training."""
 
     name: str = "paper"
-    model: str = "geomamba"  #: registered world model: "geomamba", "dino_wm" (RGB-only baseline, A.3.3), ...
+    """Preset the config started from ("paper", "cpu", "tiny"); recorded, not read by the model."""
+    model: str = "geomamba"
+    """Registered world model: "geomamba", "dino_wm" (the RGB-only baseline, A.3.3), ..."""
     dim: int = VISION_DIM
+    """Latent width (384 = DINOv2-S tokens; smaller only in the tiny preset)."""
     vision: VisionConfig = field(default_factory=VisionConfig)
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
     corrector: CorrectorConfig = field(default_factory=CorrectorConfig)
@@ -275,14 +338,31 @@ class GeoMambaConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> GeoMambaConfig:
-        """Rebuild a config from ``to_dict`` output; unknown keys raise (a config.json from a newer build)."""
+        """Rebuild a config from ``to_dict`` output; unknown keys raise (a config.json from a newer build),
+        retired ones (a section's ``RETIRED``, from an older build) are dropped."""
         return _from_dict(cls, data).validate()
+
+
+def strip_retired(data: dict, cls=None) -> dict:
+    """``data`` (a config dict, e.g. a run's config.json) without the keys its sections retired, so an
+    older run compares equal to the same config today."""
+    cls = GeoMambaConfig if cls is None else cls
+    hints = typing.get_type_hints(cls)
+    retired = set(getattr(cls, "RETIRED", ()))
+    out = {}
+    for key, value in data.items():
+        if key in retired:
+            continue
+        hint = hints.get(key)
+        nested = dataclasses.is_dataclass(hint) and isinstance(value, dict)
+        out[key] = strip_retired(value, hint) if nested else value
+    return out
 
 
 def _from_dict(cls, data: dict):
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(data) - names
+    unknown = set(data) - names - set(getattr(cls, "RETIRED", ()))
     if unknown:
         raise ValueError(f"unknown config keys for {cls.__name__}: {sorted(unknown)}")
     kwargs = {}
@@ -348,9 +428,6 @@ def tiny() -> GeoMambaConfig:
     cfg.train.stage1_epochs = 1
     cfg.train.stage2_epochs = 1
     cfg.train.ladder = ((1, 0.0), (1, 0.3))
-    cfg.planning.candidates = 16
-    cfg.planning.elites = 4
-    cfg.planning.iterations = 2
     return cfg.validate()
 
 
@@ -453,13 +530,28 @@ def apply_overrides(cfg: GeoMambaConfig, overrides: typing.Sequence[str]) -> Geo
     return cfg.validate()
 
 
-def describe_fields(cls=GeoMambaConfig, prefix: str = "") -> dict[str, str]:
-    """Dotted key -> help text, read from the ``#:`` comments of this module (for ``--set`` help)."""
+def field_docs(cls) -> dict[str, str]:
+    """Field name -> its attribute docstring (the string literal right under the field) in ``cls``."""
     import inspect
-    import re
+    import textwrap
 
-    src = inspect.getsource(cls)
-    docs = dict(re.findall(r"^\s+(\w+):[^=\n]+=.*?#:\s*(.+)$", src, flags=re.M))
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    docs = {}
+    for node, nxt in zip(body, body[1:], strict=False):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+            and isinstance(nxt.value.value, str)
+        ):
+            docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+def describe_fields(cls=GeoMambaConfig, prefix: str = "") -> dict[str, str]:
+    """Dotted key -> help text of every field, from the fields' docstrings (for ``--set`` help)."""
+    docs = field_docs(cls)
     out: dict[str, str] = {}
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):

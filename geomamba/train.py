@@ -24,7 +24,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-from geomamba.config import GeoMambaConfig
+from geomamba.config import GeoMambaConfig, strip_retired
 from geomamba.pointenc import LATENT_USE_FLOOR, PointAutoencoder, latent_probe
 from geomamba.world_model import build_model
 from goinav_sim.files import atomic_path
@@ -313,7 +313,7 @@ def _start_run_dir(cfg: GeoMambaConfig, out: Path, resume: bool, run_info: dict 
     config_path = out / "config.json"
     if resume and config_path.exists():
         saved = json.loads(config_path.read_text())
-        if saved["config"] != json.loads(cfg.to_json()):
+        if strip_retired(saved["config"]) != json.loads(cfg.to_json()):
             raise ValueError(
                 f"{config_path}: the run was started with a different config; resume with the same one"
             )

@@ -1,0 +1,106 @@
+"""geomamba.config: every field documented (the ``--set`` help), and old run configs still load after
+PlanningConfig's unread CEM fields were retired (eval.cem.CEMConfig is the planner's config)."""
+
+import dataclasses
+import json
+
+import pytest
+from safetensors import safe_open
+from safetensors.torch import save_file
+from test_train import cfg_small, points, source
+
+from eval import cem
+from geomamba import benchmark
+from geomamba.config import GeoMambaConfig, PlanningConfig, describe_fields, field_docs, preset, strip_retired
+from geomamba.train import load_model, train
+
+RETIRED_VALUES = {
+    "horizon": 8,
+    "candidates": 16,
+    "elites": 4,
+    "iterations": 2,
+    "init_std": 0.15,
+    "min_std": 0.01,
+}
+
+
+def _leaf_keys(cfg, prefix=""):
+    """Dotted keys of every non-section field, walked from the dataclass values themselves."""
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            yield from _leaf_keys(value, f"{prefix}{f.name}.")
+        else:
+            yield prefix + f.name
+
+
+def test_every_field_of_every_config_has_help():
+    help_ = describe_fields()
+    assert list(help_) == list(_leaf_keys(GeoMambaConfig()))  # every field of every section, once
+    assert [k for k, v in help_.items() if not v.strip()] == []
+    # The planner's config (eval.cem): its fields are documented the same way.
+    docs = field_docs(cem.CEMConfig)
+    assert [f.name for f in dataclasses.fields(cem.CEMConfig) if not docs.get(f.name)] == []
+
+
+def test_help_survives_wrapped_values():
+    # The formatter once wrapped long `#:` comments into parentheses and 8 fields lost their help.
+    help_ = describe_fields()
+    assert "patch grid" in help_["vision.patch_pool"]
+    assert "two_stage" in help_["train.curriculum"]
+    assert "from-scratch ladder" in help_["train.ladder"]
+
+
+def test_planning_holds_no_cem_protocol():
+    names = {f.name for f in dataclasses.fields(PlanningConfig)}
+    assert names == {"max_action", "goal_fusion"}
+    assert not names & set(PlanningConfig.RETIRED)
+    # The model-core benchmark times the paper's CEM protocol, which lives in eval.cem.
+    paper = cem.PRESETS["paper"]
+    assert (benchmark.CEM_CANDIDATES, benchmark.CEM_HORIZON, benchmark.CEM_ITERATIONS) == (
+        paper.num_candidates,
+        paper.horizon,
+        paper.iterations,
+    )
+
+
+def _old_config_dict(cfg: GeoMambaConfig) -> dict:
+    """``cfg`` as a config.json written before the retirement (planning carried the CEM fields)."""
+    d = json.loads(cfg.to_json())
+    d["planning"] = {**RETIRED_VALUES, **d["planning"]}
+    return d
+
+
+def test_old_config_json_loads_and_compares_equal():
+    cfg = preset("tiny")
+    old = _old_config_dict(cfg)
+    assert GeoMambaConfig.from_dict(old) == cfg
+    assert strip_retired(old) == json.loads(cfg.to_json())
+    bad = json.loads(cfg.to_json())
+    bad["planning"]["typo"] = 1  # a key no build ever had is still refused
+    with pytest.raises(ValueError, match="unknown config keys"):
+        GeoMambaConfig.from_dict(bad)
+
+
+def test_run_started_before_the_retirement_resumes_and_loads(tmp_path):
+    cfg = cfg_small()
+    src = source(cfg)
+    run = tmp_path / "run"
+    first = train(
+        cfg, run, src, val_batches=src, point_batches=points(cfg), stop_after_steps=2, log=lambda s: None
+    )
+    assert first["stopped"]
+    saved = json.loads((run / "config.json").read_text())
+    saved["config"] = _old_config_dict(cfg)
+    (run / "config.json").write_text(json.dumps(saved))
+    done = train(cfg, run, src, val_batches=src, point_batches=points(cfg), resume=True, log=lambda s: None)
+    assert not done["stopped"]
+    # A checkpoint's own config (its metadata) written by an older build loads too.
+    ckpt = run / "checkpoints" / "variational_last.safetensors"
+    with safe_open(str(ckpt), framework="pt") as f:
+        meta, tensors = f.metadata(), {k: f.get_tensor(k) for k in f.keys()}
+    assert "planning" in json.loads(meta["config"])
+    meta["config"] = json.dumps(_old_config_dict(cfg))
+    old_ckpt = tmp_path / "old.safetensors"
+    save_file(tensors, str(old_ckpt), metadata=meta)
+    assert load_model(old_ckpt).cfg == cfg
