@@ -119,8 +119,6 @@ def build_feature_cache(
     unless ``force``; a stale one is replaced. Written into a temporary sibling directory and renamed,
     so a kill never leaves a half cache under the final name. ``progress(done_frames, total_frames)``.
     """
-    from goinav_sim.corruptions import apply_corruption_batch
-
     if dtype not in DTYPES:
         raise FeatureCacheError(f"dtype must be one of {DTYPES}, got {dtype!r}")
     if batch_size < 1:
@@ -133,21 +131,80 @@ def build_feature_cache(
         raise FeatureCacheError(f"{root}: no views to encode")
     streams, view_stream = frame_streams(tables, view_ids)
     out_dir = cache_root_of(root, cache_root) / cache_key(enc)
-    if out_dir.exists() and not force:
-        try:
-            fc = open_feature_cache(root, enc, cache_root=cache_root)
-            if fc.manifest["dtype"] == dtype and set(view_ids) <= set(fc.manifest["views"]):
-                return out_dir
-        except FeatureCacheError:
-            pass  # stale or broken: rebuild below
+    if out_dir.exists() and not force and _up_to_date(root, enc, cache_root, dtype, view_ids):
+        return out_dir
     weight_sha = enc.weight_sha256()
     frames = [tables.episode(s["episode_id"]).n_frames for s in streams]
     total = int(sum(frames))
-
     # Probe one frame for the token shape before sizing the shards.
     probe = encode_batch(enc, tables.read_rgb(streams[0]["episode_id"], 0, 1))
-    n_tok, dim = int(probe.shape[1]), int(probe.shape[2])
-    row_bytes = n_tok * dim * np.dtype(dtype).itemsize
+    token_shape = (int(probe.shape[1]), int(probe.shape[2]))
+    shards, placed = _place_streams(streams, frames, token_shape, dtype)
+
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        arrays = [
+            np.lib.format.open_memmap(
+                tmp / f"shard-{i:05d}.npy", mode="w+", dtype=dtype, shape=(rows, *token_shape)
+            )
+            for i, rows in enumerate(shards)
+        ]
+        _encode_streams(enc, tables, streams, frames, placed, arrays, batch_size, token_shape, progress)
+        for a in arrays:
+            a.flush()
+        arrays.clear()  # drop the maps before hashing and renaming
+        manifest = _cache_manifest(
+            enc, weight_sha, tables, dtype, token_shape, tmp, shards, placed, view_stream
+        )
+        manifest["created_with"] = {"batch_size": batch_size, "n_views": len(view_ids), "frames": total}
+        (tmp / CACHE_MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+        tables.close()
+        _swap_in(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out_dir
+
+
+def _cache_manifest(enc, weight_sha, tables, dtype, token_shape, tmp, shards, placed, view_stream) -> dict:
+    """``cache.json`` of the shards written in ``tmp``, with its ``content_sha256`` (docs/data.md,
+    section "Feature cache")."""
+    manifest: dict[str, Any] = {
+        "cache_format_version": CACHE_FORMAT_VERSION,
+        "encoder_id": enc.encoder_id,
+        "weight_sha256": weight_sha,
+        "dataset_sha256": tables.dataset_sha256,
+        "dtype": dtype,
+        "token_shape": list(token_shape),
+        "shards": [
+            {"file": f"shard-{i:05d}.npy", "rows": rows, "sha256": sha256_file(tmp / f"shard-{i:05d}.npy")}
+            for i, rows in enumerate(shards)
+        ],
+        "streams": placed,
+        "views": view_stream,
+    }
+    manifest["content_sha256"] = _content_sha256(manifest)
+    return manifest
+
+
+def _up_to_date(root: Path, enc: Any, cache_root, dtype: str, view_ids: list[str]) -> bool:
+    """Whether the existing cache is current (dataset, weights, format) and holds ``view_ids`` in ``dtype``."""
+    try:
+        fc = open_feature_cache(root, enc, cache_root=cache_root)
+    except FeatureCacheError:
+        return False  # stale or broken: the caller rebuilds it
+    return fc.manifest["dtype"] == dtype and set(view_ids) <= set(fc.manifest["views"])
+
+
+def _place_streams(
+    streams: list[dict], frames: list[int], token_shape: tuple[int, int], dtype: str
+) -> tuple[list[int], list[dict]]:
+    """Rows per shard, and each stream's placement: its frames are contiguous rows of one shard (so a
+    clip is one slice), shards filled in stream order up to :data:`SHARD_BYTES`."""
+    row_bytes = token_shape[0] * token_shape[1] * np.dtype(dtype).itemsize
     max_rows = max(1, SHARD_BYTES // row_bytes)
     shards: list[int] = []  # rows per shard
     placed = []
@@ -157,89 +214,73 @@ def build_feature_cache(
         placed.append({"episode_id": s["episode_id"], "corruption": s["corruption"],
                        "shard": len(shards) - 1, "row": shards[-1], "frames": n})  # fmt: skip
         shards[-1] += n
+    return shards, placed
 
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    try:
-        arrays = [
-            np.lib.format.open_memmap(
-                tmp / f"shard-{i:05d}.npy", mode="w+", dtype=dtype, shape=(rows, n_tok, dim)
-            )
-            for i, rows in enumerate(shards)
-        ]
-        # Batches of up to batch_size frames, each slice staying inside one stream, in stream order.
-        done = 0
-        pending: list[tuple[int, int, np.ndarray]] = []  # (stream, first frame, frames)
-        pending_n = 0
 
-        def flush() -> None:
-            nonlocal pending, pending_n, done
-            if not pending:
-                return
-            tok = encode_batch(enc, np.concatenate([p[2] for p in pending]))
-            if tok.shape[1:] != (n_tok, dim):
-                raise FeatureCacheError(f"{enc.encoder_id}: token shape changed to {tok.shape[1:]}")
-            at = 0
-            for si, k, fr in pending:
-                p = placed[si]
-                arrays[p["shard"]][p["row"] + k : p["row"] + k + len(fr)] = tok[at : at + len(fr)]
-                at += len(fr)
-            done += pending_n
-            pending, pending_n = [], 0
-            if progress is not None:
-                progress(done, total)
+def _encode_streams(
+    enc: Any,
+    tables: DatasetTables,
+    streams: list[dict],
+    frames: list[int],
+    placed: list[dict],
+    arrays: list[np.ndarray],
+    batch_size: int,
+    token_shape: tuple[int, int],
+    progress: Callable[[int, int], None] | None,
+) -> None:
+    """Encode every stream's (corrupted) frames into its rows of ``arrays``: batches of up to
+    ``batch_size`` frames, each slice staying inside one stream, in stream order."""
+    from goinav_sim.corruptions import apply_corruption_batch
 
-        for si, s in enumerate(streams):
-            n = frames[si]
-            k = 0
-            while k < n:
-                take = min(n - k, batch_size - pending_n)
-                rgb = tables.read_rgb(s["episode_id"], k, take)
-                rgb = apply_corruption_batch(rgb, s["_params"], first_frame_index=k)
-                pending.append((si, k, rgb))
-                pending_n += take
-                k += take
-                if pending_n >= batch_size:
-                    flush()
-        flush()
-        for a in arrays:
-            a.flush()
-        arrays.clear()  # drop the maps before hashing and renaming
-        manifest: dict[str, Any] = {
-            "cache_format_version": CACHE_FORMAT_VERSION,
-            "encoder_id": enc.encoder_id,
-            "weight_sha256": weight_sha,
-            "dataset_sha256": tables.dataset_sha256,
-            "dtype": dtype,
-            "token_shape": [n_tok, dim],
-            "shards": [
-                {
-                    "file": f"shard-{i:05d}.npy",
-                    "rows": rows,
-                    "sha256": sha256_file(tmp / f"shard-{i:05d}.npy"),
-                }
-                for i, rows in enumerate(shards)
-            ],
-            "streams": placed,
-            "views": view_stream,
-        }
-        manifest["content_sha256"] = _content_sha256(manifest)
-        manifest["created_with"] = {"batch_size": batch_size, "n_views": len(view_ids), "frames": total}
-        (tmp / CACHE_MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
-        tables.close()
-        if out_dir.exists():
-            old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}"
-            os.replace(out_dir, old)
-            os.replace(tmp, out_dir)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return out_dir
+    total = int(sum(frames))
+    done = 0
+    pending: list[tuple[int, int, np.ndarray]] = []  # (stream, first frame, frames)
+    pending_n = 0
+
+    def flush() -> None:
+        nonlocal pending, pending_n, done
+        if not pending:
+            return
+        tok = encode_batch(enc, np.concatenate([p[2] for p in pending]))
+        if tok.shape[1:] != token_shape:
+            raise FeatureCacheError(f"{enc.encoder_id}: token shape changed to {tok.shape[1:]}")
+        at = 0
+        for si, k, fr in pending:
+            p = placed[si]
+            arrays[p["shard"]][p["row"] + k : p["row"] + k + len(fr)] = tok[at : at + len(fr)]
+            at += len(fr)
+        done += pending_n
+        pending, pending_n = [], 0
+        if progress is not None:
+            progress(done, total)
+
+    for si, s in enumerate(streams):
+        n = frames[si]
+        k = 0
+        while k < n:
+            take = min(n - k, batch_size - pending_n)
+            rgb = tables.read_rgb(s["episode_id"], k, take)
+            rgb = apply_corruption_batch(rgb, s["_params"], first_frame_index=k)
+            pending.append((si, k, rgb))
+            pending_n += take
+            k += take
+            if pending_n >= batch_size:
+                flush()
+    flush()
+
+
+def _swap_in(tmp: Path, out_dir: Path) -> None:
+    """Put the finished directory ``tmp`` at ``out_dir`` by renames, replacing an older cache there.
+
+    A directory, so not :func:`goinav_sim.files.write_atomic`: the old cache is moved aside first
+    (``os.replace`` cannot replace a non-empty directory), then removed."""
+    if out_dir.exists():
+        old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}"
+        os.replace(out_dir, old)
+        os.replace(tmp, out_dir)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, out_dir)
 
 
 # ------------------------------------------------------------------------------------------ reading
