@@ -45,9 +45,7 @@ def test_no_reference_leaves_the_repository():
     bad = [
         f"{src.relative_to(ROOT)}: {m.group(0)}"
         for src in SOURCES
-        for m in re.finditer(
-            r"\b(?:CONTRACTS|FACTS|ARCHITECTURE)\.md\b|\.\./shared|\bshared/", src.read_text()
-        )
+        for m in re.finditer(r"\b(?:CONTRACTS|FACTS|ARCHITECTURE)\.md\b|\bshared[/]", src.read_text())
         if src.name != "test_docs.py"
     ]
     assert not bad, "\n".join(bad)
