@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Idempotent system setup for goinav on Debian 12 (run as root, or with sudo available).
 # SAPIEN needs a Vulkan device. Debian 12's Mesa 22.3 lavapipe lacks descriptorBindingPartiallyBound,
-# so on a machine without a GPU we install Mesa 25 from bookworm-backports (shared/FACTS.md).
+# so on a machine without a GPU we install Mesa 25 from bookworm-backports (docs/facts.md, section "Rendering with SAPIEN 3.0.3 without a GPU").
 set -euo pipefail
 SUDO=""
 if [[ $(id -u) -ne 0 ]]; then SUDO="sudo"; fi

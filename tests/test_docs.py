@@ -9,7 +9,7 @@ SOURCES = [
     p
     for d in ("goinav_sim", "goinav_data", "geomamba", "eval", "tests")
     for p in sorted((ROOT / d).rglob("*.py"))
-] + [ROOT / "goinav_cli.py", ROOT / "README.md", ROOT / "Makefile"]
+] + [ROOT / "goinav_cli.py", ROOT / "README.md", ROOT / "Makefile", *sorted((ROOT / "scripts").glob("*"))]
 # docs/<page>.md, optionally followed by: section "A" | sections "A", "B" | "A" (the short form).
 CITE = re.compile(r'docs/([a-z_]+\.md)(?:,\s+(?:sections?\s+)?((?:"[^"]+"(?:,\s*|\s+and\s+)?)+))?')
 
