@@ -108,7 +108,7 @@ class Curtain:
         for index, (hs, centre_world) in slat_shapes.items():
             entity = entities[index]
             body = sapien.render.RenderBodyComponent()
-            body.attach(textured_box_shape(hs, materials.brick, centre_world))
+            body.attach(textured_box_shape(hs, materials.brick, centre_world, materials.brick_tile))
             entity.add_component(body)
         for e in entities:
             scene.add_entity(e)

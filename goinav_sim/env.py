@@ -8,7 +8,8 @@ Success: within ``success_radius`` = 0.35 m of the goal after a block (``termina
 ``rgb``, ``prior`` (1024, 5), ``goal_rgb``; ``info`` ``position``, ``goal``, ``block``, ``collided``,
 ``clipped``, ``distance``. Same job, seed and actions give bit-identical observations.
 
-Registered as ``GoinavNav-v1`` on import (this module imports no sapien itself).
+Scene versions (docs/scene.md): ``scene_version=2`` (default) is goinav-v2's room, 1 goinav-v1's;
+registered as ``GoinavNav-v1`` and ``GoinavNav-v2`` on import (this module imports no sapien itself).
 The contract: docs/contracts.md, section "Simulator API"; reset, observations, privileged state and
 timings in detail: docs/simulator.md, section "The environment (GoinavEnv)".
 """
@@ -27,9 +28,11 @@ from gymnasium import spaces
 from goinav_sim import constants as C
 from goinav_sim.agent import Agent, ControllerConfig, run_block
 from goinav_sim.camera import CameraModel, EgoCamera, OverheadCamera
-from goinav_sim.scene import GoinavScene, RenderConfig, get_materials
+from goinav_sim.scene import LATEST_SCENE, GoinavScene, RenderConfig, check_scene_version, get_materials
 
-ENV_ID = "GoinavNav-v1"
+ENV_IDS = {1: "GoinavNav-v1", 2: "GoinavNav-v2"}
+"""Gymnasium ids by scene version (a new look of the room is a new id, never an in-place change)."""
+ENV_ID = ENV_IDS[LATEST_SCENE]
 
 _PRIOR_SLACK = 1e-3  # float32 rounding room on the query's |xyz| <= 1 m
 
@@ -44,7 +47,9 @@ class GoinavEnv(gym.Env):
         render_mode: str | None = None,
         render_config: RenderConfig | str = "default",
         controller: ControllerConfig | None = None,
+        scene_version: int = LATEST_SCENE,
     ) -> None:
+        self.scene_version = check_scene_version(scene_version)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
@@ -146,8 +151,8 @@ class GoinavEnv(gym.Env):
         self.close()
         self._seed = int(seed)
         self._job = job
-        self._gscene = GoinavScene(job, self.render_config)
-        mats = get_materials()
+        self._gscene = GoinavScene(job, self.render_config, self.scene_version)
+        mats = get_materials(self.scene_version)
         self._agent = Agent(self._gscene.scene, job["start_x"], job["start_z"], mats.agent, self.controller)
         self._camera = EgoCamera(self._gscene.scene, self.render_config.shader_dir, self.camera_model)
         self._overhead: dict[tuple[int, float], OverheadCamera] = {}
@@ -264,5 +269,6 @@ def _check_start_is_free(job: dict) -> None:
             )
 
 
-if ENV_ID not in gym.registry:
-    gym.register(id=ENV_ID, entry_point="goinav_sim.env:GoinavEnv")
+for _version, _id in ENV_IDS.items():
+    if _id not in gym.registry:
+        gym.register(id=_id, entry_point="goinav_sim.env:GoinavEnv", kwargs={"scene_version": _version})

@@ -1,27 +1,29 @@
 """Textured box meshes shared by the scene and the curtain (SAPIEN axes, UVs in world metres).
 
 :func:`box_mesh` gives an axis-aligned box's vertices, triangles, normals and UVs; the UVs are laid
-out in world metres over :data:`TEXTURE_TILE_M`, so adjacent boxes (the curtain's slats, barriers of
+out in world metres over the texture's tile, so adjacent boxes (the curtain's slats, barriers of
 any width) continue one texture pattern. :func:`textured_box_shape` wraps it as a SAPIEN render shape.
 Its own module so that ``goinav_sim.curtain`` and ``goinav_sim.scene`` both use it without importing
-each other (the textures and materials themselves stay in ``goinav_sim.scene``).
+each other (textures: ``goinav_sim.textures``; materials: ``goinav_sim.scene``).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-TEXTURE_TILE_M = 0.5
-"""Metres covered by one texture tile (bricks and floor)."""
+from goinav_sim.textures import TEXTURE_TILE_M
 
 
-def box_mesh(half_size, uv_origin=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def box_mesh(
+    half_size, uv_origin=(0.0, 0.0, 0.0), tile: float | tuple[float, float] = TEXTURE_TILE_M
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Vertices, triangles, normals and UVs of an axis-aligned box in SAPIEN axes, centred at 0.
 
-    UVs are world metres over :data:`TEXTURE_TILE_M` measured from ``-uv_origin`` (the box's position in
-    the texture's world frame), so adjacent boxes (curtain slats) continue the pattern. Side faces use
-    (horizontal, vertical) as (u, v); top and bottom use (x, y).
+    UVs are world metres over ``tile`` (the metres one texture covers, one value or (u, v)) measured
+    from ``-uv_origin`` (the box's position in the texture's world frame), so adjacent boxes (curtain
+    slats) continue the pattern. Side faces use (horizontal, vertical) as (u, v); top and bottom (x, y).
     """
+    tile_uv = np.broadcast_to(np.asarray(tile, dtype=np.float64), (2,))
     hx, hy, hz = (float(h) for h in half_size)
     ox, oy, oz = (float(o) for o in uv_origin)
     # (normal axis, sign, a-axis, b-axis) with a x b = sign * normal, so (0,1,2),(0,2,3) is CCW outside.
@@ -48,7 +50,7 @@ def box_mesh(half_size, uv_origin=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarr
             uv = np.stack([world[:, horizontal], world[:, 2]], axis=1)
         verts.append(corners)
         norms.append(np.repeat(normal[None], 4, axis=0))
-        uvs.append(uv / TEXTURE_TILE_M)
+        uvs.append(uv / tile_uv)
         tris.append(np.array([[0, 1, 2], [0, 2, 3]]) + 4 * n)
     return (
         np.concatenate(verts).astype(np.float32),
@@ -58,9 +60,9 @@ def box_mesh(half_size, uv_origin=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarr
     )
 
 
-def textured_box_shape(half_size, material, uv_origin=(0.0, 0.0, 0.0)):
+def textured_box_shape(half_size, material, uv_origin=(0.0, 0.0, 0.0), tile=TEXTURE_TILE_M):
     """A RenderShapeTriangleMesh box (SAPIEN axes) whose texture is laid out in world metres."""
     import sapien
 
-    v, t, n, uv = box_mesh(half_size, uv_origin)
+    v, t, n, uv = box_mesh(half_size, uv_origin, tile)
     return sapien.render.RenderShapeTriangleMesh(v, t, n, uv, material)

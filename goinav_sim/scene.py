@@ -44,7 +44,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from goinav_sim import constants as C
-from goinav_sim.meshes import TEXTURE_TILE_M, textured_box_shape
+from goinav_sim.meshes import textured_box_shape
+from goinav_sim.textures import TEXTURE_TILE_M
 
 # ---- frames ---------------------------------------------------------------------------------------
 
@@ -134,70 +135,58 @@ def get_renderer():
 
 # ---- textures and meshes --------------------------------------------------------------------------
 
-BRICK_SIZE_M = (0.25, 0.0625)  # (length, course height): 2 bricks x 8 courses per tile
-_TEXTURE_SEED = 20240613
+
+SCENE_VERSIONS = (1, 2)
+"""Looks of the room (``goinav_sim.textures``): 1 is goinav-v1's repeating tiles and flat walls, 2 the
+aperiodic floor, distinct walls and landmarks of goinav-v2 (docs/scene.md). Jobs, physics and the
+prior are the same in both; only the pixels differ."""
+LATEST_SCENE = 2
 
 
-@functools.lru_cache(maxsize=1)
-def brick_texture(size: int = 256) -> np.ndarray:
-    """A seamless brick tile, uint8 (size, size, 4) RGBA, deterministic (fixed seed).
-
-    Running bond: 2 bricks per course, 8 courses per 0.5 m tile, every other course shifted by half a
-    brick, 1 cm mortar joints. Each brick gets its own red-brown shade; fine noise adds grain.
-    """
-    rng = np.random.default_rng([_TEXTURE_SEED, 1])
-    y, x = np.mgrid[0:size, 0:size].astype(np.float64) / size  # tile coordinates in [0, 1)
-    courses = int(round(TEXTURE_TILE_M / BRICK_SIZE_M[1]))
-    per_course = int(round(TEXTURE_TILE_M / BRICK_SIZE_M[0]))
-    row = np.floor(y * courses).astype(int)
-    shifted = (x * per_course + 0.5 * (row % 2)) % per_course
-    col = np.floor(shifted).astype(int)
-    fy = y * courses - row
-    fx = shifted - col
-    joint = 0.01 / TEXTURE_TILE_M  # mortar half-width as a tile fraction
-    mortar = (
-        (fy < joint * courses)
-        | (fy > 1 - joint * courses)
-        | (fx < joint * per_course)
-        | (fx > 1 - joint * per_course)
-    )
-    shades = rng.uniform(0.75, 1.1, size=(courses, per_course))
-    base = np.array([0.62, 0.25, 0.18])
-    brick = base[None, None, :] * shades[row, col][..., None]
-    grain = rng.normal(0.0, 0.03, size=(size, size, 1))
-    rgb = np.where(mortar[..., None], np.array([0.78, 0.76, 0.72]), brick) + grain
-    rgba = np.concatenate([np.clip(rgb, 0, 1), np.ones((size, size, 1))], axis=-1)
-    return np.round(rgba * 255).astype(np.uint8)
+def check_scene_version(version) -> int:
+    if (
+        isinstance(version, bool)
+        or not isinstance(version, int | np.integer)
+        or version not in SCENE_VERSIONS
+    ):
+        raise ValueError(f"scene version must be one of {SCENE_VERSIONS}, got {version!r}")
+    return int(version)
 
 
-@functools.lru_cache(maxsize=1)
-def floor_texture(size: int = 256) -> np.ndarray:
-    """Grey floor tiles, 4 x 4 tiles of 0.125 m per texture tile with dark grout, two shades alternating."""
-    rng = np.random.default_rng([_TEXTURE_SEED, 2])
-    y, x = np.mgrid[0:size, 0:size].astype(np.float64) / size
-    n = 4
-    i, j = np.floor(x * n).astype(int), np.floor(y * n).astype(int)
-    fx, fy = x * n - i, y * n - j
-    grout = (fx < 0.03) | (fx > 0.97) | (fy < 0.03) | (fy > 0.97)
-    shade = np.where((i + j) % 2 == 0, 0.62, 0.52)
-    rgb = np.stack([shade, shade * 0.98, shade * 0.93], axis=-1) + rng.normal(0, 0.015, (size, size, 1))
-    rgb = np.where(grout[..., None], 0.3, rgb)
-    rgba = np.concatenate([np.clip(rgb, 0, 1), np.ones((size, size, 1))], axis=-1)
-    return np.round(rgba * 255).astype(np.uint8)
+def _texture(R, rgba: np.ndarray, mip: bool):
+    # Scene 2's room-sized textures are minified strongly on the far floor: mipmaps keep that stable
+    # under small camera moves instead of shimmering. Scene 1 keeps its single level (same pixels).
+    levels = int(np.log2(max(rgba.shape[:2]))) + 1 if mip else 1
+    return R.RenderTexture2D(rgba, "R8G8B8A8Unorm", mipmap_levels=levels, srgb=True)
 
 
 class Materials:
-    """Render materials shared by every scene of the process (textures upload once)."""
+    """Render materials of one scene version, shared by every scene of the process (textures upload
+    once). ``brick_tile`` and ``floor_tile`` are the metres one texture covers (``box_mesh``'s tile);
+    ``walls`` maps a wall's name to its material (scene 2) or is empty (scene 1: one flat colour)."""
 
-    def __init__(self) -> None:
+    def __init__(self, version: int = LATEST_SCENE) -> None:
         import sapien
 
+        from goinav_sim import textures as T
+
         R = sapien.render
+        self.version = check_scene_version(version)
+        big = self.version >= 2
         self.brick = R.RenderMaterial(base_color=[1, 1, 1, 1], roughness=0.9)
-        self.brick.base_color_texture = R.RenderTexture2D(brick_texture(), "R8G8B8A8Unorm", srgb=True)
+        brick = T.room_brick_texture() if big else T.brick_texture()
+        self.brick.base_color_texture = _texture(R, brick, big)
         self.floor = R.RenderMaterial(base_color=[1, 1, 1, 1], roughness=0.8)
-        self.floor.base_color_texture = R.RenderTexture2D(floor_texture(), "R8G8B8A8Unorm", srgb=True)
+        floor = T.room_floor_texture() if big else T.floor_texture()
+        self.floor.base_color_texture = _texture(R, floor, big)
+        self.brick_tile = self.floor_tile = T.ROOM_EXTENT_M if big else T.TEXTURE_TILE_M
         self.wall = R.RenderMaterial(base_color=[0.72, 0.78, 0.86, 1], roughness=0.9)
+        self.wall_cap = R.RenderMaterial(base_color=[0.80, 0.79, 0.76, 1], roughness=0.9)
+        self.walls = {}
+        for style in T.WALL_STYLES if big else ():
+            m = R.RenderMaterial(base_color=[1, 1, 1, 1], roughness=0.9)
+            m.base_color_texture = _texture(R, T.wall_texture(style.name), True)
+            self.walls[style.name] = m
         self.dynamic = R.RenderMaterial(base_color=[0.62, 0.2, 0.78, 1], roughness=0.6)
         self.goal = R.RenderMaterial(base_color=[0.1, 0.85, 0.2, 1], roughness=0.5)
         self.goal.emission = [0.05, 0.4, 0.1, 1]
@@ -206,10 +195,10 @@ class Materials:
         self.rail = R.RenderMaterial(base_color=[0.85, 0.45, 0.1, 1], roughness=0.5)
 
 
-@functools.lru_cache(maxsize=1)
-def get_materials() -> Materials:
+@functools.lru_cache(maxsize=len(SCENE_VERSIONS))
+def get_materials(version: int = LATEST_SCENE) -> Materials:
     get_renderer()
-    return Materials()
+    return Materials(check_scene_version(version))
 
 
 # ---- the scene ------------------------------------------------------------------------------------
@@ -236,11 +225,12 @@ def _entity(scene, name: str, pose, render_shapes=(), physx=None):
     return e
 
 
-def _static_box(scene, name, centre_sapien, half_size, material, physx_material, textured=True):
+def _static_box(scene, name, centre_sapien, half_size, material, physx_material, tile=None, textured=True):
+    """A static collider box; ``tile``: the metres its texture covers (``box_mesh``)."""
     import sapien
 
     shape = (
-        textured_box_shape(half_size, material, centre_sapien)
+        textured_box_shape(half_size, material, centre_sapien, TEXTURE_TILE_M if tile is None else tile)
         if textured
         else sapien.render.RenderShapeBox(half_size, material)
     )
@@ -256,14 +246,17 @@ class GoinavScene:
     added by their own modules (``goinav_sim.agent``, ``goinav_sim.camera``).
     """
 
-    def __init__(self, job: Mapping, render: RenderConfig | None = None) -> None:
+    def __init__(
+        self, job: Mapping, render: RenderConfig | None = None, scene_version: int = LATEST_SCENE
+    ) -> None:
         import sapien
 
         from goinav_sim.curtain import Curtain
 
         self.render_config = render or RenderConfig()
         get_renderer()  # keeps the Vulkan engine alive across scenes
-        mats = get_materials()
+        mats = get_materials(scene_version)
+        self.scene_version = mats.version
         self.scene = sapien.Scene([sapien.physx.PhysxCpuSystem(), sapien.render.RenderSystem()])
         self.scene.set_timestep(1.0 / C.SIM_HZ)
         self.scene.set_ambient_light([0.45, 0.45, 0.45])
@@ -297,7 +290,7 @@ class GoinavScene:
         import sapien
 
         h = C.ROOM_HALF + C.WALL_THICKNESS
-        floor = textured_box_shape([h, h, 0.005], mats.floor, [0.0, 0.0, -0.005])
+        floor = textured_box_shape([h, h, 0.005], mats.floor, [0.0, 0.0, -0.005], mats.floor_tile)
         _entity(self.scene, "floor", sapien.Pose([0, 0, -0.005]), [floor])
         ceiling = sapien.render.RenderShapeBox([h, h, 0.005], mats.ceiling)
         self.ceiling = _entity(self.scene, "ceiling", sapien.Pose([0, 0, C.WALL_HEIGHT + 0.005]), [ceiling])
@@ -308,10 +301,23 @@ class GoinavScene:
             "wall_+z": ([0, R + t / 2, H / 2], [R + t, t / 2, H / 2]),
             "wall_-z": ([0, -R - t / 2, H / 2], [R + t, t / 2, H / 2]),
         }
+        if not mats.walls:  # scene 1: flat plaster
+            self.walls = [
+                _static_box(self.scene, name, c, hs, mats.wall, self.wall_material, textured=False)
+                for name, (c, hs) in walls.items()
+            ]
+            return
+        from goinav_sim.textures import ROOM_EXTENT_M
+
         self.walls = [
-            _static_box(self.scene, name, c, hs, mats.wall, self.wall_material, textured=False)
+            _static_box(self.scene, name, c, hs, mats.walls[name], self.wall_material, (ROOM_EXTENT_M, H))
             for name, (c, hs) in walls.items()
         ]
+        # The wall texture's UVs are meant for the inner face; a plain cap hides what the top face
+        # would sample (only the overhead view sees wall tops, the ceiling covers them otherwise).
+        for name, (c, hs) in walls.items():
+            cap = sapien.render.RenderShapeBox([hs[0], hs[1], 0.0005], mats.wall_cap)
+            _entity(self.scene, f"{name}_cap", sapien.Pose([c[0], c[1], H + 0.0005]), [cap])
 
     def _build_box(self, i: int, box: Mapping, mats: Materials) -> None:
         import sapien
@@ -323,7 +329,9 @@ class GoinavScene:
         centre = [box["cx"], box["cz"], box["height"] / 2]
         if kind == "rigid":
             self.rigid_entities.append(
-                _static_box(self.scene, f"box{i}_rigid", centre, half, mats.brick, self.wall_material)
+                _static_box(
+                    self.scene, f"box{i}_rigid", centre, half, mats.brick, self.wall_material, mats.brick_tile
+                )
             )
         elif kind == "deformable":
             self.curtains.append(

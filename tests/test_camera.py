@@ -153,7 +153,8 @@ def test_agent_never_shows_in_its_own_camera(env):
 
 def test_frame_swap_and_box_mesh_are_consistent():
     from goinav_sim.meshes import box_mesh
-    from goinav_sim.scene import brick_texture, from_sapien, to_sapien
+    from goinav_sim.scene import from_sapien, to_sapien
+    from goinav_sim.textures import brick_texture
 
     p = np.array([[1.0, 2.0, 3.0], [-0.5, 0.72, 0.05]])
     assert np.array_equal(to_sapien(p), [[1.0, 3.0, 2.0], [-0.5, 0.05, 0.72]])
