@@ -1,6 +1,6 @@
 """Simulator throughput: actions per second of GoinavEnv and where the time goes (issue 2).
 
-Usage: ``.venv/bin/python bench/sim.py [--actions 300] [--settings default quality]``
+Usage: ``.venv/bin/python bench/sim.py [--actions 300] [--settings default quality] [--scenes 1 2]``
 
 For each render setting it runs ``--actions`` action blocks (24 PhysX frames, one egocentric render,
 the corruption and the prior query each) over a cycle of jobs (canonical, curtain, surprise static
@@ -13,6 +13,8 @@ env is warmed up first (every job kind rendered once; the first one pays SAPIEN'
 printed), then the actions are split into ``--rounds`` rounds that visit the settings in turn, so a
 change in the machine's load hits every setting alike; ``best`` is the best round's actions/s.
 
+Every setting is measured in each scene version of ``--scenes`` (docs/scene.md; default 1 and 2), and a
+last table gives scene 2 over scene 1 per setting (actions/s and CPU ms per action, same run).
 Settings (``goinav_sim.scene.RenderConfig`` presets): ``default`` is GoinavEnv's default (goinav's
 one-pass ``lit`` shader, no shadows); ``cheapest`` is SAPIEN's unlit one-pass ``trivial`` shader;
 ``minimal`` is SAPIEN's two-pass forward shader; ``quality`` is SAPIEN's deferred default shader with
@@ -41,11 +43,11 @@ BLOCKS_PER_EPISODE = 30
 KEYS = ("physics", "render", "prior", "corruption", "step")
 
 
-def _warm(setting: str, jobs: list[dict]):
-    """An env for ``setting`` that has rendered every job kind once (lavapipe compiles lazily)."""
+def _warm(setting: tuple[str, int], jobs: list[dict]):
+    """An env for (preset, scene version) that has rendered every job kind once (lavapipe compiles lazily)."""
     from goinav_sim.env import GoinavEnv
 
-    env = GoinavEnv(render_config=setting)
+    env = GoinavEnv(render_config=setting[0], scene_version=setting[1])
     t0 = time.perf_counter()
     for n, job in enumerate(jobs):
         env.reset(seed=n, options={"job": job})
@@ -74,7 +76,7 @@ def _round(env, jobs: list[dict], n_actions: int, rng: np.random.Generator, acc:
     acc["actions"] += done
 
 
-def bench(settings: list[str], n_actions: int, rounds: int) -> list[dict]:
+def bench(settings: list[tuple[str, int]], n_actions: int, rounds: int) -> list[dict]:
     """Measure every setting in ``rounds`` interleaved rounds (so load changes hit all alike)."""
     from goinav_sim.jobs import make_job
 
@@ -98,7 +100,8 @@ def bench(settings: list[str], n_actions: int, rounds: int) -> list[dict]:
         total = a["step"]
         rows.append(
             {
-                "setting": s,
+                "setting": s[0],
+                "scene": s[1],
                 "actions": a["actions"],
                 "actions_per_s": a["actions"] / total,
                 "best_round": max(per_round[s]),
@@ -126,23 +129,33 @@ def main() -> None:
         default=["default", "cheapest", "minimal", "quality"],
         help="RenderConfig presets",
     )
+    ap.add_argument("--scenes", nargs="+", type=int, default=[1, 2], help="scene versions (docs/scene.md)")
     args = ap.parse_args()
     print(
         f"cores: {os.cpu_count()}, LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS', '(unset)')}, "
         f"load average before: {os.getloadavg()[0]:.2f}"
     )
-    rows = bench(args.settings, args.actions, args.rounds)
+    rows = bench([(p, v) for p in args.settings for v in args.scenes], args.actions, args.rounds)
     print(
-        f"{'setting':<10}{'actions/s':>10}{'best':>7}{'render':>9}{'physics':>9}{'python':>9}"
+        f"{'setting':<10}{'scene':>6}{'actions/s':>10}{'best':>7}{'render':>9}{'physics':>9}{'python':>9}"
         f"{'(prior':>8}{'corrupt)':>10}{'cpu ms/a':>10}{'reset ms':>10}{'warm-up s':>11}"
     )
     for r in rows:
         print(
-            f"{r['setting']:<10}{r['actions_per_s']:>10.1f}{r['best_round']:>7.1f}{r['render']:>9.0%}{r['physics']:>9.0%}"
+            f"{r['setting']:<10}{r['scene']:>6}{r['actions_per_s']:>10.1f}{r['best_round']:>7.1f}{r['render']:>9.0%}{r['physics']:>9.0%}"
             f"{r['python']:>9.0%}{r['prior']:>8.0%}{r['corruption']:>10.0%}{r['cpu_ms']:>10.1f}{r['reset_ms']:>10.1f}"
             f"{r['warmup_s']:>11.1f}"
         )
     print(f"load average after: {os.getloadavg()[0]:.2f} (other processes share these cores)")
+    by = {(r["setting"], r["scene"]): r for r in rows}
+    if 1 in args.scenes and 2 in args.scenes:
+        print("scene 2 / scene 1 (same run): actions/s ratio, best-round ratio, CPU ms per action ratio")
+        for p in args.settings:
+            a, b = by[(p, 1)], by[(p, 2)]
+            print(
+                f"  {p:<10}{b['actions_per_s'] / a['actions_per_s']:>7.3f}{b['best_round'] / a['best_round']:>7.3f}"
+                f"{b['cpu_ms'] / a['cpu_ms']:>7.3f}"
+            )
     print(
         "default = GoinavEnv's default (goinav's one-pass lit shader); cheapest = SAPIEN's unlit trivial "
         "shader; minimal = SAPIEN's forward shader; quality = SAPIEN's deferred shader with shadows"

@@ -115,7 +115,10 @@ def info_cmd(
 
     c = d["counts"]
     con = Console()
-    con.print(f"[bold]{d['name']}[/] format {d['format_version']}, {d['generator']['version']}")
+    con.print(
+        f"[bold]{d['name']}[/] format {d['format_version']}, {d['generator']['version']}, "
+        f"scene version {d['scene_version']}"
+    )
     con.print(f"dataset_sha256 {d['dataset_sha256']}")
     con.print(
         f"{c.get('episodes')} episodes, {c.get('unique_transitions')} unique transitions "

@@ -63,6 +63,7 @@ class EpisodeSpec:
     seed: int
     max_blocks: int
     map_variants: tuple[str, ...]  # local-prior topics stored, the base (the job's own map) first
+    scene_version: int = 1  # the recipe's look of the room (goinav_sim.scene.SCENE_VERSIONS)
 
     @property
     def file(self) -> str:
@@ -133,6 +134,7 @@ def episode_specs(recipe: Recipe) -> list[EpisodeSpec]:
                         seed=derive_seed(recipe.seed, "episode", eid),
                         max_blocks=recipe.max_blocks_per_episode,
                         map_variants=variants,
+                        scene_version=recipe.scene_version,
                     )
                 )
     return out

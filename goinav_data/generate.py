@@ -42,17 +42,17 @@ class GenerateError(RuntimeError):
 # ------------------------------------------------------------------------------------- the task
 
 
-_ENV: Any = None
+_ENVS: dict[int, Any] = {}
 
 
-def _env() -> Any:
-    """One GoinavEnv per process: its renderer is expensive to start (docs/facts.md) and reusable."""
-    global _ENV
-    if _ENV is None:
+def _env(scene_version: int) -> Any:
+    """One GoinavEnv per process and scene version: its renderer is expensive to start (docs/facts.md)
+    and reusable."""
+    if scene_version not in _ENVS:
         from goinav_sim.env import GoinavEnv
 
-        _ENV = GoinavEnv()
-    return _ENV
+        _ENVS[scene_version] = GoinavEnv(scene_version=scene_version)
+    return _ENVS[scene_version]
 
 
 def simulate_episode(spec: EpisodeSpec) -> EpisodeData:
@@ -63,7 +63,7 @@ def simulate_episode(spec: EpisodeSpec) -> EpisodeData:
     job = make_job(spec.layout_id, spec.job_condition)
     if job["noise"] is not None:
         raise GenerateError(f"{spec.episode_id}: physical jobs must be noise-free")
-    env = _env()
+    env = _env(spec.scene_version)
     obs, info = env.reset(seed=spec.seed, options={"job": job})
     policy = make_policy(spec.policy, job, spec.seed)
     frames, priors, positions = [obs["rgb"]], [obs["prior"]], [info["position"]]
@@ -159,6 +159,8 @@ def assemble_episode(
         "prior_columns": ["x", "y", "z", "walkable", "deformable"],
         "static_prior": "display subsample (first point per 0.1 m voxel) of goinav_sim.prior.build_prior(maps[base_variant])",
     }
+    if spec.scene_version != 1:  # absent means scene 1, so goinav-v1 episodes keep their bytes
+        meta["scene_version"] = spec.scene_version
     return EpisodeData(
         meta=meta,
         rgb=np.stack(frames).astype(np.uint8),

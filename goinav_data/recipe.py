@@ -21,6 +21,7 @@ from typing import Any
 
 from goinav_sim import registry
 from goinav_sim.condition import Condition, aligned_variants, inconsistent_conditions
+from goinav_sim.scene import SCENE_VERSIONS
 
 RECIPE_SCHEMA = 1
 """Version of the recipe file layout itself (the ``schema`` key)."""
@@ -165,6 +166,9 @@ class Recipe:
     suite: SuiteSpec
     mix: MixSpec
     format: FormatSpec
+    scene_version: int = 1
+    """The look of the room its episodes are rendered in (``goinav_sim.scene.SCENE_VERSIONS``; the
+    ``scene`` key, 1 when absent so goinav-v1's recipes keep their meaning; docs/scene.md)."""
     raw: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     def split_of(self, layout_id: int) -> str:
@@ -395,6 +399,9 @@ def parse_recipe(data: dict[str, Any], origin: str = "<recipe>") -> Recipe:
     if not 0 <= seed < 2**32:
         raise r.fail("seed", "must be in [0, 2**32)")
     max_blocks = _positive(r, "max_blocks_per_episode", r.get("max_blocks_per_episode", int, 60))
+    scene_version = r.get("scene", int, 1)
+    if scene_version not in SCENE_VERSIONS:
+        raise r.fail("scene", f"must be one of {SCENE_VERSIONS}, got {scene_version}")
     splits = _parse_splits(r)
     sources = _parse_sources(r)
     ar = r.sub("aligned_set")
@@ -416,6 +423,7 @@ def parse_recipe(data: dict[str, Any], origin: str = "<recipe>") -> Recipe:
         suite=suite,
         mix=mix,
         format=fmt,
+        scene_version=scene_version,
         raw=data,
     )
 

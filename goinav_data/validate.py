@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from goinav_data.index import INDEX_FILES
-from goinav_data.manifest import CARD, MANIFEST, SUITE, dataset_sha256
+from goinav_data.manifest import CARD, MANIFEST, SUITE, dataset_sha256, scene_version_of
 from goinav_data.mcap_io import (
     BLOCK_NS,
     FORMAT_VERSION,
@@ -139,8 +139,10 @@ def check_manifest(root: Path, problems: list[str]) -> dict | None:
     return manifest
 
 
-def check_episode(root: Path, row: dict, steps, priors, problems: list[str]) -> None:
-    """One episode file against its index rows."""
+def check_episode(
+    root: Path, row: dict, steps, priors, problems: list[str], scene: int | None = None
+) -> None:
+    """One episode file against its index rows (and the manifest's scene version, when known)."""
     rel = row["file"]
     full, why = safe_path(root, rel)
     if full is None:
@@ -160,6 +162,10 @@ def check_episode(root: Path, row: dict, steps, priors, problems: list[str]) -> 
     if s.meta.get("episode_id") != row["episode_id"]:
         problems.append(
             f"{rel}: holds episode {s.meta.get('episode_id')!r}, the index says {row['episode_id']!r}"
+        )
+    if scene is not None and s.meta.get("scene_version", 1) != scene:
+        problems.append(
+            f"{rel}: rendered in scene {s.meta.get('scene_version', 1)!r}, {MANIFEST} says scene {scene}"
         )
     n = s.n_frames
     if row["n_frames"] != n or row["n_steps"] != n - 1:
@@ -216,6 +222,11 @@ def validate(root: str | Path) -> list[str]:
         manifest = check_manifest(root, problems)
         if manifest is None:
             return problems
+        try:
+            scene = scene_version_of(manifest)
+        except ValueError as e:
+            problems.append(f"{MANIFEST}: {e}")
+            scene = None
         tables = {name: _read_table(root, name, problems) for name in INDEX_FILES}
         if not (root / SUITE).is_file():
             problems.append(f"{SUITE}: missing")
@@ -242,7 +253,7 @@ def validate(root: str | Path) -> list[str]:
             problems.append(f"{INDEX_FILES['episodes']}: duplicate episode ids {dup[:3]}")
         for row in ep.iter_rows(named=True):
             try:
-                check_episode(root, row, steps, priors, problems)
+                check_episode(root, row, steps, priors, problems, scene)
             except Exception as e:  # never a traceback: an unexpected failure is a problem of that file
                 problems.append(f"{row.get('file')}: cannot be checked ({type(e).__name__}: {_one_line(e)})")
         views, mixes = tables["views"], tables["mixes"]
@@ -277,6 +288,7 @@ def info(root: str | Path) -> dict[str, Any]:
         "name": m.get("name"),
         "format_version": m.get("format_version"),
         "generator": m.get("generator"),
+        "scene_version": m.get("scene_version", 1),
         "dataset_sha256": m.get("dataset_sha256"),
         "recipe_sha256": m.get("recipe_sha256"),
         "counts": m.get("counts", {}),

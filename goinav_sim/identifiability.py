@@ -31,8 +31,9 @@ SETS = ("goal", "route")
 
 @dataclass(frozen=True)
 class SetResult:
-    """One layout and view set: the 0.05 m baseline and the closest far pair."""
+    """One scene version, layout and view set: the 0.05 m baseline and the closest far pair."""
 
+    scene: int
     layout_id: int
     views: str
     positions: int
@@ -113,7 +114,7 @@ def pairwise_mse(flat: np.ndarray) -> np.ndarray:
     return np.maximum(d, 0.0)
 
 
-def assess(layout_id: int, views: str, positions: np.ndarray, stack: np.ndarray) -> SetResult:
+def assess(scene: int, layout_id: int, views: str, positions: np.ndarray, stack: np.ndarray) -> SetResult:
     """Compare the far pairs of ``positions`` with their 0.05 m pairs (``stack`` from :func:`_views`)."""
     base = stack[:, 0].astype(np.float64)
     near = np.concatenate([np.mean((base - stack[:, k].astype(np.float64)) ** 2, axis=1) for k in (1, 2)])
@@ -125,6 +126,7 @@ def assess(layout_id: int, views: str, positions: np.ndarray, stack: np.ndarray)
         raise ValueError(f"layout {layout_id} {views}: no pair of positions is {FAR_M} m apart")
     i, j = np.argwhere(far)[np.argmin(d[far])]
     return SetResult(
+        scene=int(scene),
         layout_id=int(layout_id),
         views=views,
         positions=len(positions),
@@ -168,7 +170,7 @@ def check(
             else:
                 positions = route_positions(env, job)
             stack = _views(env, positions, move_goal=views == "goal")
-            results.append(assess(layout_id, views, positions, stack))
+            results.append(assess(scene_version, layout_id, views, positions, stack))
     env.close()
     return results
 

@@ -90,92 +90,45 @@ def _box_patches(ax, boxes: Iterable[dict], **kw) -> None:
 
 
 def make_sheet(
-    job: dict, out: str | os.PathLike, seed: int = 0, render_config: str = "default", env=None
+    job: dict,
+    out: str | os.PathLike,
+    seed: int = 0,
+    render_config: str = "default",
+    env=None,
+    scene_version: int | None = None,
 ) -> Path:
     """Write the condition sheet of ``job`` (episode seed ``seed``) to the PNG ``out``; returns the path.
 
     ``env``: an existing :class:`~goinav_sim.env.GoinavEnv` to reuse (saves the renderer start when
-    writing many sheets); its render setting is then used instead of ``render_config``.
+    writing many sheets); its render setting and scene version are then used instead of
+    ``render_config`` and ``scene_version`` (default: the latest scene, docs/scene.md).
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Circle
 
-    from goinav_sim.camera import overhead_pixel
     from goinav_sim.env import GoinavEnv
-    from goinav_sim.prior import PriorQuery
+    from goinav_sim.scene import LATEST_SCENE
 
     own = env is None
     if own:
-        env = GoinavEnv(render_mode="rgb_array", render_config=render_config)
+        env = GoinavEnv(
+            render_mode="rgb_array", render_config=render_config, scene_version=scene_version or LATEST_SCENE
+        )
     try:
         obs, info = env.reset(seed=seed, options={"job": job})
         job = env.job
         top = env.render_overhead(size=OVERHEAD_SIZE, half_extent=OVERHEAD_SHEET_HALF)
+        version = env.scene_version
     finally:
         if own:
             env.close()
-    sx, sz = info["position"]
-    gx, gz = info["goal"]
-    barrier = job["map_boxes"][0]
-    px, pz = sx, barrier["cz"] - barrier["size_z"] / 2 - PROBE_DISTANCE
-    pq = PriorQuery.from_boxes(job["map_boxes"])
-    query = pq.query(px, pz)
-    prior = pq.points
-
     fig, axes = plt.subplots(2, 3, figsize=(13.5, 9.2), dpi=100)
     cond = job["job_id"].split("-", 1)[-1]
-    fig.suptitle(f"{job['job_id']}   (seed {seed}; group {job['group']})", fontsize=13)
-    ax = axes[0, 0]
-    ax.imshow(obs["rgb"])
-    ax.set_title(f"egocentric RGB at the start ({job['noise'] or 'no noise'})")
-    ax = axes[0, 1]
-    ax.imshow(obs["goal_rgb"])
-    ax.set_title("goal image (clean view from the goal)")
-    ax = axes[0, 2]
-    ax.imshow(top)
-    size = top.shape[0]
-    for (x, z), colour in (((sx, sz), "#1f77b4"), ((gx, gz), "#2ca02c")):
-        u, v = overhead_pixel(x, z, size, OVERHEAD_SHEET_HALF)
-        ax.add_patch(Circle((u, v), 0.3 * size / (2 * OVERHEAD_SHEET_HALF), fill=False, color=colour, lw=2))
-    ax.set_title("overhead view (start blue, goal green)")
-    for a in axes[0]:
-        a.set_xticks([])
-        a.set_yticks([])
-
-    ax = axes[1, 0]
-    ax.imshow(prior_image(prior), extent=(-C.ROOM_HALF, C.ROOM_HALF, -C.ROOM_HALF, C.ROOM_HALF))
-    _box_patches(ax, job["physical_boxes"], edgecolor=PHYSICAL_EDGE, lw=1.5, ls="--")
-    ax.add_patch(Circle((px, pz), C.PRIOR_QUERY_RADIUS, fill=False, color="#9467bd", lw=1))
-    ax.plot([px], [pz], "+", color="#9467bd", ms=8)
-    ax.plot([sx], [sz], "o", color="#1f77b4", ms=5)
-    ax.plot([gx], [gz], "*", color="#2ca02c", ms=12)
-    ax.set_xlim(-2.2, 2.2)
-    ax.set_ylim(-2.2, 2.2)
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("z (m)")
-    ax.set_title("static prior (map), red dashes: physical boxes")
-
-    colours = _label_colours(query)
-    ax = axes[1, 1]
-    ax.scatter(query[:, 0], query[:, 2], c=colours, s=4)
-    ax.set_aspect("equal")
-    ax.set_xlim(-1.05, 1.05)
-    ax.set_ylim(-1.05, 1.05)
-    ax.set_xlabel("x - x_t (m)")
-    ax.set_ylabel("z - z_t (m)")
-    ax.set_title(f"local query at the probe point ({px:.2f}, {pz:.2f}), top")
-    ax = axes[1, 2]
-    order = np.argsort(-query[:, 2])  # far points first, near ones drawn over them
-    ax.scatter(query[order, 0], query[order, 1], c=colours[order], s=4)
-    ax.set_aspect("equal")
-    ax.set_xlim(-1.05, 1.05)
-    ax.set_ylim(-0.05, 1.05)
-    ax.set_xlabel("x - x_t (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_title("local query at the probe point, front")
+    fig.suptitle(f"{job['job_id']}   (seed {seed}; group {job['group']}; scene {version})", fontsize=13)
+    _camera_panels(axes[0], job, obs, info, top)
+    _prior_panels(axes[1], job, info)
     fig.text(
         0.5,
         0.01,
@@ -191,15 +144,86 @@ def make_sheet(
     return out
 
 
+def _camera_panels(axes, job: dict, obs: dict, info: dict, top: np.ndarray) -> None:
+    """Panels 1-3: the start view, the goal image and the overhead view with start and goal rings."""
+    from matplotlib.patches import Circle
+
+    from goinav_sim.camera import overhead_pixel
+
+    axes[0].imshow(obs["rgb"])
+    axes[0].set_title(f"egocentric RGB at the start ({job['noise'] or 'no noise'})")
+    axes[1].imshow(obs["goal_rgb"])
+    axes[1].set_title("goal image (clean view from the goal)")
+    ax = axes[2]
+    ax.imshow(top)
+    size = top.shape[0]
+    for (x, z), colour in ((info["position"], "#1f77b4"), (info["goal"], "#2ca02c")):
+        u, v = overhead_pixel(x, z, size, OVERHEAD_SHEET_HALF)
+        ax.add_patch(Circle((u, v), 0.3 * size / (2 * OVERHEAD_SHEET_HALF), fill=False, color=colour, lw=2))
+    ax.set_title("overhead view (start blue, goal green)")
+    for a in axes:
+        a.set_xticks([])
+        a.set_yticks([])
+
+
+def _prior_panels(axes, job: dict, info: dict) -> None:
+    """Panels 4-6: the prior map with the physical boxes dashed, and the local query at the probe point."""
+    from matplotlib.patches import Circle
+
+    from goinav_sim.prior import PriorQuery
+
+    sx, sz = info["position"]
+    gx, gz = info["goal"]
+    barrier = job["map_boxes"][0]
+    px, pz = sx, barrier["cz"] - barrier["size_z"] / 2 - PROBE_DISTANCE
+    pq = PriorQuery.from_boxes(job["map_boxes"])
+    query = pq.query(px, pz)
+    ax = axes[0]
+    ax.imshow(prior_image(pq.points), extent=(-C.ROOM_HALF, C.ROOM_HALF, -C.ROOM_HALF, C.ROOM_HALF))
+    _box_patches(ax, job["physical_boxes"], edgecolor=PHYSICAL_EDGE, lw=1.5, ls="--")
+    ax.add_patch(Circle((px, pz), C.PRIOR_QUERY_RADIUS, fill=False, color="#9467bd", lw=1))
+    ax.plot([px], [pz], "+", color="#9467bd", ms=8)
+    ax.plot([sx], [sz], "o", color="#1f77b4", ms=5)
+    ax.plot([gx], [gz], "*", color="#2ca02c", ms=12)
+    ax.set_xlim(-2.2, 2.2)
+    ax.set_ylim(-2.2, 2.2)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("z (m)")
+    ax.set_title("static prior (map), red dashes: physical boxes")
+    colours = _label_colours(query)
+    order = np.argsort(-query[:, 2])  # front view: far points first, near ones drawn over them
+    for ax, (cols, ylim, ylabel, view) in zip(
+        axes[1:],
+        (((0, 2), (-1.05, 1.05), "z - z_t (m)", "top"), ((0, 1), (-0.05, 1.05), "y (m)", "front")),
+        strict=True,
+    ):
+        pts, c = (query, colours) if view == "top" else (query[order], colours[order])
+        ax.scatter(pts[:, cols[0]], pts[:, cols[1]], c=c, s=4)
+        ax.set_aspect("equal")
+        ax.set_xlim(-1.05, 1.05)
+        ax.set_ylim(*ylim)
+        ax.set_xlabel("x - x_t (m)")
+        ax.set_ylabel(ylabel)
+        where = f" ({px:.2f}, {pz:.2f})" if view == "top" else ""
+        ax.set_title(f"local query at the probe point{where}, {view}")
+
+
 def make_family_sheets(
-    directory: str | os.PathLike, layout_id: int = 3, seed: int = 0, render_config: str = "default"
+    directory: str | os.PathLike,
+    layout_id: int = 3,
+    seed: int = 0,
+    render_config: str = "default",
+    scene_version: int | None = None,
 ) -> list[Path]:
     """One sheet per :func:`family_conditions` entry, ``<directory>/<condition name>.png``."""
     from goinav_sim.env import GoinavEnv
     from goinav_sim.jobs import make_job
+    from goinav_sim.scene import LATEST_SCENE
 
     directory = Path(directory)
-    env = GoinavEnv(render_mode="rgb_array", render_config=render_config)
+    env = GoinavEnv(
+        render_mode="rgb_array", render_config=render_config, scene_version=scene_version or LATEST_SCENE
+    )
     try:
         return [
             make_sheet(make_job(layout_id, c), directory / f"{c.name}.png", seed=seed, env=env)

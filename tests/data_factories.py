@@ -27,10 +27,11 @@ import pytest
 from goinav_data.recipe import Recipe, parse_recipe
 
 
-def tiny_recipe_dict(max_blocks: int = 3, image_encoding: str = "raw") -> dict:
+def tiny_recipe_dict(max_blocks: int = 3, image_encoding: str = "raw", scene: int = 2) -> dict:
     return {
         "schema": 1,
         "name": "goinav-tiny",
+        "scene": scene,
         "description": "Three short episodes for tests.",
         "seed": 7,
         "max_blocks_per_episode": max_blocks,
