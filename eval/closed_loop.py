@@ -258,6 +258,7 @@ def evaluate(
     workers: int = 1,
     batch_envs: int = 1,
     env_factory: Callable[[], Any] | None = None,
+    scene_version: int | None = None,
     meta: Mapping | None = None,
     params_loaded: int | None = None,
     model_evals_per_action: int | None = None,
@@ -272,8 +273,11 @@ def evaluate(
     as ``policy``. ``limit``, ``per_condition``: see :func:`load_suite`. ``meta``: free fields for run.json
     (model, checkpoint, ...). ``params_loaded`` and ``model_evals_per_action`` go into ``costs``
     (a planner policy fills them itself). ``clock`` is injectable so tests get exact timings.
+    ``scene_version``: the room the episodes are rendered in (default: the dataset's, see
+    :func:`run_scene_version`); ignored when ``env_factory`` builds the environments.
     """
     from eval.costs import runtime_info
+    from eval.runner import scene_env_factory
 
     out_dir = Path(out_dir)
     jobs, from_file = _select_jobs(jobs, suite, limit, per_condition)
@@ -291,6 +295,9 @@ def evaluate(
     selection = {"suite_group": suite, "limit": limit, "per_condition": per_condition, "seeds": seeds}
     runtime = runtime_info(batch_envs=int(batch_envs), workers=int(workers), device=device)
     run = _run_header(out_dir, name, suite_path, dataset, selection, pol, meta, runtime)
+    if env_factory is None:
+        run["scene_version"] = run_scene_version(scene_version, dataset, suite_path)
+        env_factory = scene_env_factory(run["scene_version"])
 
     out_dir.mkdir(parents=True, exist_ok=True)
     run_path, ro_path, side_path = out_dir / "run.json", out_dir / "rollouts.parquet", out_dir / SIDE_CAR
@@ -318,6 +325,21 @@ def evaluate(
     _write_json(run_path, run)
     side_path.unlink(missing_ok=True)
     return RunResult(out_dir=out_dir, rows=rows, skipped=skipped, ran=len(todo), run=run)
+
+
+def run_scene_version(scene_version: int | None, dataset: str | Path | None, suite_path: Path | None) -> int:
+    """The scene an evaluation renders: ``scene_version`` when given, else the dataset's (its manifest,
+    found from ``dataset`` or beside the suite file; a dataset without one is scene 1), else the
+    latest scene (docs/scene.md). A model must be evaluated in the room it was trained in."""
+    from goinav_data.manifest import MANIFEST, scene_version_of
+    from goinav_sim.scene import LATEST_SCENE, check_scene_version
+
+    if scene_version is not None:
+        return check_scene_version(scene_version)
+    for root in (dataset, None if suite_path is None else Path(suite_path).parent):
+        if root is not None and (Path(root) / MANIFEST).is_file():
+            return scene_version_of(json.loads((Path(root) / MANIFEST).read_text(encoding="utf-8")))
+    return LATEST_SCENE
 
 
 def _write_json(path: Path, obj: Mapping) -> None:

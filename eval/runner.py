@@ -37,6 +37,15 @@ def _default_env_factory():
     return GoinavEnv()
 
 
+def scene_env_factory(scene_version: int) -> Callable[[], Any]:
+    """A picklable factory of GoinavEnvs rendering scene ``scene_version`` (docs/scene.md)."""
+    import functools
+
+    from goinav_sim.env import GoinavEnv
+
+    return functools.partial(GoinavEnv, scene_version=int(scene_version))
+
+
 @dataclass
 class _Slot:
     env: Any
@@ -245,9 +254,12 @@ def run_parallel(
 
 # ---------------------------------------------------------------------------------------------- resume
 
-RESUME_IDENTITY = ("suite_sha256", "seeds", "policy", "planner", "model", "checkpoint", "planner_name")
+RESUME_IDENTITY = (
+    "suite_sha256", "seeds", "policy", "planner", "model", "checkpoint", "planner_name", "scene_version",
+)  # fmt: skip
 """run.json fields a resumed run must share with the run it continues (its selection may widen)."""
 _LATER_IDENTITY = ("planner_name",)  # compared only when the earlier run.json has them (older runs lack them)
+_ABSENT_MEANS = {"scene_version": 1}  # runs made before scene versions all rendered scene 1
 
 
 def load_finished(out_dir: Path, run: Mapping, resume: bool) -> tuple[dict, dict[EpisodeKey, dict]]:
@@ -265,10 +277,9 @@ def load_finished(out_dir: Path, run: Mapping, resume: bool) -> tuple[dict, dict
             for k in RESUME_IDENTITY:
                 if k in _LATER_IDENTITY and k not in previous:
                     continue
-                if previous.get(k) != run.get(k):
-                    raise ValueError(
-                        f"cannot resume {out_dir}: {k} differs ({previous.get(k)!r} vs {run.get(k)!r})"
-                    )
+                before = previous.get(k, _ABSENT_MEANS.get(k))
+                if before != run.get(k):
+                    raise ValueError(f"cannot resume {out_dir}: {k} differs ({before!r} vs {run.get(k)!r})")
     rows_by_key: dict[EpisodeKey, dict] = {}
     if resume:
         if ro_path.exists():

@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
-# `make demo`: the main job end to end on the small recipe (goinav-mini): condition sheets, generate,
+# `make demo`: the main job end to end on the small recipe (goinav-mini-v2): condition sheets, generate,
 # validate, encode, train (tiny preset), evaluate (a limited suite), score with plots, show the table.
 # Everything lands under demo_out/ (git-ignored). Re-running reuses what is already there.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 GOINAV=.venv/bin/goinav
 OUT=${DEMO_OUT:-demo_out}
-DATA=$OUT/goinav-mini
+DATA=$OUT/goinav-mini-v2
 RUN=$OUT/runs/geomamba-tiny
 RESULTS=$OUT/results
 # The demo's weight-free encoder keeps it inside 15 minutes on 2 CPU cores; for DINOv2 features use
@@ -22,11 +22,11 @@ step() { echo; echo "== $1  ($(( $(date +%s) - start )) s)"; }
 step "1/7 condition sheets: one PNG per condition family"
 $GOINAV sim show --all --layout 90 -o "$OUT/sheets"
 
-step "2/7 generate the goinav-mini dataset (MCAP episodes, Parquet indexes, manifest, card)"
+step "2/7 generate the goinav-mini-v2 dataset (MCAP episodes, Parquet indexes, manifest, card)"
 if [[ -f $DATA/dataset.json ]]; then
-  $GOINAV generate --recipe datasets/goinav-mini.toml --out "$DATA" --workers 2 --resume
+  $GOINAV generate --recipe datasets/goinav-mini-v2.toml --out "$DATA" --workers 2 --resume
 else
-  $GOINAV generate --recipe datasets/goinav-mini.toml --out "$DATA" --workers 2
+  $GOINAV generate --recipe datasets/goinav-mini-v2.toml --out "$DATA" --workers 2
 fi
 
 step "3/7 validate it"
