@@ -259,7 +259,9 @@ RESUME_IDENTITY = (
 )  # fmt: skip
 """run.json fields a resumed run must share with the run it continues (its selection may widen)."""
 _LATER_IDENTITY = ("planner_name",)  # compared only when the earlier run.json has them (older runs lack them)
-_ABSENT_MEANS = {"scene_version": 1}  # runs made before scene versions all rendered scene 1
+# Runs made before scene versions all rendered scene 1; a run whose environments come from a caller's
+# factory (tests, tools) records no scene and is not compared on it.
+_ABSENT_MEANS = {"scene_version": 1}
 
 
 def load_finished(out_dir: Path, run: Mapping, resume: bool) -> tuple[dict, dict[EpisodeKey, dict]]:
@@ -275,7 +277,7 @@ def load_finished(out_dir: Path, run: Mapping, resume: bool) -> tuple[dict, dict
         if run_path.exists():
             previous = json.loads(run_path.read_text())
             for k in RESUME_IDENTITY:
-                if k in _LATER_IDENTITY and k not in previous:
+                if (k in _LATER_IDENTITY and k not in previous) or (k in _ABSENT_MEANS and k not in run):
                     continue
                 before = previous.get(k, _ABSENT_MEANS.get(k))
                 if before != run.get(k):
