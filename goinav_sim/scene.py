@@ -1,36 +1,15 @@
 """The SAPIEN scene of one GOI-NAV job: room, walls, floor, barriers, obstacles, goal marker (paper A.1.1-A.1.3).
 
-Frames (docs/contracts.md, section "Coordinates and units")
-    Everything that enters or leaves this package is in the contract frame: metres, y up, motion in
-    the x-z plane, the room interior x, z in [-4, 4]. SAPIEN is z-up. The one conversion is
-    :func:`to_sapien` / :func:`from_sapien`, the swap ``(x, y, z) <-> (x, z, y)``. The swap is a
-    reflection, on purpose: the paper's simulator (TDW, i.e. Unity) is left-handed, so an agent
-    looking along +z sees +x on its right. With the swap, SAPIEN's right-handed renderer draws exactly
-    that (tests/test_camera.py checks it pixel by pixel). Physics does not care about handedness,
-    and every shape here is built directly in SAPIEN's axes, so no mesh is ever mirrored.
-
-What is built (:class:`GoinavScene`)
-    * floor: a visual-only tiled slab (grey tiles, 0.5 m pitch). There is no floor collider: the agent
-      is held in the plane by its prismatic joints (``goinav_sim.agent``) and floats 5 mm above the
-      floor, so it never rubs on it and "touched a non-floor body" is simply "touched a body".
-    * walls: four static boxes, 0.2 m thick and 2.5 m high, outside the interior (which stays exactly
-      [-4, 4]^2), painted a light blue-grey plaster colour.
-    * ``physical_boxes`` of the job: ``rigid`` -> static box with a brick texture; ``deformable`` ->
-      the hanging slat curtain of ``goinav_sim.curtain`` with the same brick look; ``dynamic`` ->
-      kinematic box (purple), moved by :meth:`GoinavScene.set_block_time`.
-    * goal marker: visual only (no collider): a green disc of the success radius (0.35 m) on the floor
-      and a green post (radius 0.04 m, 1.0 m) with a sphere on top.
-    * ceiling: a visual-only plate at the wall height (2.5 m), so the egocentric camera never sees the
-      renderer's black background above the walls; hidden for the overhead view.
-    * lights: ambient plus two directional lights; shadows only when :class:`RenderConfig` asks.
-
-The brick texture (:func:`brick_texture`) is generated in numpy from a fixed seed: no assets are
-downloaded or read. Box meshes carry UVs in metres (one texture tile = 0.5 m x 0.5 m), so bricks keep
-their real size on barriers of any width and continue across the curtain's slats.
-
-One :class:`sapien.render.SapienRenderer` lives for the whole process (:func:`get_renderer`): deleting
-the last scene would otherwise tear the Vulkan engine down and the next scene pays the 4-8 s start
-again (docs/facts.md).
+Task card
+    :class:`GoinavScene` builds a validated job's bodies in SAPIEN (z-up; :func:`to_sapien` /
+    :func:`from_sapien` swap to and from the contract frame, docs/contracts.md, section "Coordinates and
+    units"). The look of the room is a scene version (:data:`SCENE_VERSIONS`: 1 is goinav-v1's, 2
+    goinav-v2's aperiodic room); jobs, physics and the prior are the same in every version, only the
+    pixels differ. Textures come from ``goinav_sim.textures`` (numpy, fixed seeds, no assets) and are
+    uploaded once per process and version (:func:`get_materials`); one SapienRenderer lives for the
+    whole process (:func:`get_renderer`). Render presets: :class:`RenderConfig`.
+What is built, the frame swap and the versions in detail: docs/scene.md, sections "What is built
+(GoinavScene)" and "Scene versions".
 """
 
 from __future__ import annotations

@@ -1,20 +1,12 @@
 """Condition sheets: one PNG that shows what a job looks like to the agent, to the map and from above.
 
-``goinav sim show`` writes them (paper Fig. 2, 4-7 show the same kinds of views). Panels:
-
-1. the egocentric RGB observation at the start (with the job's visual corruption, episode seed ``seed``);
-2. the goal image (``goal_rgb``: the clean egocentric view from the goal);
-3. an overhead view of the room's centre (``GoinavEnv.render_overhead``, 4.8 m wide) with the start
-   (blue ring) and goal (green ring);
-4. the static prior, top-down (built from the job's ``map_boxes``): walkable floor light, non-walkable
-   grey-black, deformable orange; the job's *physical* boxes drawn as red dashed outlines on top, so
-   any disagreement between map and physics (the geometric inconsistencies of A.1.2) is visible;
-   the start (blue dot) and the 1 m query disc of panels 5-6;
-5. and 6. the local query (1024 points, agent-centred) at the *probe point* 0.45 m in front of the
-   mapped primary barrier on the start's x (the query at the start itself sees floor only), seen
-   from above (x-z) and from the front (x-y), coloured like panel 4.
-
-Rendering uses matplotlib's Agg backend only (no display needed).
+``goinav sim show`` writes them (paper Fig. 2, 4-7 show the same kinds of views), in any scene
+version (docs/scene.md). Panels: (1) the egocentric RGB at the start, with the job's corruption
+(episode seed ``seed``); (2) the goal image; (3) an overhead view of the room's centre (4.8 m wide),
+start ringed blue and goal green; (4) the static prior from the job's ``map_boxes`` (walkable light,
+non-walkable dark, deformable orange) with the *physical* boxes dashed red on top, so a disagreement
+between map and physics (A.1.2) shows; (5, 6) the 1024-point local query at the probe point 0.45 m in
+front of the mapped barrier on the start's x, from above and from the front. matplotlib Agg only.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 Task card
     * scene 1 (goinav-v1): a 0.5 m floor tile and a 0.5 m brick tile, repeated; flat wall colours.
-      Views 0.5 m apart are bit-identical (docs/scene.md "Why scene 2").
+      Views 0.5 m apart are bit-identical (docs/scene.md, section "Why scene 2").
     * scene 2 (goinav-v2): one texture over the whole floor (0.4 m tiles, each its own shade, tint and
       grain, under a slow wear pattern; nothing repeats inside the room), one texture per wall (its own
       colour, skirting, and fixed landmarks: doors, windows, posters), and bricks whose shades never
