@@ -98,7 +98,7 @@ def env(child):
 
 
 def test_registered_and_passes_check_env(env):
-    made = gym.make("GoinavNav-v1", render_mode="rgb_array")
+    made = gym.make("GoinavNav-v2", render_mode="rgb_array")
     check_env(made.unwrapped, skip_render_check=False)
     obs, info = made.reset(seed=3)
     assert made.observation_space.contains(obs)

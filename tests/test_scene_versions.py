@@ -91,7 +91,11 @@ def test_scene_version_is_checked_and_registered():
         GoinavEnv(scene_version=True)
     assert GoinavEnv().scene_version == 2
     for version, env_id in ENV_IDS.items():
-        env = gym.make(env_id)
+        if version == max(ENV_IDS):
+            env = gym.make(env_id)
+        else:  # Gymnasium points users of an older id to the newest
+            with pytest.warns(DeprecationWarning, match="out of date"):
+                env = gym.make(env_id)
         assert env.unwrapped.scene_version == version
         env.close()
 
