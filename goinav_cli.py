@@ -7,6 +7,7 @@ the command functions, so ``goinav --help`` and ``goinav score`` stay fast and l
 import typer
 
 from eval.cli import app as eval_app
+from eval.diagnose.command import register as register_diagnose
 from geomamba.cli import app as model_app
 from goinav_data.cli import app as data_app
 from goinav_sim.cli import app as sim_app
@@ -22,6 +23,7 @@ app.add_typer(sim_app, name="sim", help="Look at the simulator: condition sheets
 # Data, model and evaluation verbs sit at the top level: `goinav generate`, `goinav train`, `goinav score`.
 for sub in (data_app, model_app, eval_app):
     app.add_typer(sub)
+register_diagnose(app)  # `goinav diagnose` (eval/diagnose/, issue 15)
 
 if __name__ == "__main__":
     app()

@@ -90,6 +90,12 @@ class DinoWM(WorldModel):
         return self.encode_visual(obs), {}
 
     @torch.no_grad()
+    def diagnostic_parts(self, obs, prior=None, z_g=None, state=None, a_prev=None) -> dict:
+        """Only visual tokens: they are z_o and the planning latent z_f alike (no geometry, no SSM)."""
+        z = self.encode_visual(obs)
+        return {"z_o": z, "z_g": None, "z_g_hat": None, "h": None, "z_f": z, "state": {}}
+
+    @torch.no_grad()
     def encode_goal(self, goal_obs: torch.Tensor, goal_prior=None, goal_z_g=None) -> torch.Tensor:
         return self.encode_visual(goal_obs)
 

@@ -244,11 +244,16 @@ class GeoMambaWM(WorldModel):
         """One environment step: obs (B, 256, 384) tokens or uint8 (B, 256, 256, 3), the local prior
         (B, P, 5) or cached z_g (B, K, d), the SSM ``state`` from the previous call (None at the
         episode start) and the action executed since (B, 2). Returns z_f (B, d) and the new state."""
+        parts = self.diagnostic_parts(obs, prior, z_g, state, a_prev)
+        return parts["z_f"], parts["state"]
+
+    @torch.no_grad()
+    def diagnostic_parts(self, obs, prior=None, z_g=None, state=None, a_prev=None) -> dict:
+        """encode_obs's step with its parts named (WorldModel.diagnostic_parts); same arithmetic."""
         z_o = self.encode_visual(obs)
         b = z_o.shape[0]
         geo = self._geometry(prior, z_g, (b,))
-        new_state: dict = {}
-        z_hat = geo
+        h, z_hat, new_state = None, geo, {}
         if self.corrector is not None:
             if state is None or self.cfg.corrector.reset_state:
                 h_prev = self.corrector.init_state(geo)
@@ -258,7 +263,22 @@ class GeoMambaWM(WorldModel):
                 a_prev = torch.zeros(b, 2, device=z_o.device)
             h, z_hat = self.corrector(h_prev, geo, z_o, a_prev.float())
             new_state["h"] = h
-        return pool(self.fusion(z_o, z_hat)), new_state
+        # the observation-only SSM has no map: its learned start tokens are not a geometry latent
+        raw = None if self.null_geometry is not None else geo
+        z_f = pool(self.fusion(z_o, z_hat))
+        return {"z_o": z_o, "z_g": raw, "z_g_hat": z_hat, "h": h, "z_f": z_f, "state": new_state}
+
+    @torch.no_grad()
+    def fuse(self, z_o: torch.Tensor, z_g_hat: torch.Tensor) -> torch.Tensor:
+        return pool(self.fusion(z_o, z_g_hat))
+
+    @torch.no_grad()
+    def hidden_readout(self, z_f: torch.Tensor) -> torch.Tensor | None:
+        return None if self.aux_head is None else self.aux_head(z_f)
+
+    @torch.no_grad()
+    def hidden_summary(self, h: torch.Tensor) -> torch.Tensor | None:
+        return None if self.corrector is None else hidden_target(h)
 
     @torch.no_grad()
     def encode_goal(

@@ -181,6 +181,36 @@ class WorldModel(nn.Module, ABC):
         (B, T0, ...); B = 1 broadcasts. ``use_cache=False`` is the slow reference the fast path must
         reproduce (the naive planner uses it)."""
 
+    # --- diagnostics (``goinav diagnose``, A.2.9): optional views of the parts; None = not exposed --
+    def diagnostic_parts(
+        self,
+        obs: torch.Tensor,
+        prior: torch.Tensor | None = None,
+        z_g: torch.Tensor | None = None,
+        state: dict | None = None,
+        a_prev: torch.Tensor | None = None,
+    ) -> dict | None:
+        """The latents of one :meth:`encode_obs` step by name, for diagnostics: ``z_o`` (B, N, d)
+        visual tokens, ``z_g`` and ``z_g_hat`` (B, K, d) raw and corrected geometry, ``h`` (B, K, d)
+        the SSM state, ``z_f`` what ``encode_obs`` returns, ``state`` its new state; a part the model
+        lacks is None. The default (None) marks a model that exposes none of them."""
+        return None
+
+    def fuse(self, z_o: torch.Tensor, z_g_hat: torch.Tensor) -> torch.Tensor | None:
+        """z_f (B, d) = the fusion of visual tokens with (corrected) geometry tokens (the geometry
+        perturbation test, Table 13); None for a model without a geometry branch."""
+        return None
+
+    def hidden_readout(self, z_f: torch.Tensor) -> torch.Tensor | None:
+        """The hidden-state summary a (predicted) fused latent implies, through the auxiliary head
+        (A.7's hidden CEM targets); None for a model without one."""
+        return None
+
+    def hidden_summary(self, h: torch.Tensor) -> torch.Tensor | None:
+        """The auxiliary head's target summary of an SSM state (B, K, d) -> (B, d) (3.5); None
+        without an SSM."""
+        return None
+
     @staticmethod
     def planning_cost(z_final: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
         """C(zhat_H) = ||zhat_H - z_goal||^2 per candidate (3.6), summed over every latent dimension."""

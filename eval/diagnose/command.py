@@ -1,0 +1,57 @@
+"""``goinav diagnose``: a thin typer verb over :func:`eval.diagnose.run.diagnose` (docs/diagnostics.md).
+
+    goinav diagnose --checkpoint runs/geomamba --dataset datasets/goinav-v1 --clips 200 --starts 20
+
+Writes diagnostics.json, diagnostics.md and plots to --out (default RUN/diagnostics/) and prints the
+headline table (or the JSON with --json). A problem the user can fix exits 2 with one line.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+
+def _fail(msg: str) -> None:
+    typer.echo(f"goinav diagnose: {msg}", err=True)
+    raise typer.Exit(2)
+
+
+def diagnose_command(
+    checkpoint: Path = typer.Option(..., "--checkpoint", help="Training run (or checkpoint file) to diagnose."),
+    dataset: Path = typer.Option(..., "--dataset", help="Dataset root the run was trained on (its val split and suite)."),
+    clips: int = typer.Option(2500, "--clips", help="Validation clips, balanced across conditions (A.2.9: 2500)."),
+    starts: int = typer.Option(150, "--starts", help="Start states of the CEM ranking study (A.7: 150; 0 skips it)."),
+    as_json: bool = typer.Option(False, "--json", help="Print diagnostics.json on stdout instead of the table."),
+    out: Path | None = typer.Option(None, "--out", help="Output folder (default RUN/diagnostics/)."),
+    cache_root: Path | None = typer.Option(None, "--cache-root", help="Where feature caches live (default DATASET/.features)."),
+    threads: int = typer.Option(0, "--threads", min=0, help="Torch CPU threads (0 = torch's default)."),
+) -> None:
+    """The paper's latent diagnostics of a checkpoint: representation statistics, linear probes, geometry perturbation, CKA, CEM ranking quality, SSM history, warnings (A.2.9, A.7, A.8)."""
+    from eval.diagnose.report import table, write_outputs
+    from eval.diagnose.run import DiagnoseConfig, DiagnoseError, diagnose
+
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+    cfg = DiagnoseConfig(clips=clips, starts=starts, cache_root=None if cache_root is None else str(cache_root))
+    try:
+        doc = diagnose(checkpoint, dataset, cfg, log=lambda m: typer.echo(m, err=True))
+    except (DiagnoseError, FileNotFoundError) as exc:
+        _fail(str(exc))
+        return
+    run_dir = checkpoint if checkpoint.is_dir() else checkpoint.parent.parent
+    target = out if out is not None else run_dir / "diagnostics"
+    try:
+        write_outputs(doc, target)
+    except OSError as exc:
+        _fail(f"cannot write {target}: {exc}")
+    typer.echo(json.dumps(doc, indent=2) if as_json else table(doc) + f"\nwritten to {target}")
+
+
+def register(app: typer.Typer, name: str = "diagnose") -> None:
+    """Add ``goinav diagnose`` to a typer app."""
+    app.command(name, help=diagnose_command.__doc__)(diagnose_command)

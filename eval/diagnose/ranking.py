@@ -1,0 +1,157 @@
+"""CEM ranking quality (paper A.7, Table 24): how well a world model's objectives order the candidate
+sequences of the first CEM iteration, against the physical oracle.
+
+Per start state (a suite job at its start, seed 42, rendered by ``goinav_sim``): the candidates of
+the first iteration exactly as ``goinav eval`` draws them (``eval.cem.solve``, the generator seeded
+from (seed, job id)), costed by each available target (fused: the model's planning cost; hidden:
+||A(zhat_H) - H_goal||^2 with the auxiliary head, H_goal the hidden summary of a reset step at the
+goal; fused + hidden: their sum) and by the oracle: the geodesic distance to the goal (the scorer's
+field, ``eval.geodesic``, on the physical scene) after :func:`execute_planar`.
+
+Contact in :func:`execute_planar` (a kinematic stand-in for the simulator's drive): each displacement
+is walked in sub-steps of at most 1 cm on the scorer's occupancy grid (rigid boxes inflated by the
+agent radius, the room walls at |x|, |z| > 3.84; deformable and dynamic boxes are free, as for the
+scorer). A sub-step into an occupied cell slides along x alone, else z alone, else the agent stays
+for that sub-step; a candidate that comes within the success radius after a block stops there, as
+an evaluation ends at its first successful block.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+import torch
+
+from eval.diagnose import metrics as M
+from eval.geodesic import GeodesicOracle, containing_cells
+
+SUBSTEP = 0.01
+"""Metres per collision-checked sub-step of :func:`execute_planar`."""
+TARGETS = ("fused", "fused_hidden", "hidden")
+"""The CEM targets of Table 24, as keys of ``ranking``."""
+
+
+def execute_planar(
+    start, actions, occ: np.ndarray, goal, success_radius: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Execute candidates ``actions`` (N, H, 2) from ``start`` (x, z) on occupancy grid ``occ``
+    (160, 160) (module docstring for contact): final positions (N, 2) and whether each reached the goal."""
+    a = np.asarray(actions, dtype=np.float64)
+    n, h = a.shape[:2]
+    pos = np.repeat(np.asarray(start, np.float64).reshape(1, 2), n, 0)
+    goal = np.asarray(goal, np.float64).reshape(1, 2)
+    done = np.zeros(n, bool)
+
+    def free(p: np.ndarray) -> np.ndarray:
+        i, j = containing_cells(p)
+        return ~occ[i, j]
+
+    for t in range(h):
+        steps = int(np.ceil(np.linalg.norm(a[:, t], axis=1).max() / SUBSTEP)) if n else 0
+        if steps == 0:
+            continue
+        d = a[:, t] / steps
+        for _ in range(steps):
+            move = np.where(done[:, None], 0.0, d)
+            full, only_x, only_z = pos + move, pos + move * [1.0, 0.0], pos + move * [0.0, 1.0]
+            ok, ok_x, ok_z = free(full), free(only_x), free(only_z)
+            pos = np.where(ok[:, None], full, np.where(ok_x[:, None], only_x, np.where(ok_z[:, None], only_z, pos)))
+        done |= np.linalg.norm(pos - goal, axis=1) <= success_radius
+    return pos, done
+
+
+def _starts(jobs: Sequence[dict], n: int) -> list[dict]:
+    """``n`` jobs of the aligned and inconsistent suites, dealt round-robin over the conditions in
+    file order, so a short study still covers every condition."""
+    by: dict[str, list[dict]] = {}
+    for j in jobs:
+        by.setdefault(str(j.get("condition", j["group"])), []).append(j)
+    queues = [list(v) for v in by.values()]
+    out: list[dict] = []
+    while len(out) < n and any(queues):
+        for q in queues:
+            if q and len(out) < n:
+                out.append(q.pop(0))
+    return out
+
+
+@torch.no_grad()
+def ranking_study(
+    wm,
+    jobs: Sequence[dict],
+    env_factory: Callable[[], Any],
+    cem_cfg,
+    starts: int,
+    seed: int = 42,
+) -> dict:
+    """Table 24 for ``starts`` start states of ``jobs`` (module docstring): ``{target: metrics}``,
+    a target the model cannot form holding ``reason``; plus ``starts`` and ``candidates``."""
+    from eval.cem import seed_generator, solve
+    from eval.wm_adapter import WorldModelPlanning, goal_prior_query
+
+    chosen = _starts(jobs, starts)
+    if not chosen:
+        return {t: {k: M.Missing("the suite lists no jobs") for k in M.RANKING_KEYS} for t in TARGETS}
+    adapter = WorldModelPlanning(wm)
+    cfg = replace(cem_cfg, iterations=1)
+    oracle = GeodesicOracle()
+    costs: dict[str, list] = {t: [] for t in TARGETS}
+    dist, reached = [], []
+    env = env_factory()
+    hidden_reason = None
+    try:
+        for job in chosen:
+            key = (str(job["job_id"]), seed)
+            obs, info = env.reset(seed=seed, options={"job": job})
+            z_goal = adapter.goal_item(key, job, obs, info)
+            z = adapter.observation_item(key, obs, info)
+            seen: dict = {}
+            solve(adapter, cfg, [z], None, [seed_generator(seed, key[0])], z_goal=z_goal[None],
+                  trace=lambda it, _x, d, seen=seen: seen.update(d))  # fmt: skip
+            cand = seen["candidates"][0]
+            fused = seen["costs"][0].double().cpu().numpy()
+            costs["fused"].append(fused)
+            hidden = _hidden_costs(wm, adapter, job, obs, z, cand, goal_prior_query)
+            if isinstance(hidden, str):
+                hidden_reason = hidden
+            else:
+                costs["hidden"].append(hidden)
+                costs["fused_hidden"].append(fused + hidden)
+            adapter.end_episode(key)
+            fid = oracle.add(job["physical_boxes"], (job["goal_x"], job["goal_z"]))
+            occ = oracle.grid(oracle.grid_id(job["physical_boxes"]))
+            final, ok = execute_planar(
+                (job["start_x"], job["start_z"]), cand.double().cpu().numpy(), occ,
+                (job["goal_x"], job["goal_z"]), float(job.get("success_radius", 0.35)),
+            )  # fmt: skip
+            dist.append(oracle.distances(np.full(len(final), fid), final))
+            reached.append(ok)
+    finally:
+        env.close()
+    out: dict[str, Any] = {}
+    for t in TARGETS:
+        if costs[t]:
+            out[t] = M.ranking_metrics(np.stack(costs[t]), np.stack(dist), np.stack(reached), cfg.num_elites)
+        else:
+            out[t] = {k: M.Missing(hidden_reason or "no hidden target") for k in M.RANKING_KEYS}
+    out["candidates"] = int(cfg.num_candidates)
+    out["elites"] = int(cfg.num_elites)
+    return out
+
+
+def _hidden_costs(wm, adapter, job, obs, z, cand, goal_prior_query) -> np.ndarray | str:
+    """C_Hidden = ||A(zhat_H) - H_goal||^2 per candidate (A.7), or why the model has none."""
+    z_h = adapter.rollout(z[None], cand[None])[0]
+    readout = wm.hidden_readout(z_h)
+    if readout is None:
+        return "the model has no auxiliary hidden-state head (A.7's hidden targets need one)"
+    goal_rgb = torch.as_tensor(np.asarray(obs["goal_rgb"])[None], device=adapter.device)
+    goal_prior = torch.as_tensor(goal_prior_query(job)[None], dtype=torch.float32, device=adapter.device)
+    parts = wm.diagnostic_parts(goal_rgb, goal_prior)
+    h_goal = None if parts is None or parts.get("h") is None else wm.hidden_summary(parts["h"])
+    if h_goal is None:
+        return "the model has no SSM hidden state at the goal"
+    return (readout.double() - h_goal.double()).pow(2).flatten(1).sum(1).cpu().numpy()

@@ -1,0 +1,207 @@
+"""``diagnose``: every diagnostic of issue 15 for one checkpoint on one dataset (A.2.9, A.7, A.8).
+
+Loads the run (``eval.eval_command.load_world_model``), reads balanced clips of the dataset's
+validation split (the run's feature cache when there is one, else RGB through the model's encoder),
+collects latents (:mod:`eval.diagnose.collect`), computes the sections (:mod:`eval.diagnose.analyze`),
+runs the CEM ranking study on the suite's start states (:mod:`eval.diagnose.ranking`, needs SAPIEN)
+and returns the JSON document of docs/diagnostics.md. Problems a user can fix raise
+:class:`DiagnoseError` with one line.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from eval.diagnose import analyze as A
+from eval.diagnose import collect as C
+from eval.diagnose.report import FORMAT_VERSION, contract
+
+
+class DiagnoseError(ValueError):
+    """A checkpoint, dataset or option ``goinav diagnose`` cannot use (one-line message)."""
+
+
+@dataclass
+class DiagnoseConfig:
+    """What to measure and how much of it."""
+
+    clips: int = 2500
+    """Four-frame validation clips, balanced across conditions (A.2.9: 2500)."""
+    starts: int = 150
+    """Start states of the CEM ranking study (A.7: 150); 0 skips it."""
+    planner_preset: str = "paper"
+    """CEM preset whose first iteration is ranked (A.7 scores A.2.6's 256 candidates, 25 elites)."""
+    batch_size: int = 64
+    """Clips encoded together (also the minibatch the geometry is permuted within, Table 13)."""
+    seed: int = 0
+    """Seed of the clip selection."""
+    cache_root: str | None = None
+    """Where feature caches live (default DATASET/.features)."""
+    device: str = "cpu"
+    """Torch device of the model."""
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def stage0_latent_use(ckpt: Path, cfg) -> Any:
+    """Chamfer from a shuffled Z_g over Chamfer from the cloud's own, at the end of stage 0: the last
+    ``latent_probe`` record of the run's metrics.jsonl (the decoder is not kept, so the probe the
+    trainer ran is the only measure)."""
+    if not cfg.geometry.frozen or getattr(cfg, "model", "") != "geomamba":
+        return A.Missing("the model has no frozen stage-0 geometry encoder")
+    if cfg.geometry.weights:
+        return A.Missing(f"the geometry encoder came from {cfg.geometry.weights}, not this run's stage 0")
+    metrics = ckpt.parent.parent / "metrics.jsonl"
+    last = None
+    if metrics.is_file():
+        for line in metrics.read_text().splitlines():
+            try:
+                r = json.loads(line)
+            except ValueError:
+                continue
+            if r.get("stage") == "geometry" and r.get("split") == "probe" and r.get("chamfer"):
+                last = r
+    if last is None:
+        return A.Missing(f"no stage-0 latent probe in {metrics}")
+    return float(last["chamfer_shuffled"]) / float(last["chamfer"])
+
+
+def _clip_source(root: Path, wm, clip_len: int, cache_root):
+    """A ClipDataset of the validation split reading the run's feature cache when it exists."""
+    from goinav_data.cache import FeatureCacheError
+    from goinav_data.dataset import ClipDataset, DatasetError
+
+    enc = None
+    vision = getattr(wm, "vision", None)
+    if vision is not None and hasattr(vision, "encoder"):  # eval.wm_adapter.RegistryVision
+        enc = vision.encoder
+    elif vision is not None:
+        from geomamba.vit import FrozenDinoV2
+
+        enc = FrozenDinoV2(vision)
+    try:
+        try:
+            return ClipDataset(root, "val", clip_len=clip_len, mix=None, features=enc, cache_root=cache_root), "cache"
+        except FeatureCacheError as exc:  # e.g. a cache of the training views only: encode RGB instead
+            return ClipDataset(root, "val", clip_len=clip_len, mix=None), f"rgb ({' '.join(str(exc).split())[:120]})"
+    except DatasetError as exc:
+        if "no views in split" in str(exc):
+            raise DiagnoseError(f"{root} has no validation split (no views in split 'val')") from None
+        raise DiagnoseError(str(exc)) from None
+
+
+def _check_dataset(root: Path, ckpt: Path) -> str:
+    from goinav_data.dataset import DatasetError, read_dataset_sha256
+
+    try:
+        sha = read_dataset_sha256(root)
+    except (DatasetError, OSError, ValueError) as exc:
+        raise DiagnoseError(f"{root}: not a dataset root ({exc})") from None
+    config = ckpt.parent.parent / "config.json"
+    if config.is_file():
+        recorded = (json.loads(config.read_text()).get("run_info") or {}).get("dataset_sha256")
+        if recorded and recorded != sha:
+            raise DiagnoseError(f"{ckpt.parent.parent} was trained on dataset {recorded[:12]}, {root} is {sha[:12]}; "
+                                "diagnose a run on the dataset it was trained on")  # fmt: skip
+    return sha
+
+
+def diagnose(checkpoint: Path, dataset: Path, cfg: DiagnoseConfig | None = None, env_factory=None,
+             log=lambda msg: None) -> dict:  # fmt: skip
+    """The diagnostics document (docs/diagnostics.md) of ``checkpoint`` on ``dataset``."""
+    from eval.eval_command import CheckpointError, load_world_model
+    from goinav_data.dataset import CLIP_LEN
+
+    cfg = cfg or DiagnoseConfig()
+    if cfg.clips < 2:
+        raise DiagnoseError("--clips must be at least 2")
+    if cfg.starts < 0:
+        raise DiagnoseError("--starts must be >= 0")
+    checkpoint, dataset = Path(checkpoint), Path(dataset)
+    if not (dataset / "dataset.json").is_file():
+        raise DiagnoseError(f"{dataset}: not a dataset root (no dataset.json)")
+    from safetensors import SafetensorError
+
+    try:
+        wm, ckpt = load_world_model(checkpoint, cfg.device)
+    except CheckpointError as exc:
+        raise DiagnoseError(str(exc)) from None
+    except SafetensorError as exc:  # a file that is not a safetensors checkpoint at all
+        raise DiagnoseError(f"cannot load {checkpoint}: not a checkpoint ({exc})") from None
+    dataset_sha = _check_dataset(dataset, ckpt)
+    ds, source = _clip_source(dataset, wm, CLIP_LEN, cfg.cache_root)
+    idx = C.balanced_indices(C.clip_conditions(ds), cfg.clips, cfg.seed)
+    log(f"collecting {len(idx)} clips ({source})")
+    clips = C.collect_clips(wm, C.dataset_batches(ds, idx, cfg.batch_size), cfg.device)
+    windows, w_reason = None, ""
+    wds, _ = _clip_source(dataset, wm, 1 + C.HORIZON, cfg.cache_root)
+    if len(wds) == 0:
+        w_reason = f"no validation episode has {1 + C.HORIZON} frames (Table 22 predicts {C.HORIZON} steps)"
+    else:
+        widx = C.balanced_indices(C.clip_conditions(wds), cfg.clips, cfg.seed)
+        log(f"collecting {len(widx)} windows of {1 + C.HORIZON} frames")
+        windows = C.collect_windows(wm, C.dataset_batches(wds, widx, cfg.batch_size), cfg.device)
+    stats = A.representation_stats(clips, windows, w_reason, stage0_latent_use(ckpt, wm.cfg))
+    pert = A.perturbation(clips)
+    ranking = _ranking(wm, dataset, cfg, env_factory, log)
+    zg_rms = None if clips.zg_tokens is None else float(np.sqrt(np.mean(np.square(clips.zg_tokens))))
+    doc = {
+        "format_version": FORMAT_VERSION,
+        "model": {"name": wm.cfg.model, "class": type(wm).__qualname__, "preset": wm.cfg.name,
+                  "checkpoint": str(ckpt), "parameters": wm.parameter_counts()},  # fmt: skip
+        "checkpoint_sha256": file_sha256(ckpt),
+        "dataset_sha256": dataset_sha,
+        "clips": {"n": len(idx), "split": "val", "frames": int(clips.zo.shape[1]), "tokens": source,
+                  "conditions": len(set(clips.conditions)), "windows": 0 if windows is None else len(windows.layout),
+                  "seed": cfg.seed},  # fmt: skip
+        "stats": stats,
+        "probes": A.probes(clips, windows, w_reason),
+        "perturbation": pert,
+        "cka": A.cka(clips, windows, w_reason),
+        "ranking": ranking,
+        "history": A.history(clips),
+        "warnings": A.warnings(stats, pert, ranking, zg_rms),
+    }
+    ds.close()
+    wds.close()
+    return contract(doc)
+
+
+def _ranking(wm, dataset: Path, cfg: DiagnoseConfig, env_factory, log) -> dict:
+    from eval.diagnose.ranking import TARGETS, ranking_study
+
+    if cfg.starts == 0:
+        from eval.diagnose.metrics import RANKING_KEYS
+
+        return {t: {k: A.Missing("--starts 0: the ranking study was skipped") for k in RANKING_KEYS} for t in TARGETS}
+    from eval.cem import get_preset
+    from eval.closed_loop import dataset_suite_path, load_suite
+
+    suite = dataset_suite_path(dataset)
+    try:
+        jobs = load_suite(suite, "all")
+    except (FileNotFoundError, ValueError) as exc:
+        raise DiagnoseError(str(exc)) from None
+    if env_factory is None:
+        from eval.closed_loop import run_scene_version
+        from eval.runner import scene_env_factory
+
+        env_factory = scene_env_factory(run_scene_version(None, dataset, suite))
+    try:
+        cem = get_preset(cfg.planner_preset)
+    except (KeyError, ValueError) as exc:
+        raise DiagnoseError(f"planner preset: {exc}") from None
+    log(f"ranking the first CEM iteration at {min(cfg.starts, len(jobs))} start states")
+    return ranking_study(wm, jobs, env_factory, cem, cfg.starts)

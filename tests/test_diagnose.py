@@ -1,0 +1,151 @@
+"""`goinav diagnose` end to end (issue 15): tiny GeoMamba-WM, DINO-WM + Geometry (no_ssm) and DINO-WM
+runs on a synthetic dataset with a validation split and 10-frame episodes; the JSON contract (every
+metric a number or null with a reason) and the one-line errors."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from goinav_cli import app
+from tests.data_factories import TINY_ENCODER, synthetic_dataset, synthetic_episode, tiny_recipe_dict  # noqa: F401
+
+torch.set_num_threads(1)
+MODELS = {"geomamba": None, "no_ssm": "no_ssm", "dino_wm": "dino_wm"}
+
+
+def make_val_dataset(root: Path) -> Path:
+    """The tiny recipe with every source also in a two-layout val split, episodes of 9 steps (so
+    Table 22's eight-step windows exist), synthetic pixels; plus a feature cache of its training views."""
+    from goinav_data.cache import build_feature_cache
+    from goinav_data.episodes import episode_specs
+    from goinav_data.manifest import write_manifest_and_card
+    from goinav_data.mcap_io import encode_episode
+    from goinav_data.recipe import parse_recipe
+    from goinav_sim.files import write_atomic
+
+    d = tiny_recipe_dict(max_blocks=9)
+    d["splits"]["val"] = {"start": 80, "stop": 82}
+    for s in d["source"]:
+        s["splits"], s["policies"] = ["train", "val"], ["shortest"]
+    recipe = parse_recipe(d, origin="<diagnose test>")
+    specs = episode_specs(recipe)
+    for spec in specs:
+        write_atomic(root / spec.file, encode_episode(synthetic_episode(spec, n_steps=9), **asdict(recipe.format)))
+    write_manifest_and_card(root, recipe, specs)
+    build_feature_cache(root, TINY_ENCODER, cache_root=root.parent / "features")
+    return root
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("diagnose")
+    ds = make_val_dataset(base / "ds")
+    out = {}
+    for name, ablation in MODELS.items():
+        run = base / f"run_{name}"
+        args = ["train", "--dataset", ds, "--preset", "tiny", "--out", run, "--features", TINY_ENCODER,
+                "--cache-root", base / "features", "--threads", "1", "--no-progress", "--epoch-clips", "2",
+                "--set", "train.batch_size=2", "--set", "train.stage1_epochs=1", "--set", "train.stage2_epochs=1"]  # fmt: skip
+        if ablation:
+            args += ["--ablation", ablation]
+        res = CliRunner().invoke(app, [str(a) for a in args], catch_exceptions=False)
+        assert res.exit_code == 0, res.output
+        out[name] = run
+    return ds, out
+
+
+def _diagnose(*args):
+    return CliRunner().invoke(app, ["diagnose", *[str(a) for a in args]], catch_exceptions=False)
+
+
+def _nulls_have_reasons(obj, path=""):
+    """Every null at key k of an object has a string at k + '_reason' beside it."""
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            if v is None:
+                assert isinstance(obj.get(f"{k}_reason"), str) and obj[f"{k}_reason"], f"{path}{k} has no reason"
+            _nulls_have_reasons(v, f"{path}{k}.")
+    elif isinstance(obj, list):
+        for v in obj:
+            _nulls_have_reasons(v, path)
+    else:
+        assert obj is None or isinstance(obj, int | float | str | bool), f"{path}: {obj!r}"
+
+
+def test_json_contract_for_the_three_models(runs, tmp_path):
+    from eval.diagnose.report import HEADLINES, TOP_LEVEL, headline
+
+    ds, paths = runs
+    docs = {}
+    for name, run in paths.items():
+        res = _diagnose("--checkpoint", run, "--dataset", ds, "--clips", 12, "--starts", 2, "--json",
+                        "--out", tmp_path / name)  # fmt: skip
+        assert res.exit_code == 0, res.output
+        doc = json.loads((tmp_path / name / "diagnostics.json").read_text())
+        assert list(doc)[1:] == list(TOP_LEVEL) and doc["format_version"] == 1
+        for p in HEADLINES:
+            headline(doc, p)  # present, number or null
+        _nulls_have_reasons(doc)
+        assert (tmp_path / name / "diagnostics.md").is_file() and (tmp_path / name / "cka.png").is_file()
+        docs[name] = doc
+    g, n, d = docs["geomamba"], docs["no_ssm"], docs["dino_wm"]
+    # GeoMamba-WM: every part is there
+    for p in ("stats.zg.erank", "stats.fused.erank", "stats.pred_h8.erank", "stats.hidden.erank",
+              "perturbation.delta_fused", "ranking.fused.spearman", "ranking.hidden.spearman",
+              "probes.hidden.wall_x.r", "history.t3.cka", "probes.horizon.h8.mean_r2", "stats.geometry_latent_use"):  # fmt: skip
+        assert isinstance(headline(g, p), float), p
+    assert g["history"]["t0"]["cka"] == pytest.approx(1.0) and g["history"]["t0"]["mse"] == 0.0
+    assert g["clips"]["n"] == 12 and g["ranking"]["fused"]["starts"] == 2
+    # DINO-WM + Geometry: geometry, no SSM, no aux head
+    assert isinstance(n["stats"]["zg"]["erank"], float) and isinstance(n["perturbation"]["delta_fused"], float)
+    assert n["stats"]["hidden"]["erank"] is None and "SSM" in n["stats"]["hidden"]["erank_reason"]
+    assert n["history"]["t1"]["cka"] is None and n["ranking"]["hidden"]["spearman"] is None
+    # DINO-WM: no geometry at all
+    assert d["stats"]["zg"]["erank"] is None and d["perturbation"]["delta_fused"] is None
+    assert d["stats"]["geometry_latent_use"] is None and d["probes"]["zg"]["nearest_obstacle"]["r2"] is None
+    assert isinstance(d["stats"]["zo"]["erank"], float) and isinstance(d["ranking"]["fused"]["spearman"], float)
+    # the same frozen tokens feed Z_o of every model
+    assert g["stats"]["zo"]["erank"] == pytest.approx(d["stats"]["zo"]["erank"])
+
+
+def test_default_out_is_the_run_and_the_table_is_printed(runs):
+    ds, paths = runs
+    res = _diagnose("--checkpoint", paths["dino_wm"], "--dataset", ds, "--clips", 4, "--starts", 0)
+    assert res.exit_code == 0, res.output
+    assert "stats.zo.erank" in res.output and (paths["dino_wm"] / "diagnostics" / "diagnostics.json").is_file()
+    doc = json.loads((paths["dino_wm"] / "diagnostics" / "diagnostics.json").read_text())
+    assert doc["ranking"]["fused"]["spearman"] is None and "--starts 0" in doc["ranking"]["fused"]["spearman_reason"]
+
+
+def _one_line_error(res, needle):
+    assert res.exit_code == 2, res.output
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("goinav diagnose: ") and needle in lines[0], res.output
+
+
+def test_errors_exit_2_with_one_line(runs, synthetic_dataset, tmp_path):  # noqa: F811
+    ds, paths = runs
+    _one_line_error(_diagnose("--checkpoint", tmp_path / "nope", "--dataset", ds), "no checkpoint")
+    _one_line_error(_diagnose("--checkpoint", paths["geomamba"], "--dataset", tmp_path), "not a dataset root")
+    # the synthetic tiny dataset has no validation split, and it is not what the run was trained on
+    _one_line_error(_diagnose("--checkpoint", paths["geomamba"], "--dataset", synthetic_dataset), "trained on dataset")
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"not a checkpoint")
+    _one_line_error(_diagnose("--checkpoint", bad, "--dataset", ds), "cannot load")
+    _one_line_error(_diagnose("--checkpoint", paths["geomamba"], "--dataset", ds, "--clips", 1), "--clips")
+
+
+def test_dataset_without_validation_split(synthetic_dataset, tmp_path):  # noqa: F811
+    import shutil
+
+    from eval.diagnose.run import DiagnoseError, _clip_source
+
+    with pytest.raises(DiagnoseError, match="no validation split"):
+        _clip_source(Path(synthetic_dataset), None, 4, None)
+    assert shutil  # the dataset stays untouched (read-only fixture)

@@ -1,0 +1,203 @@
+"""Golden tests of `goinav diagnose`'s metrics (eval/diagnose/metrics.py) and of its warnings on toy models."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from eval.diagnose import metrics as M
+
+torch.set_num_threads(1)
+
+
+# --- effective rank (A.2.9) ---------------------------------------------------------------------
+
+
+def _with_spectrum(eigs, n=4000, seed=0) -> np.ndarray:
+    """Samples whose sample covariance has exactly eigenvalues ``eigs`` (whitened, then scaled)."""
+    rng = np.random.default_rng(seed)
+    z = rng.standard_normal((n, len(eigs)))
+    z -= z.mean(0)
+    # exact whitening so the covariance is the identity, then the wanted scales on a random rotation
+    u, s, vt = np.linalg.svd(z, full_matrices=False)
+    white = u * np.sqrt(n - 1)
+    q, _ = np.linalg.qr(rng.standard_normal((len(eigs), len(eigs))))
+    return white * np.sqrt(eigs) @ q
+
+
+def test_effective_rank_of_known_spectra():
+    assert M.effective_rank(_with_spectrum([1.0] * 8)) == pytest.approx(8.0, rel=1e-9)
+    assert M.effective_rank(_with_spectrum([5.0, 0.0, 0.0, 0.0] + [0.0] * 4)) == pytest.approx(1.0, rel=1e-6)
+    eigs = np.array([4.0, 2.0, 1.0, 1.0])
+    p = eigs / eigs.sum()
+    assert M.effective_rank(_with_spectrum(eigs)) == pytest.approx(math.exp(-(p * np.log(p)).sum()), rel=1e-9)
+
+
+def test_effective_rank_of_a_constant_latent_is_zero():
+    assert M.effective_rank(np.ones((50, 16)) * 3.0) == 0.0
+    assert M.effective_rank(np.ones((1, 16))) is None
+
+
+def test_feature_std():
+    z = np.stack([np.arange(4.0), 2 * np.arange(4.0)], 1)  # std 1.118 and 2.236
+    assert M.feature_std(z) == pytest.approx(np.arange(4.0).std() * 1.5)
+
+
+# --- CKA --------------------------------------------------------------------------------------------
+
+
+def test_cka_identical_rotated_and_independent():
+    rng = np.random.default_rng(1)
+    x = rng.standard_normal((500, 20))
+    q, _ = np.linalg.qr(rng.standard_normal((20, 20)))
+    assert M.linear_cka(x, x) == pytest.approx(1.0)
+    assert M.linear_cka(x, x @ q * 3.0 + 7.0) == pytest.approx(1.0)  # rotation, scale, shift invariant
+    assert M.linear_cka(x, rng.standard_normal((500, 20))) < 0.1
+    # the Gram form (fewer samples than features) gives the same value as the feature form
+    few = rng.standard_normal((10, 30))
+    other = few @ rng.standard_normal((30, 30))
+    kx, ky = few - few.mean(0), other - other.mean(0)
+    direct = np.square(ky.T @ kx).sum() / (np.linalg.norm(kx.T @ kx) * np.linalg.norm(ky.T @ ky))
+    assert M.linear_cka(few, other) == pytest.approx(direct)
+    assert M.linear_cka(np.ones((10, 3)), few) is None
+
+
+# --- ridge probes -----------------------------------------------------------------------------------
+
+
+def test_ridge_probe_on_linear_data_and_on_noise():
+    rng = np.random.default_rng(2)
+    n, d = 600, 16
+    x = rng.standard_normal((n, d))
+    w = rng.standard_normal(d)
+    groups = np.repeat(np.arange(30), n // 30)
+    y = x @ w + 0.01 * rng.standard_normal(n) + 5.0
+    cv = M.cv_probe(x, y, groups)
+    assert cv["r"] > 0.999 and cv["r2"] > 0.998
+    held = M.holdout_probe(x, y, groups)
+    assert held["r"] > 0.999 and held["n"] == n // 3
+    noise = M.cv_probe(x, rng.standard_normal(n), groups)
+    assert abs(noise["r"]) < 0.15 and noise["r2"] < 0.05
+
+
+def test_ridge_matches_the_closed_form_in_both_regimes():
+    rng = np.random.default_rng(3)
+    for n, d in ((40, 5), (5, 40)):
+        x, y = rng.standard_normal((n, d)), rng.standard_normal(n)
+        w, b = M.ridge_fit(x, y, 1.0)
+        xc, yc = x - x.mean(0), y - y.mean()
+        ref = np.linalg.solve(xc.T @ xc + np.eye(d), xc.T @ yc)
+        np.testing.assert_allclose(w.ravel(), ref, rtol=1e-8, atol=1e-10)
+        assert b[0] == pytest.approx(y.mean() - x.mean(0) @ ref)
+
+
+def test_group_folds_never_split_a_layout():
+    groups = np.array([3, 3, 1, 1, 2, 2, 7, 7, 9, 9, 5, 5])
+    folds = M.group_folds(groups, 5)
+    assert len(folds) == 5 and sorted(np.concatenate(folds)) == list(range(12))
+    for f in folds:
+        others = np.setdiff1d(np.arange(12), f)
+        assert not set(groups[f]) & set(groups[others])
+    assert M.cv_probe(np.ones((4, 2)), np.arange(4.0), [0, 0, 0, 0])["r"] is None
+
+
+# --- ranking metrics (Table 24) -----------------------------------------------------------------------
+
+
+def test_spearman_with_ties():
+    assert M.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert M.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    np.testing.assert_array_equal(M.rankdata([3, 1, 3, 2]), [3.5, 1.0, 3.5, 2.0])
+    assert M.spearman([1, 1, 1], [1, 2, 3]) is None
+
+
+def test_ranking_metrics_on_hand_built_candidates():
+    oracle = np.array([[1.0, 2.0, 3.0, 4.0, 0.0, 5.0]])
+    reached = oracle <= 0.0
+    perfect = M.ranking_metrics(oracle, oracle, reached, k=2)
+    assert perfect["spearman"] == pytest.approx(1.0)
+    assert perfect["elite_remaining"] == pytest.approx(0.5)  # candidates 4 (0 m) and 0 (1 m)
+    assert perfect["elite_regret"] == 0.0 and perfect["overlap"] == 1.0 and perfect["goal_rate"] == 0.5
+    worst = M.ranking_metrics(-oracle, oracle, reached, k=2)
+    assert worst["spearman"] == pytest.approx(-1.0)
+    assert worst["elite_remaining"] == pytest.approx(4.5) and worst["elite_regret"] == pytest.approx(4.0)
+    assert worst["overlap"] == 0.0 and worst["goal_rate"] == 0.0 and worst["chance_overlap"] == pytest.approx(1 / 3)
+    # two starts: means over them and a standard error
+    two = M.ranking_metrics(np.vstack([oracle, -oracle]), np.vstack([oracle, oracle]), np.vstack([reached, reached]), 2)
+    assert two["spearman"] == pytest.approx(0.0) and two["spearman_se"] == pytest.approx(1.0)
+    assert not M.better_than_chance(two["spearman"], two["spearman_se"])
+    assert M.better_than_chance(0.3, 0.05) and not M.better_than_chance(0.3, 0.2)
+
+
+def test_planar_execution_slides_along_walls_and_stalls_on_boxes():
+    from eval.diagnose.ranking import execute_planar
+    from eval.geodesic import occupancy, rigid_box_array
+
+    free = occupancy(np.zeros((0, 4)))
+    pos, done = execute_planar((0.0, 0.0), np.full((1, 3, 2), [0.3, 0.0]), free, (0.9, 0.0), 0.35)
+    np.testing.assert_allclose(pos[0], [0.6, 0.0], atol=1e-9)  # stops at its first successful block
+    assert done[0]
+    # into the room wall diagonally: x stops at the last free cell (centre 3.825), z keeps going (slide)
+    pos, _ = execute_planar((3.6, 0.0), np.full((1, 2, 2), [0.3, 0.3]), free, (-3.0, -3.0), 0.35)
+    assert 3.8 < pos[0, 0] < 3.85 and pos[0, 1] == pytest.approx(0.6)
+    box = occupancy(rigid_box_array([{"kind": "rigid", "cx": 1.0, "cz": 0.0, "size_x": 0.2, "size_z": 2.0}]))
+    pos, _ = execute_planar((0.0, 0.0), np.full((1, 4, 2), [0.4, 0.0]), box, (3.0, 0.0), 0.35)
+    assert 0.6 < pos[0, 0] < 0.9 and pos[0, 1] == 0.0  # stalled in front of the box (no z component to slide on)
+
+
+# --- warnings on toy models ---------------------------------------------------------------------------
+
+
+def _toy_batches(b=6, t=4, seed=0):
+    from eval.diagnose.collect import ClipBatch
+    from geomamba.config import preset
+
+    cfg = preset("tiny")
+    rng = np.random.default_rng(seed)
+    for layout in range(3):
+        prior = rng.standard_normal((b, t, cfg.geometry.points, 5)).astype(np.float32)
+        prior[..., 3] = rng.random((b, t, cfg.geometry.points)) < 0.7
+        yield ClipBatch(
+            obs=rng.standard_normal((b, t, 256, 384)).astype(np.float32),
+            prior=prior, actions=rng.uniform(-0.3, 0.3, (b, t - 1, 2)).astype(np.float32),
+            positions=rng.uniform(-2, 2, (b, t, 2)), layout=np.full(b, layout), goal=rng.uniform(-2, 2, (b, 2)),
+            wall_physical=np.tile([0.0, 0.5, 2.0, 0.2], (b, 1)), wall_map=np.tile([0.1, 0.4, 2.0, 0.2], (b, 1)),
+            condition=["aligned-canonical"] * b,
+        )  # fmt: skip
+
+
+def _toy_model(constant_zg: bool):
+    from geomamba.config import preset
+    from geomamba.world_model import build_model
+
+    torch.manual_seed(0)
+    wm = build_model(preset("tiny")).eval()
+    with torch.no_grad():
+        for prm in wm.parameters():  # zero-initialised gates would hide every input (as in a trained model they do not)
+            if prm.abs().sum() == 0:
+                prm.copy_(torch.randn(prm.shape) * 0.05)
+        if constant_zg:  # a collapsed geometry encoder: its final LayerNorm emits its bias only
+            wm.geometry.norm.weight.zero_()
+    return wm
+
+
+@pytest.mark.parametrize("constant_zg", [True, False])
+def test_constant_zg_is_flagged_and_a_healthy_toy_is_not(constant_zg):
+    from eval.diagnose import analyze as A
+    from eval.diagnose.collect import collect_clips
+
+    wm = _toy_model(constant_zg)
+    c = collect_clips(wm, _toy_batches())
+    stats = A.representation_stats(c, None, "no windows", A.Missing("toy"))
+    pert = A.perturbation(c)
+    rms = float(np.sqrt(np.mean(np.square(c.zg_tokens))))
+    found = A.warnings(stats, pert, {}, rms)
+    if constant_zg:
+        assert any("Z_g is constant" in w for w in found), found
+        assert any("does not move the fused latent" in w for w in found), found
+    else:
+        assert found == [], found
+        assert stats["zg"]["erank"] > 1.0 and pert["delta_fused"] > 0.01
