@@ -132,11 +132,10 @@ def check_scene_version(version) -> int:
     return int(version)
 
 
-def _texture(R, rgba: np.ndarray, mip: bool):
-    # Scene 2's room-sized textures are minified strongly on the far floor: mipmaps keep that stable
-    # under small camera moves instead of shimmering. Scene 1 keeps its single level (same pixels).
-    levels = int(np.log2(max(rgba.shape[:2]))) + 1 if mip else 1
-    return R.RenderTexture2D(rgba, "R8G8B8A8Unorm", mipmap_levels=levels, srgb=True)
+def _texture(R, rgba: np.ndarray):
+    # One mip level, as in scene 1: mipmaps cost lavapipe about 20 % more render time per frame
+    # (docs/scene.md, section "Rendering cost"); scene 2's textures keep little detail finer than a texel.
+    return R.RenderTexture2D(rgba, "R8G8B8A8Unorm", srgb=True)
 
 
 class Materials:
@@ -154,17 +153,17 @@ class Materials:
         big = self.version >= 2
         self.brick = R.RenderMaterial(base_color=[1, 1, 1, 1], roughness=0.9)
         brick = T.room_brick_texture() if big else T.brick_texture()
-        self.brick.base_color_texture = _texture(R, brick, big)
+        self.brick.base_color_texture = _texture(R, brick)
         self.floor = R.RenderMaterial(base_color=[1, 1, 1, 1], roughness=0.8)
         floor = T.room_floor_texture() if big else T.floor_texture()
-        self.floor.base_color_texture = _texture(R, floor, big)
+        self.floor.base_color_texture = _texture(R, floor)
         self.brick_tile = self.floor_tile = T.ROOM_EXTENT_M if big else T.TEXTURE_TILE_M
         self.wall = R.RenderMaterial(base_color=[0.72, 0.78, 0.86, 1], roughness=0.9)
         self.wall_cap = R.RenderMaterial(base_color=[0.80, 0.79, 0.76, 1], roughness=0.9)
         self.walls = {}
         for style in T.WALL_STYLES if big else ():
             m = R.RenderMaterial(base_color=[1, 1, 1, 1], roughness=0.9)
-            m.base_color_texture = _texture(R, T.wall_texture(style.name), True)
+            m.base_color_texture = _texture(R, T.wall_texture(style.name))
             self.walls[style.name] = m
         self.dynamic = R.RenderMaterial(base_color=[0.62, 0.2, 0.78, 1], roughness=0.6)
         self.goal = R.RenderMaterial(base_color=[0.1, 0.85, 0.2, 1], roughness=0.5)

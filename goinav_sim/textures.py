@@ -103,7 +103,7 @@ FLOOR_TILE_M = 0.4
 
 
 @functools.lru_cache(maxsize=1)
-def room_floor_texture(size: int = 2048) -> np.ndarray:
+def room_floor_texture(size: int = 1024) -> np.ndarray:
     """Scene 2: the whole floor slab (:data:`ROOM_EXTENT_M` square) in one texture, uint8 RGBA.
 
     Stone-like tiles of :data:`FLOOR_TILE_M` with 3 mm grout; each tile draws a shade in [0.36, 0.80],
@@ -125,16 +125,16 @@ def room_floor_texture(size: int = 2048) -> np.ndarray:
     along = np.cos(a) * x + np.sin(a) * y
     across = -np.sin(a) * x + np.cos(a) * y
     streak = np.sin(2 * np.pi * across / 0.011 + 3.0 * np.sin(2 * np.pi * along / 0.17))
-    grain = 0.018 * streak + rng.normal(0.0, 0.01, (size, size))
+    grain = 0.008 * streak + rng.normal(0.0, 0.006, (size, size))
     wear = 1.0 + 0.07 * _smooth_noise(rng, x, y, (1.5, 4.0))
     rgb = base * wear[..., None] + grain[..., None]
     g = 0.003 / FLOOR_TILE_M
     grout = (fx < g) | (fx > 1 - g) | (fy < g) | (fy > 1 - g)
-    return _rgba(np.where(grout[..., None], 0.24, rgb))
+    return _rgba(np.where(grout[..., None], 0.40, rgb))
 
 
 @functools.lru_cache(maxsize=1)
-def room_brick_texture(size: int = 2048) -> np.ndarray:
+def room_brick_texture(size: int = 1024) -> np.ndarray:
     """Scene 2: bricks over a :data:`ROOM_EXTENT_M` square, uint8 RGBA, no brick shade repeated.
 
     Scene 1's running bond, mortar, colour and shade range, but every brick of the room draws its own
@@ -286,19 +286,19 @@ def _paint_dado(rgb, s, y, tone: np.ndarray, rng: np.random.Generator) -> None:
     v = (y - SKIRTING_M) / DADO_TILE_M
     i, j = np.floor(u).astype(int), np.floor(v).astype(int)
     n_i, n_j = int(np.ceil(ROOM_EXTENT_M / DADO_TILE_M)) + 1, int(np.ceil(C.WALL_HEIGHT / DADO_TILE_M)) + 1
-    shade = rng.uniform(0.45, 1.15, (n_j, n_i))
+    shade = rng.uniform(0.40, 1.20, (n_j, n_i))
     tint = rng.normal(0.0, 0.06, (n_j, n_i, 3))
     tiles = tone[None, None, :] * shade[j.clip(0), i][..., None] * (1 + tint[j.clip(0), i])
     g = 0.003 / DADO_TILE_M
     grout = ((u - i) < g) | ((u - i) > 1 - g) | ((v - j) < g) | ((v - j) > 1 - g)
-    tiles[grout] = (0.85, 0.84, 0.80)
+    tiles[grout] = (0.72, 0.71, 0.68)
     rgb[band] = tiles[band]
     rail = (y >= PANEL_TOP_M) & (y < PANEL_TOP_M + 0.035)
     rgb[rail] = (0.40, 0.28, 0.18)
 
 
 @functools.lru_cache(maxsize=4)
-def wall_texture(name: str, width: int = 1024, height: int = 320) -> np.ndarray:
+def wall_texture(name: str, width: int = 512, height: int = 160) -> np.ndarray:
     """Scene 2: the texture of wall ``name`` (one of :data:`WALL_STYLES`), uint8 (height, width, 4).
 
     Row 0 is the floor (v = 0); column c holds u = c / width, where u = (s / :data:`ROOM_EXTENT_M`) mod 1

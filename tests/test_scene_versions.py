@@ -16,12 +16,12 @@ from tests.data_factories import tiny_dataset  # noqa: F401  (a session fixture)
 GOLDEN_TEXTURES = {
     "brick": "4ecb2312014da209326cf473b02aa55ae0dc9ef48aa5a0b8053b8059b9b08ea9",
     "floor": "fd5e8e03d14aae85d424ea4feff93e9dfc9154268c3c6c8359903bb1829a92e6",
-    "room_brick": "337a91af0c734e47c6a627eac1eeed37013267353080842f0bc543dfbd135690",
-    "room_floor": "dcb1252c75d3168de4073c199d0479ac636d47ca0634a1f03064cdaff294afa7",
-    "wall_+z": "3a12ca7109ef518d6dcb219c68f7c2d81bd425128cf09e387fe175a14d61e115",
-    "wall_+x": "2df8bbbc447caef362e1b5526927fca38e0cd9125bc0997d6fa42c16ff7a78bc",
-    "wall_-x": "39f7f10bef3c3f4ddbfa68700a097ce1636f8aadf10d1a36a83dd35efb6dff35",
-    "wall_-z": "e1690aff1f5fa7735b0263bd9bc0660b2e21cc23d5d2d21eb23377bc3d4c4978",
+    "room_brick": "400d5c0ddceed37c4fd23bbe50f33503d63787ed900cfcb262fb0977a7c3778c",
+    "room_floor": "4c1256af8d546fccfba1d85f7c93afd85fdc53fd28b46eaf135837bde72066c4",
+    "wall_+z": "e4f98edf33a8dcec69557907335fed10a543e2d1cfd5ef08cf9aaefb3d33be00",
+    "wall_+x": "b7affe3e3282de6eee3c3ac47273e61c242afd5a7d98be2e378c586aabe3d603",
+    "wall_-x": "2be730f97e5056cad7634fa70e7c80247656127790cabb6bc05d84db55ae1304",
+    "wall_-z": "5c555c2571cff26a5379b3a6422e0cfd087a7be9591ffa926e44c4571393f3e8",
 }
 
 
