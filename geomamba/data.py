@@ -208,7 +208,7 @@ class TrainData:
         device: str | torch.device | None = None,
         log: Callable[[str], None] | None = None,
     ) -> None:
-        from goinav_data.dataset import DatasetError, mix_views
+        from goinav_data.dataset import DatasetError, IntegrityError, mix_views
 
         self.root, self.cfg = Path(root), cfg
         self.seed = int(cfg.train.seed)
@@ -238,6 +238,8 @@ class TrainData:
                 )
                 for s in ("train", "val")
             }
+        except IntegrityError:
+            raise
         except DatasetError as e:
             raise DataError(str(e)) from None
         if not views["train"]:
@@ -264,13 +266,15 @@ class TrainData:
         self._samplers: dict[tuple, Any] = {}
 
     def _open(self, split, ids, features, cache_root):
-        from goinav_data.dataset import ClipDataset, DatasetError
+        from goinav_data.dataset import ClipDataset, DatasetError, IntegrityError
 
         try:
             return ClipDataset(
                 self.root, split, clip_len=self.cfg.train.clip_frames, views=ids, features=features,
                 cache_root=cache_root,
             )  # fmt: skip
+        except IntegrityError:
+            raise  # keeps its type: the CLI reports a corrupt file as a failed check (exit 1)
         except DatasetError as e:
             raise DataError(str(e)) from None
 

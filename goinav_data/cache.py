@@ -14,6 +14,7 @@ stale corruption parameters; :func:`verify_feature_cache` also rehashes the shar
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -27,8 +28,9 @@ from typing import Any
 import numpy as np
 
 from goinav_data.encoders import check_encoder, encode_batch, load_encoder
+from goinav_data.integrity import FileChecker, check_path, trust, verified_keys
 from goinav_data.tables import DatasetError, DatasetTables, corruption_of, read_dataset_sha256
-from goinav_sim.files import sha256_file
+from goinav_sim.files import sha256_file, write_error
 
 CACHE_FORMAT_VERSION = "1.0.0"
 CACHE_MANIFEST = "cache.json"
@@ -76,6 +78,7 @@ def default_cache_views(root: str | Path) -> list[str]:
 
     from goinav_data.index import INDEX_FILES
 
+    FileChecker(root).check(INDEX_FILES["mixes"])  # the bytes are checked before they are used
     return sorted(set(pl.read_parquet(Path(root) / INDEX_FILES["mixes"], columns=["view_id"])["view_id"]))
 
 
@@ -141,17 +144,13 @@ def build_feature_cache(
     token_shape = (int(probe.shape[1]), int(probe.shape[2]))
     shards, placed = _place_streams(streams, frames, token_shape, dtype)
 
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}"
+    _writing(lambda: out_dir.parent.mkdir(parents=True, exist_ok=True), out_dir.parent)
+    remove_stale_builds(out_dir)
     shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
+    _writing(tmp.mkdir, tmp)
     try:
-        arrays = [
-            np.lib.format.open_memmap(
-                tmp / f"shard-{i:05d}.npy", mode="w+", dtype=dtype, shape=(rows, *token_shape)
-            )
-            for i, rows in enumerate(shards)
-        ]
+        arrays = [_shard(tmp / f"shard-{i:05d}.npy", dtype, (rows, *token_shape)) for i, rows in enumerate(shards)]
         _encode_streams(enc, tables, streams, frames, placed, arrays, batch_size, token_shape, progress)
         for a in arrays:
             a.flush()
@@ -160,13 +159,67 @@ def build_feature_cache(
             enc, weight_sha, tables, dtype, token_shape, tmp, shards, placed, view_stream
         )
         manifest["created_with"] = {"batch_size": batch_size, "n_views": len(view_ids), "frames": total}
-        (tmp / CACHE_MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+        text = json.dumps(manifest, indent=1, sort_keys=True) + "\n"
+        _writing(lambda: (tmp / CACHE_MANIFEST).write_text(text), out_dir / CACHE_MANIFEST)
         tables.close()
-        _swap_in(tmp, out_dir)
+        _writing(lambda: _swap_in(tmp, out_dir), out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out_dir
+
+
+def _writing(step: Callable[[], Any], path: Path) -> Any:
+    """Run a write step; an I/O failure becomes a one-line :class:`WriteError` naming ``path``."""
+    try:
+        return step()
+    except Exception as e:
+        err = write_error(e, path)
+        if err is None or err is e:
+            raise
+        raise err from e
+
+
+def _shard(path: Path, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
+    """A new ``.npy`` shard, memory-mapped for writing, its blocks allocated first: a sparse file
+    on a full disk would fail later as SIGBUS inside the map, killing the process without a word."""
+
+    def make() -> np.ndarray:
+        a = np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=shape)
+        with open(path, "r+b") as f:
+            try:
+                os.posix_fallocate(f.fileno(), 0, os.fstat(f.fileno()).st_size)
+            except OSError as e:
+                if e.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):  # no preallocation there
+                    raise
+        return a
+
+    return _writing(make, path)
+
+
+def remove_stale_builds(out_dir: Path) -> list[Path]:
+    """Remove the temporary and set-aside directories (``.<key>.tmp-<pid>``, ``.<key>.old-<pid>``)
+    that a killed ``goinav encode`` of this cache left, skipping those of running processes."""
+    removed = []
+    for p in out_dir.parent.glob(f".{out_dir.name}.*-*"):
+        m = re.fullmatch(re.escape(f".{out_dir.name}.") + r"(tmp|old)-(\d+)", p.name)
+        if m is None or not p.is_dir() or p.is_symlink() or _running(int(m.group(2))):
+            continue
+        shutil.rmtree(p, ignore_errors=True)
+        removed.append(p)
+    return removed
+
+
+def _running(pid: int) -> bool:
+    if pid == os.getpid():
+        return False  # this process's own leftovers are stale by now
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:
+        return True
+    return True
 
 
 def _cache_manifest(enc, weight_sha, tables, dtype, token_shape, tmp, shards, placed, view_stream) -> dict:
@@ -277,7 +330,11 @@ def _swap_in(tmp: Path, out_dir: Path) -> None:
     if out_dir.exists():
         old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}"
         os.replace(out_dir, old)
-        os.replace(tmp, out_dir)
+        try:
+            os.replace(tmp, out_dir)
+        except BaseException:
+            os.replace(old, out_dir)  # put the older cache back rather than leave none
+            raise
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.replace(tmp, out_dir)
@@ -322,7 +379,12 @@ class FeatureCache:
         state = dict(self.__dict__)
         state["_maps"] = {}
         state["_pid"] = -1
+        state["_trusted"] = verified_keys()  # shards checked here need no second check there
         return state
+
+    def __setstate__(self, state: dict) -> None:
+        trust(state.pop("_trusted", ()))
+        self.__dict__.update(state)
 
     def _map(self, shard: int) -> np.ndarray:
         if self._pid != os.getpid():
@@ -330,6 +392,9 @@ class FeatureCache:
         m = self._maps.get(shard)
         if m is None:
             info = self.manifest["shards"][shard]
+            # the tokens are checked against cache.json once per process before any is returned
+            check_path(self.dir / info["file"], str(self.dir / info["file"]), (str(info.get("sha256")), None),
+                       CACHE_MANIFEST, mcap=False, hint="rebuild it with `goinav encode ... --force`")  # fmt: skip
             m = np.load(self.dir / info["file"], mmap_mode="r", allow_pickle=False)
             if m.shape != (info["rows"], *self.token_shape) or m.dtype != self.dtype:
                 raise FeatureCacheError(

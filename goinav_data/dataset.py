@@ -21,12 +21,13 @@ import numpy as np
 
 from goinav_data.cache import open_feature_cache
 from goinav_data.index import INDEX_FILES
+from goinav_data.integrity import FileChecker, IntegrityError
 from goinav_data.manifest import MANIFEST
 from goinav_data.tables import DatasetError, DatasetTables, corruption_of, read_dataset_sha256
 
 # The reader's names stay importable from here (goinav_data.dataset.DatasetError is public API).
-__all__ = ["CLIP_LEN", "MIXES", "ClipDataset", "DatasetError", "DatasetTables", "corruption_of",
-           "mix_views", "read_dataset_sha256"]  # fmt: skip
+__all__ = ["CLIP_LEN", "MIXES", "ClipDataset", "DatasetError", "DatasetTables", "IntegrityError",
+           "corruption_of", "mix_views", "read_dataset_sha256"]  # fmt: skip
 
 CLIP_LEN = 4
 """Frames per training clip: "four-frame clips, corresponding to three consecutive action transitions" (A.2.3)."""
@@ -34,12 +35,15 @@ MIXES = ("aligned", "variational-90-10")
 # -------------------------------------------------------------------------------------- datasets
 
 
-def mix_views(root: str | Path, mix: str, split: str) -> list[str]:
-    """Distinct view ids of a named mix in a split (``mixes.parquet``), sorted."""
+def mix_views(root: str | Path, mix: str, split: str, verify: bool = True) -> list[str]:
+    """Distinct view ids of a named mix in a split (``mixes.parquet``, checked against the manifest
+    first unless ``verify`` is off), sorted."""
     import polars as pl
 
     if mix not in MIXES:
         raise DatasetError(f"unknown mix {mix!r}; choose from {', '.join(MIXES)}")
+    if verify and (Path(root) / MANIFEST).is_file():
+        FileChecker(root).check(INDEX_FILES["mixes"])
     try:
         m = pl.read_parquet(Path(root) / INDEX_FILES["mixes"]).filter(
             (pl.col("mix") == mix) & (pl.col("split") == split)
@@ -59,7 +63,8 @@ class ClipDataset:
     every view of the split. ``features``: an encoder name or object (``goinav_data.encoders``) whose
     feature cache (``goinav encode``) supplies ``features`` instead of ``rgb``; a stale cache is refused.
     ``cache_root``: where caches live (default ``<root>/.features``). ``with_rgb``: also read pixels
-    when features are used. ``views``: an explicit list of view ids (overrides ``mix``).
+    when features are used. ``views``: an explicit list of view ids (overrides ``mix``). ``verify``:
+    check every file before reading it (``goinav_data.integrity``; off only for benchmarks).
     """
 
     def __init__(
@@ -72,6 +77,7 @@ class ClipDataset:
         cache_root: str | Path | None = None,
         with_rgb: bool | None = None,
         views: list[str] | None = None,
+        verify: bool = True,
     ) -> None:
         import polars as pl
 
@@ -84,13 +90,13 @@ class ClipDataset:
         if views is not None:
             wanted = sorted(set(views))
         elif mix is not None:
-            wanted = mix_views(self.root, mix, split)
+            wanted = mix_views(self.root, mix, split, verify=verify)
         else:
             wanted = None
         filt = pl.col("split") == split
         if wanted is not None:
             filt = filt & pl.col("view_id").is_in(wanted)
-        self.tables = DatasetTables(self.root, filt)
+        self.tables = DatasetTables(self.root, filt, verify=verify)
         v = self.tables.views
         if wanted is not None and v.height != len(wanted):
             missing = sorted(set(wanted) - set(v["view_id"].to_list()))

@@ -462,6 +462,60 @@ def scan_mcap(data: bytes, where: str = "<mcap>") -> McapScan:
     return scan
 
 
+def check_mcap_crcs(data: bytes | memoryview, where: str = "<mcap>") -> None:
+    """The loaders' integrity check of a whole MCAP file: magic, top-level record bounds and the
+    chunk and summary CRCs, without parsing a message (:func:`scan_mcap` does all that and more, at
+    several times the cost). Every payload a loader reads sits in a chunk; the data-section CRC would
+    cover those bytes a second time, so it is left to ``goinav validate`` (and the loaders' sha256
+    covers the whole file). Raises :class:`EpisodeFormatError` naming ``where``."""
+    mv = memoryview(data)
+    n = len(mv)
+    if n < 2 * len(_MAGIC) + 9 + 20 or mv[:8] != _MAGIC:
+        raise EpisodeFormatError(f"{where}: not an MCAP file (bad leading magic or too short)")
+    if mv[-8:] != _MAGIC:
+        raise EpisodeFormatError(f"{where}: truncated MCAP file (no trailing magic)")
+    pos, end, data_end, footer_at = 8, n - 8, None, None
+    while pos < end:
+        if pos + 9 > end:
+            raise EpisodeFormatError(f"{where}: record runs past its end at byte {pos}")
+        op, length = struct.unpack_from("<BQ", mv, pos)
+        body = pos + 9
+        if length > end - body:
+            raise EpisodeFormatError(f"{where}: record runs past its end at byte {pos}")
+        if op == 0x06:  # Chunk: start, end, uncompressed size, CRC, compression, records
+            if length < 36:
+                raise EpisodeFormatError(f"{where}: chunk at byte {pos} is too short")
+            size, crc, clen = struct.unpack_from("<QII", mv, body + 16)
+            rec_len_at = body + 32 + clen
+            if rec_len_at + 8 > body + length:
+                raise EpisodeFormatError(f"{where}: chunk at byte {pos} runs past its end")
+            (rlen,) = struct.unpack_from("<Q", mv, rec_len_at)
+            records = mv[rec_len_at + 8 : rec_len_at + 8 + rlen]
+            if rec_len_at + 8 + rlen > body + length:
+                raise EpisodeFormatError(f"{where}: chunk at byte {pos} runs past its end")
+            compression = bytes(mv[body + 32 : body + 32 + clen]).decode("utf-8", "replace")
+            inner = _decompress(compression, bytes(records), size, where) if compression else records
+            if len(inner) != size:
+                raise EpisodeFormatError(f"{where}: chunk at byte {pos} has the wrong size")
+            if crc and zlib.crc32(inner) != crc:
+                raise EpisodeFormatError(f"{where}: chunk at byte {pos} fails its CRC")
+        elif op == 0x0F:  # DataEnd
+            data_end = pos
+        elif op == 0x02:  # Footer
+            footer_at = pos
+            break
+        pos = body + length
+    if footer_at is None or footer_at + 9 + 20 != n - 8:
+        raise EpisodeFormatError(f"{where}: footer missing or not at the end")
+    if data_end is None:
+        raise EpisodeFormatError(f"{where}: no DataEnd record")
+    summary_start, _offset_start, summary_crc = struct.unpack_from("<QQI", mv, footer_at + 9)
+    if summary_crc and (
+        summary_start > footer_at or zlib.crc32(mv[summary_start : footer_at + 9 + 16]) != summary_crc
+    ):
+        raise EpisodeFormatError(f"{where}: summary section fails its CRC")
+
+
 # ------------------------------------------------------------------------------------------ reading
 
 

@@ -2,7 +2,8 @@
 
 :class:`DatasetTables` opens ``episodes``/``steps``/``priors``/``views`` once and reads frames and local
 prior queries with ``pread`` at the byte ranges the indexes store (no MCAP parsing); file descriptors
-live in a small per-process LRU and are dropped when pickled, so DataLoader workers open their own.
+live in a small per-process LRU and are dropped when pickled, so DataLoader workers open their own;
+each file is checked (manifest sha256, MCAP CRCs: ``goinav_data.integrity``) when first opened.
 :func:`read_dataset_sha256` reads a root's identity from its manifest (format major checked) and
 :func:`corruption_of` gives a view's corruption exactly as the simulator draws it. Used by
 ``goinav_data.dataset`` (clips) and ``goinav_data.cache`` (the feature cache), which import this
@@ -11,7 +12,6 @@ module and not each other. The byte layout: docs/data.md, sections "Parquet inde
 
 from __future__ import annotations
 
-import json
 import os
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from goinav_data.index import INDEX_FILES
+from goinav_data.integrity import DatasetError, FileChecker, read_manifest, trust, verified_keys
 from goinav_data.manifest import MANIFEST
 from goinav_data.mcap_io import FORMAT_VERSION, POINT_FIELDS, decode_image
 from goinav_sim import constants as C
@@ -28,10 +29,6 @@ from goinav_sim import constants as C
 RAW_FRAME_BYTES = C.IMAGE_SIZE * C.IMAGE_SIZE * 3
 PRIOR_BYTES = C.PRIOR_QUERY_POINTS * len(POINT_FIELDS) * 4
 MAX_OPEN_FILES = 64  # per process: enough for locality, far below the usual 1024 descriptor limit
-
-
-class DatasetError(ValueError):
-    """A dataset root, split, mix or view the loader cannot use (one-line message)."""
 
 
 def _safe_file(root: Path, rel: str) -> Path:
@@ -45,11 +42,11 @@ def _safe_file(root: Path, rel: str) -> Path:
 
 def read_dataset_sha256(root: str | Path) -> str:
     """The ``dataset_sha256`` of a root's manifest (checked format major version)."""
-    path = Path(root) / MANIFEST
-    try:
-        m = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise DatasetError(f"{path}: not a readable dataset manifest ({e})") from None
+    return _manifest_sha256(Path(root), read_manifest(root))
+
+
+def _manifest_sha256(root: Path, m: dict) -> str:
+    path = root / MANIFEST
     fv = str(m.get("format_version", ""))
     if fv.split(".")[0] != FORMAT_VERSION.split(".")[0]:
         raise DatasetError(f"{path}: format version {fv!r} is not {FORMAT_VERSION.split('.')[0]}.x")
@@ -77,15 +74,22 @@ class DatasetTables:
     """The index tables of a root as flat numpy arrays, plus per-process ``pread`` access to frames.
 
     Built once in the parent process (a few hundred ms for goinav-v1); pickles without file state.
+    ``verify`` (default): every file is checked against the manifest and its CRCs before its first
+    byte is used (``goinav_data.integrity``); off only to measure what the check costs.
     """
 
-    def __init__(self, root: str | Path, view_filter: Any = None) -> None:
+    def __init__(self, root: str | Path, view_filter: Any = None, verify: bool = True) -> None:
         import polars as pl
 
         self.root = Path(root)
         if not (self.root / MANIFEST).is_file():
             raise DatasetError(f"{self.root}: not a dataset root (no {MANIFEST})")
-        self.dataset_sha256 = read_dataset_sha256(self.root)
+        manifest = read_manifest(self.root)
+        self.dataset_sha256 = _manifest_sha256(self.root, manifest)
+        self.checker = FileChecker(self.root, manifest) if verify else None
+        if self.checker is not None:  # the indexes' bytes are checked before polars parses them
+            for name in ("views", "episodes", "steps", "priors"):
+                self.checker.check(INDEX_FILES[name])
         try:
             views = pl.read_parquet(self.root / INDEX_FILES["views"])
             episodes = pl.read_parquet(
@@ -155,7 +159,12 @@ class DatasetTables:
         state = dict(self.__dict__)
         state["_fds"] = OrderedDict()
         state["_pid"] = -1  # the receiving process opens its own descriptors
+        state["_trusted"] = verified_keys()  # files checked here need no second check there
         return state
+
+    def __setstate__(self, state: dict) -> None:
+        trust(state.pop("_trusted", ()))
+        self.__dict__.update(state)
 
     def _fd(self, rel: str) -> int:
         if self._pid != os.getpid():  # a forked worker must not share the parent's offsets/LRU
@@ -164,6 +173,12 @@ class DatasetTables:
         fd = self._fds.get(rel)
         if fd is None:
             fd = os.open(self.root / rel, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+            if self.checker is not None:  # before any byte of the file is returned
+                try:
+                    self.checker.check_fd(fd, rel, mcap=True)
+                except BaseException:
+                    os.close(fd)
+                    raise
             self._fds[rel] = fd
             if len(self._fds) > MAX_OPEN_FILES:
                 _, old = self._fds.popitem(last=False)

@@ -190,8 +190,12 @@ def test_truncated_episode_file_is_reported(loader_dataset, tmp_path):
     ds = ClipDataset(root, "train", mix=None)
     f = root / ds.tables.episode(ds.view_rows[-1]["episode_id"]).file
     os.truncate(f, f.stat().st_size // 2)
-    with pytest.raises(DatasetError, match="short read"):
+    # the integrity check (size against the manifest) names the file before any read comes up short
+    with pytest.raises(DatasetError, match="truncated or replaced"):
         ds[len(ds) - 1]
+    unchecked = ClipDataset(root, "train", mix=None, verify=False)  # without it: the short read
+    with pytest.raises(DatasetError, match="short read"):
+        unchecked[len(unchecked) - 1]
 
 
 # ------------------------------------------------------------------------------------- samplers
