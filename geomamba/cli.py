@@ -3,7 +3,8 @@
 ``goinav train`` (paper 5.1, A.2.2, A.2.4, A.2.5): stage 0 (geometry autoencoder), stage 1 (aligned) and
 stage 2 (90/10 variational with the frozen stage-1 teacher) over a dataset root, through
 ``geomamba.train.train`` and the batch sources of ``geomamba.data``. Heavy imports (torch) stay inside
-the command so ``goinav --help`` is fast. A user's mistake is one line on stderr and exit code 2.
+the command so ``goinav --help`` is fast. A user's mistake is one line on stderr and exit code 2; a
+corrupt dataset file or a failed write (full disk, no permission) is one line and exit code 1.
 """
 
 from __future__ import annotations
@@ -25,6 +26,16 @@ RGB = "rgb"  # --features value: ignore caches, encode RGB on the fly
 def _fail(msg: str) -> None:
     typer.echo(f"goinav train: {msg}", err=True)
     raise typer.Exit(2)
+
+
+def _failed(e: Exception) -> None:
+    """A run that failed on the machine, not on the user's input (a corrupt dataset file, a full
+    disk, no permission): one line and the error's ``exit_code`` (1)."""
+    from goinav_sim.files import failure_line
+
+    line, code = failure_line(e)
+    typer.echo(f"goinav train: {line}", err=True)
+    raise typer.Exit(code)
 
 
 def _set_help() -> str:
@@ -315,7 +326,7 @@ def _open_data(dataset: Path, cfg, features: str, cache_root: Path | None, epoch
     """(TrainData, vision encoder or None, the encoder record of run_info, dataset sha256): the visual
     input is a feature cache of the chosen encoder, else raw RGB for the frozen ViT."""
     from geomamba.data import DataError, TrainData
-    from goinav_data.dataset import DatasetError, read_dataset_sha256
+    from goinav_data.dataset import DatasetError, IntegrityError, read_dataset_sha256
     from goinav_data.encoders import EncoderError, load_encoder
 
     vision = None
@@ -346,6 +357,8 @@ def _open_data(dataset: Path, cfg, features: str, cache_root: Path | None, epoch
             if features == "dinov2":
                 encoder_info.update({k: v for k, v in enc.info.items() if k not in encoder_info})
         dataset_sha = read_dataset_sha256(dataset)
+    except IntegrityError as e:
+        _failed(e)
     except (DataError, DatasetError, EncoderError) as e:
         _fail(str(e))
     except (OSError, ValueError) as e:  # weights file named in the config
@@ -365,7 +378,8 @@ def _run_stages(cfg, data, con: _Console, follower, rank: int, world: int, *, ou
     from geomamba.data import DataError
     from geomamba.train import pretrain_geometry, train
     from geomamba.world_model import get_model_class
-    from goinav_data.dataset import DatasetError
+    from goinav_data.dataset import DatasetError, IntegrityError
+    from goinav_sim.files import WriteError, write_atomic
 
     summary: dict = {}
     try:
@@ -378,19 +392,23 @@ def _run_stages(cfg, data, con: _Console, follower, rank: int, world: int, *, ou
             if point_batches is None:
                 _fail("stage 0 trains the frozen geometry encoder; this config has none to pretrain")
             if con.main:
-                out.mkdir(parents=True, exist_ok=True)
-                (out / "config.json").write_text(
-                    json.dumps({"config": json.loads(cfg.to_json()), "run_info": run_info}, indent=2) + "\n"
-                )
+                body = json.dumps({"config": json.loads(cfg.to_json()), "run_info": run_info}, indent=2) + "\n"
+                write_atomic(out / "config.json", body.encode())
             pretrain_geometry(cfg, point_batches, out, dev, con.say)
         else:
             summary = train(cfg, out, data.train_batches, data.val_batches if data.has_val else None,
                             point_batches, resume=resume, run_info=run_info, device=dev, vision=vision,
                             checkpoint_every=checkpoint_every, stop_after_steps=stop_after_steps, log=con.say)  # fmt: skip
         follower()
+    except (IntegrityError, WriteError) as e:  # a corrupt file read, a full disk: exit 1
+        con.stop()
+        _failed(e)
     except (DataError, DatasetError, FileExistsError) as e:
         con.stop()
         _fail(str(e))
+    except OSError as e:  # any other failed file operation, still one line
+        con.stop()
+        _failed(e)
     finally:
         con.stop()
         data.close()

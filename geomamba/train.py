@@ -27,7 +27,7 @@ from safetensors.torch import save_file
 from geomamba.config import GeoMambaConfig, strip_retired
 from geomamba.pointenc import LATENT_USE_FLOOR, PointAutoencoder, latent_probe
 from geomamba.world_model import build_model
-from goinav_sim.files import atomic_path
+from goinav_sim.files import atomic_path, remove_stale_temporaries, write_atomic, write_error
 
 Batches = Callable[[dict, int], Iterable[dict]]
 FORMAT_VERSION = "1"
@@ -175,14 +175,22 @@ class MetricsLog:
     def truncate_after(self, step: int) -> None:
         if not self.path.exists():
             return
-        keep = [
-            ln for ln in self.path.read_text().splitlines() if ln and json.loads(ln).get("step", 0) <= step
-        ]
-        self.path.write_text("".join(ln + "\n" for ln in keep))
+        keep = []
+        for ln in self.path.read_text().splitlines():
+            try:
+                rec = json.loads(ln) if ln else None
+            except json.JSONDecodeError:
+                continue  # the torn last line of a write that failed (full disk, kill)
+            if rec is not None and rec.get("step", 0) <= step:
+                keep.append(ln)
+        write_atomic(self.path, "".join(ln + "\n" for ln in keep).encode())
 
     def write(self, record: dict) -> None:
-        with open(self.path, "a") as f:
-            f.write(json.dumps(record, sort_keys=True) + "\n")
+        try:
+            with open(self.path, "a") as f:
+                f.write(json.dumps(record, sort_keys=True) + "\n")
+        except OSError as e:  # one line naming the file (goinav_sim.files.WriteError)
+            raise write_error(e, self.path) from e
 
 
 def pretrain_geometry(
@@ -197,6 +205,8 @@ def pretrain_geometry(
     Skipped when ``geometry_encoder.safetensors`` already exists in ``out_dir`` (resume)."""
     out = Path(out_dir)
     path = out / "geometry_encoder.safetensors"
+    if (dist is None or dist.main) and out.is_dir():
+        clean_run_dir(out)
     if path.exists():
         with safe_open(str(path), framework="pt") as f:
             return {k: f.get_tensor(k) for k in f.keys()}
@@ -242,6 +252,12 @@ def pretrain_geometry(
     return state
 
 
+def clean_run_dir(out: Path) -> list[Path]:
+    """Remove the temporaries a killed run left in ``out`` and its checkpoints (their writer's process
+    is gone), so a resumed run holds only whole files."""
+    return remove_stale_temporaries(out) + remove_stale_temporaries(out / "checkpoints")
+
+
 def _validate(
     model, val_batches: Batches | None, phase: dict, epoch: int, device, dist: _Dist
 ) -> float | None:
@@ -280,6 +296,8 @@ def train(
     dist = _Dist()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    if dist.main:
+        clean_run_dir(out)
     dev = _device(device)
     _start_run_dir(cfg, out, resume, run_info, vision, dist)
     torch.manual_seed(cfg.train.seed)
@@ -326,9 +344,8 @@ def _start_run_dir(cfg: GeoMambaConfig, out: Path, resume: bool, run_info: dict 
     if vision is not None:
         run_info.setdefault("encoder", vision.info)  # encoder id + weight hash of raw-RGB runs
     if dist.main:
-        config_path.write_text(
-            json.dumps({"config": json.loads(cfg.to_json()), "run_info": run_info}, indent=2) + "\n"
-        )
+        body = json.dumps({"config": json.loads(cfg.to_json()), "run_info": run_info}, indent=2) + "\n"
+        write_atomic(config_path, body.encode())
 
 
 def _load_frozen_geometry(model, cfg: GeoMambaConfig, point_batches, out: Path, dev, log, dist) -> str:
@@ -514,6 +531,9 @@ def plot_metrics(out_dir: str | Path) -> Path:
     ax.legend()
     fig.tight_layout()
     path = out / "loss_curve.png"
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    try:
+        with atomic_path(path, suffix=".png") as tmp:  # matplotlib picks the format by extension
+            fig.savefig(tmp, dpi=100)
+    finally:
+        plt.close(fig)
     return path

@@ -18,6 +18,16 @@ def _fail(msg: str, code: int = 2) -> typer.Exit:
     return typer.Exit(code)
 
 
+def _failed(verb: str, e: Exception) -> typer.Exit:
+    """A command that failed on the machine, not on the user's input (a full disk, no permission, a
+    corrupt file): one line ``goinav <verb>: ...`` and the error's ``exit_code`` (1)."""
+    from goinav_sim.files import failure_line
+
+    line, code = failure_line(e)
+    typer.echo(f"goinav {verb}: {line}", err=True)
+    return typer.Exit(code)
+
+
 def _recipe(path: Path):
     from goinav_data.recipe import RecipeError, load_recipe
 
@@ -72,6 +82,8 @@ def generate_cmd(
         res = generate(r, out, workers=workers, resume=resume, executor=executor, progress=progress)
     except GenerateError as e:
         raise _fail(str(e)) from None
+    except OSError as e:  # a full disk or a permission error: WriteError names the file
+        raise _failed("generate", e) from None
     typer.echo(
         f"{out}: {res.episodes_total} episodes ({res.episodes_run} simulated now) in {res.seconds:.1f} s; "
         f"dataset_sha256 {res.dataset_sha256}"

@@ -2,7 +2,8 @@
 
 A typer command function (registered by the lead in ``goinav_data/cli.py`` with
 ``app.command("encode")(encode_command)``); the work is :func:`goinav_data.cache.build_feature_cache`.
-A user's mistake (no such root, unknown encoder, bad option) is one line on stderr and exit code 2.
+A user's mistake (no such root, unknown encoder, bad option) is one line on stderr and exit code 2;
+a corrupt dataset file or a failed write (full disk) is one line ``goinav encode: ...`` and exit 1.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ def encode_command(
             typer.echo(name)
         return
     from goinav_data.cache import build_feature_cache
-    from goinav_data.dataset import DatasetError
+    from goinav_data.dataset import DatasetError, IntegrityError
 
     if not (dataset / "dataset.json").is_file():
         typer.echo(f"error: {dataset}: not a dataset root (no dataset.json)", err=True)
@@ -65,9 +66,15 @@ def encode_command(
             force=force,
             progress=tick,
         )
-    except (EncoderError, DatasetError) as e:
+    except (EncoderError, DatasetError, OSError) as e:
         if bar is not None:
             bar.stop()
+        if isinstance(e, IntegrityError | OSError):  # a corrupt file, a full disk: exit 1
+            from goinav_sim.files import failure_line
+
+            line, code = failure_line(e)
+            typer.echo(f"goinav encode: {line}", err=True)
+            raise typer.Exit(code) from None
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
     bar.stop()

@@ -210,10 +210,15 @@ def _run_local(tasks: list[dict], root: str, fmt: dict, workers: int, tick: Call
     ctx = mp.get_context("spawn")  # never fork a process that may hold a Vulkan device
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
         pending = {pool.submit(run_episode_task, t, root, fmt) for t in tasks}
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_EXCEPTION)
-            for fut in done:
-                tick(fut.result())  # re-raises a worker's exception here
+        try:
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_EXCEPTION)
+                for fut in done:
+                    tick(fut.result())  # re-raises a worker's exception here
+        except BaseException:
+            # a full disk fails every episode after it: stop now instead of running them all
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
 
 
 def _run_ray(tasks: list[dict], root: str, fmt: dict, workers: int, tick: Callable[[dict], None]) -> None:
