@@ -1,7 +1,8 @@
 """``goinav validate`` and ``goinav info``: trust a dataset root before using it (issue 3 "Commands").
 
 :func:`validate` returns a list of problems, each one line naming the file: the manifest (parses, a known
-format major version, every listed file present with its size and sha256, ``dataset_sha256`` recomputed),
+format major version, every key :func:`info` prints, with its counts agreeing with the indexes, every
+listed file present with its size and sha256, ``dataset_sha256`` recomputed),
 every path read from an index or the manifest (relative, no ``..``, no symlink leading out of the root),
 every episode file (MCAP structure, record bounds, chunk / data / summary CRCs, the ``episode`` record,
 message counts against the ``steps`` and ``priors`` indexes and the MCAP statistics, payload offsets,
@@ -33,6 +34,35 @@ from goinav_data.mcap_io import (
 from goinav_sim.files import sha256_file
 
 PER_FRAME_TOPICS = (TOPIC_RGB, TOPIC_POSE)
+INFO_FIELDS = ("name", "format_version", "dataset_sha256", "recipe_sha256")
+"""Top-level manifest strings ``goinav info`` prints (``generator.version`` and ``counts`` too)."""
+INFO_COUNTS = ("episodes", "unique_transitions", "paper_unique_transitions", "frames", "views", "suite_jobs")
+INFO_TALLIES = ("episodes_by_split", "episodes_by_family", "views_by_split", "views_by_condition", "mixes")
+
+
+def manifest_key_problems(m: dict) -> list[str]:
+    """Every key ``goinav info`` prints that the manifest lacks or holds in the wrong type, one line
+    each (``scene_version`` may be absent: scene 1, as in datasets made before scene versions)."""
+    out = []
+    for key in INFO_FIELDS:
+        if not isinstance(m.get(key), str) or not m[key]:
+            out.append(f"{MANIFEST}: no {key!r} string (goinav info prints it)")
+    gen = m.get("generator")
+    if not isinstance(gen, dict) or not isinstance(gen.get("version"), str):
+        out.append(f"{MANIFEST}: no 'generator' object with a 'version' string (goinav info prints it)")
+    c = m.get("counts")
+    if not isinstance(c, dict):
+        return [*out, f"{MANIFEST}: no 'counts' object (goinav info prints its counts)"]
+    for key in INFO_COUNTS:
+        v = c.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            what = "missing" if key not in c else f"{v!r}, not a count"
+            out.append(f"{MANIFEST}: counts.{key} is {what} (goinav info prints it)")
+    for key in INFO_TALLIES:
+        v = c.get(key)
+        if not isinstance(v, dict) or any(isinstance(n, bool) or not isinstance(n, int) for n in v.values()):
+            out.append(f"{MANIFEST}: counts.{key} is not a table of counts (goinav info prints it)")
+    return out
 
 
 def safe_path(root: Path, rel: Any) -> tuple[Path | None, str | None]:
@@ -99,6 +129,7 @@ def check_manifest(root: Path, problems: list[str]) -> dict | None:
             f"(this goinav reads {_major(FORMAT_VERSION)}.x)"
         )
         return None
+    problems.extend(manifest_key_problems(manifest))
     files = manifest.get("files")
     if not isinstance(files, list):
         problems.append(f"{MANIFEST}: no 'files' list")
@@ -244,10 +275,11 @@ def validate(root: str | Path) -> list[str]:
             else None
         )
         counts = manifest.get("counts", {})
-        if isinstance(counts, dict) and counts.get("episodes") not in (None, ep.height):
-            problems.append(
-                f"{INDEX_FILES['episodes']}: {ep.height} episodes, {MANIFEST} says {counts.get('episodes')}"
-            )
+        for key, name, table in (("episodes", "episodes", ep), ("frames", "steps", tables["steps"]),
+                                 ("views", "views", tables["views"])):  # fmt: skip
+            said = counts.get(key) if isinstance(counts, dict) else None
+            if table is not None and isinstance(said, int) and said != table.height:
+                problems.append(f"{INDEX_FILES[name]}: {table.height} rows, {MANIFEST} says {said} {key}")
         dup = [k for k, c in Counter(ep["episode_id"].to_list()).items() if c > 1]
         if dup:
             problems.append(f"{INDEX_FILES['episodes']}: duplicate episode ids {dup[:3]}")
@@ -276,9 +308,15 @@ def validate(root: str | Path) -> list[str]:
 
 
 def info(root: str | Path) -> dict[str, Any]:
-    """Counts by split, family and condition, sizes and hashes, from the manifest (no file is hashed)."""
+    """Counts by split, family and condition, sizes and hashes, from the manifest (no file is hashed).
+    ValueError, one line, when the manifest lacks a key it prints (``goinav validate`` lists them all)."""
     root = Path(root)
     m = json.loads((root / MANIFEST).read_text(encoding="utf-8"))
+    if not isinstance(m, dict):
+        raise ValueError(f"{MANIFEST} is not a JSON object")
+    missing = manifest_key_problems(m)
+    if missing:
+        raise ValueError(f"{missing[0]}; `goinav validate {root}` lists every problem")
     files = m.get("files", [])
     by_kind: Counter = Counter()
     for f in files:
