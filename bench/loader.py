@@ -11,9 +11,14 @@ Four loaders, the same sampler indices (the dataset's mix, default ``aligned``),
   (built first with ``build_feature_cache`` if missing);
 - feature in-memory limit: the same clips sliced from the cache shards loaded into RAM.
 
-Both sides build the same item dict, so the ratio isolates storage. Targets: feature clips >= 50 % of
-their in-memory limit; image clips >= 400/s with 2 workers. Timed after a warm-up (worker start and
-first page-cache reads excluded), best of ``--repeats``.
+- image clips unchecked: ``ClipDataset(verify=False)``, without the integrity check of every file
+  (manifest sha256 and MCAP CRCs, ``goinav_data.integrity``) that the loaders make before reading.
+
+Both sides build the same item dict, so the ratio isolates storage. The checked image loader starts
+every pass with an empty check cache, so its workers check each file they touch within the pass
+(a training run checks each file once per run: this is the worst case). Targets: feature clips >= 50 %
+of their in-memory limit; image clips >= 400/s with 2 workers; checked >= 90 % of unchecked. Timed
+after a warm-up (worker start and first page-cache reads excluded), best of ``--repeats``.
 
     .venv/bin/python bench/loader.py                  # builds /tmp/goinav-mini-bench if missing
     .venv/bin/python bench/loader.py --dataset datasets/goinav-mini --workers 2 --json
@@ -117,14 +122,20 @@ class TransportOnly:
 
 
 def clips_per_second(
-    dataset, indices: list[int], workers: int, batch_size: int, warmup: int, repeats: int
+    dataset, indices: list[int], workers: int, batch_size: int, warmup: int, repeats: int, cold: bool = False
 ) -> float:
-    """Best of ``repeats`` timed passes over ``indices`` (after ``warmup`` batches) through a DataLoader."""
+    """Best of ``repeats`` timed passes over ``indices`` (after ``warmup`` batches) through a DataLoader;
+    ``cold``: forget every integrity check first, so the pass checks the files again."""
     import torch
     from torch.utils.data import DataLoader
 
+    from goinav_data import integrity
+
     best = 0.0
+    checked = integrity.verified_keys()
     for _ in range(repeats):
+        if cold:
+            integrity.forget()
         loader = DataLoader(
             dataset,
             batch_size=batch_size,
@@ -143,6 +154,7 @@ def clips_per_second(
             assert isinstance(batch["prior"], torch.Tensor)
         best = max(best, n / (time.perf_counter() - t0))
         del it, loader
+    integrity.trust(checked)  # the other loaders start from the checks this process had made
     return best
 
 
@@ -202,8 +214,10 @@ def main(argv: list[str] | None = None) -> dict:
         a_, b_ = img[probe], mem_img[probe]
         assert np.array_equal(a_["rgb"], b_["rgb"]) and np.array_equal(a_["prior"], b_["prior"])
         assert np.array_equal(feat[probe]["features"], mem_feat[probe]["features"])
+    unchecked = ClipDataset(root, a.split, clip_len=a.clip_len, mix=a.mix, verify=False)
     loaders = {
         "image": img,
+        "image_unchecked": unchecked,
         "image_in_memory": mem_img,
         "image_transport": TransportOnly(img, features=False),
         "feature": feat,
@@ -216,11 +230,14 @@ def main(argv: list[str] | None = None) -> dict:
         # Interleaved rounds, best of each: on a shared machine the load drifts during a run.
         for _ in range(a.repeats):
             for k, d in loaders.items():
-                rates[k] = max(rates[k], clips_per_second(d, idx, w, a.batch_size, a.warmup, 1))
+                cold = k == "image"
+                rates[k] = max(rates[k], clips_per_second(d, idx, w, a.batch_size, a.warmup, 1, cold))
         r = {"workers": w, "load_average": list(os.getloadavg())}
         r.update({f"{k}_clips_per_s": v for k, v in rates.items()})
         r["image_ratio"] = rates["image"] / rates["image_in_memory"]
         r["feature_ratio"] = rates["feature"] / rates["feature_in_memory"]
+        r["check_ratio"] = rates["image"] / rates["image_unchecked"]  # with / without the integrity check
+        r["check_target_met"] = bool(r["check_ratio"] >= 0.9)
         r["image_target_met"] = bool(rates["image"] >= 400) if w == 2 else None
         r["feature_target_met"] = bool(r["feature_ratio"] >= 0.5)
         runs.append(r)
@@ -252,6 +269,9 @@ def main(argv: list[str] | None = None) -> dict:
                   f"{r[f'{kind}_in_memory_clips_per_s']:7.0f}/s   ratio {r[f'{kind}_ratio']:.2f}   "
                   f"DataLoader transport limit {r[f'{kind}_transport_clips_per_s']:7.0f}/s   "
                   f"({target}: {'n/a' if met is None else 'met' if met else 'NOT met'})")  # fmt: skip
+        print(f"  integrity check: image clips {r['image_clips_per_s']:7.0f}/s checked, "
+              f"{r['image_unchecked_clips_per_s']:7.0f}/s unchecked, ratio {r['check_ratio']:.3f} "
+              f"(>= 0.90: {'met' if r['check_target_met'] else 'NOT met'})")  # fmt: skip
     return res
 
 
