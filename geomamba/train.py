@@ -171,6 +171,7 @@ class MetricsLog:
 
     def __init__(self, path: Path) -> None:
         self.path = path
+        self._ends_clean = False  # known to end with a newline (checked before the first append)
 
     def truncate_after(self, step: int) -> None:
         if not self.path.exists():
@@ -186,9 +187,17 @@ class MetricsLog:
         write_atomic(self.path, "".join(ln + "\n" for ln in keep).encode())
 
     def write(self, record: dict) -> None:
+        line = json.dumps(record, sort_keys=True) + "\n"
         try:
+            if not self._ends_clean:  # a failed write (full disk) may have left a torn last line
+                if self.path.exists() and self.path.stat().st_size:
+                    with open(self.path, "rb") as f:
+                        f.seek(-1, 2)
+                        if f.read(1) != b"\n":
+                            line = "\n" + line  # end the torn line so this record stays readable
+                self._ends_clean = True
             with open(self.path, "a") as f:
-                f.write(json.dumps(record, sort_keys=True) + "\n")
+                f.write(line)
         except OSError as e:  # one line naming the file (goinav_sim.files.WriteError)
             raise write_error(e, self.path) from e
 
