@@ -44,6 +44,9 @@ def score(
         "--plots",
         help="Also draw overhead path plots (one PNG per job, every run's paths) into DIR/plots with an index page.",
     ),
+    wide: bool = typer.Option(
+        False, "--wide", help="Show every column (all marginals, costs), however wide the terminal."
+    ),
 ) -> None:
     """Score stored rollouts: SR and SoftSPL per group, mean ± sd over seeds (paper A.1.7, docs/contracts.md).
 
@@ -55,7 +58,9 @@ def score(
     """
     from eval.report import score_command
 
-    code = score_command(directory, suite=suite, as_json=as_json, by=by, partial=partial, plots=plots)
+    code = score_command(
+        directory, suite=suite, as_json=as_json, by=by, partial=partial, plots=plots, wide=wide
+    )
     if code:
         raise typer.Exit(code)
 

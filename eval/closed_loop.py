@@ -28,7 +28,7 @@ from typing import Any
 
 from eval.planners import DEFAULT_PLANNER
 from eval.policies import EpisodeKey, PlannerPolicy, Policy
-from eval.rollouts import FORMAT, SIDE_CAR, write_rollouts
+from eval.rollouts import FORMAT, SIDE_CAR, naming, write_rollouts
 from eval.runner import check_selection, load_finished, run_episodes, run_parallel
 from goinav_sim.files import sha256_file, write_atomic  # the suite hash the scorer checks, by the same code
 
@@ -143,14 +143,18 @@ def _run_header(
     """run.json without costs and summary: what was played, by what (the resume identity)."""
     desc = pol.describe()
     run: dict[str, Any] = {"format": FORMAT, "name": name or out_dir.name}
-    # `suite` and `dataset` are path strings the scorer follows (eval.score.resolve_suite_path).
+    # `suite` and `dataset` are path strings the scorer follows (eval.score.resolve_suite_path):
+    # absolute, so `goinav score` works from any folder, and the suite also relative to the run folder,
+    # so a results tree moved together with its dataset still finds it (the sha256 decides).
     if suite_path is not None:
-        run["suite"] = str(suite_path)
+        suite_abs = Path(suite_path).resolve()
+        run["suite"] = str(suite_abs)
+        run["suite_from_run"] = os.path.relpath(suite_abs, out_dir.resolve())
         run["suite_sha256"] = sha256_file(suite_path)
     else:
         run["suite_sha256"] = None
     if dataset is not None:
-        run["dataset"] = str(dataset)
+        run["dataset"] = str(Path(dataset).resolve())
     run.update(selection)
     run.update(
         {
@@ -184,6 +188,18 @@ def _make_meter(pol: Policy, device: Any, params_loaded: int | None, model_evals
     return meter
 
 
+def _drop_cut_line(side_path: Path) -> None:
+    """Cut the side-car after its last complete line: a line cut short by a kill or a full disk would
+    otherwise run into the next appended row and hide every row after it from a later resume."""
+    if not side_path.exists():
+        return
+    data = side_path.read_bytes()
+    keep = data.rfind(b"\n") + 1
+    if keep < len(data):
+        with open(side_path, "r+b") as f:
+            f.truncate(keep)
+
+
 def _play(
     todo: list, rows_by_key: dict[EpisodeKey, dict], total: int, side_path: Path, pol: Policy,
     policy_factory: Callable[[], Policy] | None, play: Mapping[str, Any], progress: bool,
@@ -193,12 +209,14 @@ def _play(
     succ = sum(bool(r["success"]) for r in rows_by_key.values())  # every finished row is in the selection
     prog = _progress(total, len(rows_by_key), succ, progress and todo != [])
     state = {"n": len(rows_by_key), "succ": succ}
+    _drop_cut_line(side_path)
     with open(side_path, "a", encoding="utf-8") as side:
 
         def on_done(row: dict) -> None:
-            side.write(json.dumps(row) + "\n")
-            side.flush()
-            os.fsync(side.fileno())
+            with naming(side_path):
+                side.write(json.dumps(row) + "\n")
+                side.flush()
+                os.fsync(side.fileno())
             rows_by_key[(row["job_id"], row["seed"])] = row
             state["n"] += 1
             state["succ"] += bool(row["success"])
@@ -343,7 +361,8 @@ def run_scene_version(scene_version: int | None, dataset: str | Path | None, sui
 
 
 def _write_json(path: Path, obj: Mapping) -> None:
-    write_atomic(path, (json.dumps(obj, indent=2) + "\n").encode())
+    with naming(path):
+        write_atomic(path, (json.dumps(obj, indent=2) + "\n").encode())
 
 
 def evaluate_model(

@@ -278,6 +278,11 @@ def eval_command(
     except (CheckpointError, FileExistsError, FileNotFoundError, ValueError) as exc:
         _fail(str(exc))
         return
+    except OSError as exc:  # a full disk or no permission: one line (the writes left no temporary)
+        from eval.rollouts import write_failure
+
+        typer.echo(f"goinav eval: {write_failure(exc)}", err=True)
+        raise typer.Exit(1) from None
     s = res.run["summary"]
     typer.echo(
         f"{res.run['name']}: {s['rollouts']} rollouts ({res.ran} run, {res.skipped} already done), "

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from eval.score import ScoreReport
-from goinav_sim.files import atomic_path
+from goinav_sim.files import atomic_path, write_atomic
 
 DYNAMIC_OBSTACLE_AMPLITUDE = 0.85  # A.1.2, mirrors goinav_sim.constants (tests check it)
 ROOM_HALF = 4.0
@@ -292,6 +292,6 @@ def _write_index(out_dir: Path, entries: list[tuple[str, str, str]], run_names: 
     out = []
     for name, text in (("index.html", "\n".join(parts) + "\n"), ("index.md", "\n".join(md) + "\n")):
         p = out_dir / name
-        p.write_text(text)
+        write_atomic(p, text.encode())
         out.append(p)
     return out

@@ -16,13 +16,19 @@ Files written next to the scored runs (``DIR`` of ``goinav score DIR``):
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import shutil
 import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
 import polars as pl
 
+from eval.rollouts import write_failure
 from eval.score import (
     COST_KEYS,
     GROUPS,
@@ -32,7 +38,7 @@ from eval.score import (
     contract_json,
     score_directory,
 )
-from goinav_sim.files import write_atomic
+from goinav_sim.files import atomic_path
 
 GROUP_LABELS = {
     "aligned": "Aligned",
@@ -233,60 +239,165 @@ def markdown(report: ScoreReport, by_condition: bool = False) -> str:
     return "\n".join(out) + "\n"
 
 
+def _write_all(files: Sequence[tuple[Path, bytes]]) -> None:
+    """Write every file or none: each goes to its temporary first and all are renamed only once every
+    one is complete, so a full disk midway leaves the earlier score files as they were and no
+    temporary (each :func:`atomic_path` removes its own). A failure raises :class:`WriteFailure`."""
+    with contextlib.ExitStack() as stack:
+        for path, data in files:
+            try:
+                tmp = stack.enter_context(atomic_path(path))
+                with open(tmp, "wb") as f:
+                    f.write(data)
+                    f.flush()
+                    os.fsync(f.fileno())
+            except OSError as exc:
+                raise WriteFailure(write_failure(exc, path)) from exc
+
+
+class WriteFailure(Exception):
+    """A score file that could not be written (full disk, no permission): one line, ``<reason>
+    writing <path>``."""
+
+
 def write_outputs(report: ScoreReport, out_dir: Path, by_condition: bool = False) -> list[Path]:
-    """Write scores.json, scores.csv, scores.md (and scores_by_condition.csv) into ``out_dir``."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    written = []
+    """Write scores.json, scores.csv, scores.md (and scores_by_condition.csv) into ``out_dir``, all
+    or none (:func:`_write_all`)."""
     payload = json.dumps(contract_json(report), indent=2, allow_nan=False) + "\n"
-    for name, text in (
-        ("scores.json", payload),
-        ("scores.csv", scores_frame(report).write_csv()),
-        ("scores.md", markdown(report, by_condition)),
-    ):
-        write_atomic(out_dir / name, text.encode())
-        written.append(out_dir / name)
+    files = [
+        (out_dir / "scores.json", payload.encode()),
+        (out_dir / "scores.csv", scores_frame(report).write_csv().encode()),
+        (out_dir / "scores.md", markdown(report, by_condition).encode()),
+    ]
     if by_condition:
-        write_atomic(out_dir / "scores_by_condition.csv", conditions_frame(report).write_csv().encode())
-        written.append(out_dir / "scores_by_condition.csv")
-    return written
+        files.append((out_dir / "scores_by_condition.csv", conditions_frame(report).write_csv().encode()))
+    _write_all(files)
+    return [p for p, _ in files]
 
 
-def _rich_table(title: str, header: list[str], rows: list[list[str]], first: str):
+FOLD_MIN = 8
+"""Cells a folding first column (Method, Condition) keeps when a table is fitted to the terminal."""
+
+
+@dataclass
+class _Column:
+    """One column of a terminal table: its label (lines split by newlines) and its cells."""
+
+    label: str
+    cells: list[str]
+    first: bool = False
+    """The row label (Method, Condition): folds onto several lines instead of being cut."""
+
+    @property
+    def width(self) -> int:
+        """Natural width, with rich's padding of one cell each side."""
+        from rich.cells import cell_len
+
+        return 2 + max(cell_len(t) for t in [*self.label.split("\n"), *self.cells])
+
+
+def _table_width(cols: Sequence[_Column], fold: bool) -> int:
+    """Width of a rich table without outer edges: the columns plus one separator between two; with
+    ``fold`` the first column counts at most :data:`FOLD_MIN` + 2."""
+    widths = [min(c.width, FOLD_MIN + 2) if (fold and c.first) else c.width for c in cols]
+    return sum(widths) + len(cols) - 1
+
+
+def _fit(fixed: list[_Column], blocks: list[list[_Column]], width: int) -> int:
+    """How many of ``blocks`` (column groups in display order) fit beside ``fixed`` in ``width``.
+    Only the first column may fold; the others never shrink, so a shown number is never cut."""
+    n = 0
+    while n < len(blocks) and _table_width(fixed + [c for b in blocks[: n + 1] for c in b], True) <= width:
+        n += 1
+    return n
+
+
+def _label(h: str) -> str:
+    return h.replace(" Marginal", "\nmarginal").replace(" SoftSPL", "\nSoftSPL").replace(" SR", "\nSR")
+
+
+def _rich_table(title: str, cols: Sequence[_Column]):
     from rich.table import Table
 
-    t = Table(title=title)
-    for h in header:
-        label = h.replace(" Marginal", "\nmarginal").replace(" SoftSPL", "\nSoftSPL").replace(" SR", "\nSR")
-        # Score cells never wrap ("37.78 ± 6.94" on one line); a narrow terminal crops instead.
-        t.add_column(label, justify="left" if h == first else "right", no_wrap=h != first)
-    for r in rows:
-        t.add_row(*r)
+    t = Table(title=title, show_edge=False)
+    for c in cols:
+        # Score cells never wrap ("37.78 ± 6.94" on one line); only the row label folds.
+        t.add_column(c.label, justify="left" if c.first else "right", no_wrap=not c.first, overflow="fold")
+    for r in range(len(cols[0].cells)):
+        t.add_row(*(c.cells[r] for c in cols))
     return t
 
 
-def print_rich(report: ScoreReport, by_condition: bool, file: TextIO) -> None:
-    """The Table 1 layout, then the costs (own table, so the scores fit ~200 columns), then conditions."""
-    from rich.console import Console
+def _columns(header: list[str], rows: list[list[str]], label=_label) -> list[_Column]:
+    return [_Column(label(h), [r[k] for r in rows], first=k == 0) for k, h in enumerate(header)]
 
-    # On a terminal rich fits the window; in a file or a pipe keep whole lines.
-    console = Console(file=file, width=None if file.isatty() else 240)
+
+def _pairs(cols: list[_Column], start: int) -> list[list[_Column]]:
+    return [cols[k : k + 2] for k in range(start, len(cols) - 1, 2)]
+
+
+def _two_lines(h: str) -> str:
+    """A cost label on two lines at its last space ("Median latency\n(ms)")."""
+    return "\n".join(h.rsplit(" ", 1)) if h != "Method" else h
+
+
+@dataclass
+class _TermTable:
+    """A terminal table: the columns always shown, then optional blocks, in display order, of which
+    the first ``required`` always show (more would cut the table's purpose)."""
+
+    title: str
+    fixed: list[_Column]
+    blocks: list[list[_Column]]
+    required: int
+
+    def columns(self, n: int) -> list[_Column]:
+        return self.fixed + [c for b in self.blocks[:n] for c in b]
+
+
+def _terminal_tables(report: ScoreReport, by_condition: bool) -> list[_TermTable]:
+    """The scores (Aligned and Inconsistent always), the costs and the conditions (one run always)."""
     header, rows = table_rows(report)
     n_cost = len(cost_keys_present(report))
     cut = len(header) - n_cost
-    title = f"GOI-NAV scores (%, mean ± sd over seeds {seeds_text(report)})"
-    console.print(_rich_table(title, header[:cut], [r[:cut] for r in rows], "Method"))
+    cols = _columns(header[:cut], [r[:cut] for r in rows])
+    blocks = _pairs(cols, 1) + ([[cols[-1]]] if _partial(report) else [])
+    out = [_TermTable(f"GOI-NAV scores (%, mean ± sd over seeds {seeds_text(report)})", cols[:1], blocks, 2)]
     if n_cost:
-        console.print(
-            _rich_table(
-                "Costs per action (run.json)",
-                ["Method", *header[cut:]],
-                [[r[0], *r[cut:]] for r in rows],
-                "Method",
-            )
-        )
+        costs = _columns(["Method", *header[cut:]], [[r[0], *r[cut:]] for r in rows], _two_lines)
+        out.append(_TermTable("Costs per action (run.json)", costs[:1], [[c] for c in costs[1:]], 0))
     if by_condition:
-        h, r = condition_table(report)
-        console.print(_rich_table("By condition", h, r, "Condition"))
+        cond = _columns(*condition_table(report))
+        out.append(_TermTable("By condition", cond[:2], _pairs(cond, 2), 1))
+    return out
+
+
+def print_rich(
+    report: ScoreReport, by_condition: bool, file: TextIO, width: int | None = None, wide: bool = False
+) -> None:
+    """The Table 1 layout, the costs (own table) and the conditions, fitted to ``width`` (default:
+    the terminal's; 240 in a file or a pipe): columns that do not fit are left out whole and named,
+    with how to see them. ``wide``: every column, the console widened to hold them."""
+    from rich.console import Console
+
+    width = width or (shutil.get_terminal_size().columns if file.isatty() else 240)
+    tables = _terminal_tables(report, by_condition)
+    if wide:
+        width = max([width] + [_table_width(t.columns(len(t.blocks)), False) for t in tables])
+    console = Console(file=file, width=width)
+    hidden: list[str] = []
+    for t in tables:
+        n = len(t.blocks) if wide else max(t.required, _fit(t.fixed, t.blocks, width))
+        console.print(_rich_table(t.title, t.columns(n)))
+        hidden += [b[0].label.replace("\n", " ").removesuffix(" SR") for b in t.blocks[n:]]
+    if "Jobs scored" in hidden:
+        for run in report.runs:
+            console.print(f"{run.name}: {run.jobs_covered}/{run.jobs_in_suite} suite jobs scored")
+    if hidden:
+        console.print(
+            f"Not shown at {width} columns: {', '.join(hidden)}. `--wide` shows every column, "
+            "`--by condition` the conditions; all figures are in scores.md, scores.csv and scores.json."
+        )
     for n in report.notes:
         console.print(f"note: {n}")
 
@@ -298,10 +409,13 @@ def score_command(
     by: str | None = None,
     partial: bool = False,
     plots: bool = False,
+    wide: bool = False,
     stdout: TextIO | None = None,
     stderr: TextIO | None = None,
+    width: int | None = None,
 ) -> int:
-    """What ``goinav score`` does; returns the exit code (0 ok, 2 bad input, nothing written)."""
+    """What ``goinav score`` does; returns the exit code: 0 ok, 2 bad input (one line per problem,
+    nothing written), 1 a score file that could not be written (one line, no temporary left)."""
     stdout = stdout or sys.stdout
     stderr = stderr or sys.stderr
     if by is not None and by != "condition":
@@ -320,15 +434,21 @@ def score_command(
             from eval.plots import write_plots
 
             written += write_plots(report, Path(directory) / "plots")
-    except OSError as exc:
-        print(f"{directory}: cannot write the score files ({exc})", file=stderr)
-        return 2
+    except WriteFailure as exc:
+        print(f"goinav score: {exc}", file=stderr)
+        return 1
+    except OSError as exc:  # the plots: every PNG is atomic, the ones done stay
+        print(
+            f"goinav score: {write_failure(exc, None if exc.filename else Path(directory) / 'plots')}",
+            file=stderr,
+        )
+        return 1
     if as_json:
         stdout.write(json.dumps(contract_json(report), indent=2, allow_nan=False) + "\n")
         for n in report.notes:
             print(f"note: {n}", file=stderr)
     else:
-        print_rich(report, by_condition, stdout)
+        print_rich(report, by_condition, stdout, width=width, wide=wide)
         stdout.write(
             f"wrote {', '.join(str(p) for p in written[:4])}"
             + (f" and {len(written) - 4} more" if len(written) > 4 else "")

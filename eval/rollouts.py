@@ -14,7 +14,10 @@ from __future__ import annotations
 
 import io
 import json
-from collections.abc import Sequence
+import os
+import re
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,7 +27,11 @@ import pyarrow.parquet as pq
 
 from goinav_sim.files import write_atomic  # stdlib only: the scorer imports this module
 
-FORMAT = "goinav-rollouts/1"
+FORMAT_NAME = "goinav-rollouts"
+FORMAT_MAJOR = 1
+"""The major version this code writes and reads; a reader refuses another major, accepts any minor."""
+FORMAT = f"{FORMAT_NAME}/{FORMAT_MAJOR}"
+"""The tag in run.json ``format`` and in the ``format`` key of rollouts.parquet's schema metadata."""
 SIDE_CAR = "rollouts.partial.jsonl"
 """Finished rollouts of an unfinished run, one JSON row a line (appended and flushed each)."""
 
@@ -67,6 +74,20 @@ ROLLOUT_COLUMNS: tuple[RolloutColumn, ...] = (
 ROW_KEYS: tuple[str, ...] = tuple(c.name for c in ROLLOUT_COLUMNS)
 SCORED_COLUMNS: dict[str, str] = {c.name: c.kind for c in ROLLOUT_COLUMNS if c.scored}
 """What the scorer requires: column name -> kind."""
+
+
+def format_problem(tag: object) -> str | None:
+    """Why ``tag`` is not a format this code reads (None if it is): ``goinav-rollouts/<major>`` or
+    ``goinav-rollouts/<major>.<minor>`` with major :data:`FORMAT_MAJOR`."""
+    if tag is None:
+        return f"missing format tag (expected {FORMAT})"
+    name, _, version = str(tag).partition("/")
+    major = version.split(".")[0]
+    if name != FORMAT_NAME or not major.isdigit() or not all(p.isdigit() for p in version.split(".")):
+        return f"format {str(tag)!r} is not a {FORMAT_NAME}/<version> tag (expected {FORMAT})"
+    if int(major) != FORMAT_MAJOR:
+        return f"format {str(tag)!r} has major version {int(major)}; this goinav reads {FORMAT} only"
+    return None
 
 
 def rollouts_schema() -> pa.Schema:
@@ -118,12 +139,41 @@ def validate_row(row: Any) -> dict:
     return row
 
 
+_TEMPORARY = re.compile(r"\.(.+)\.\d+\.tmp(\.\w+)?")  # goinav_sim.files.temporary_name
+
+
+def write_failure(exc: OSError, path: str | os.PathLike | None = None) -> str:
+    """One line for a write that failed (full disk, no permission): ``<reason> writing <path>``, e.g.
+    ``no space left on device writing results/a/run.json``; ``path`` defaults to the error's file,
+    and a temporary is named by its target (the temporary itself is already removed)."""
+    reason = os.strerror(exc.errno).lower() if exc.errno else (str(exc).splitlines() or ["error"])[0]
+    target = path if path is not None else exc.filename
+    if target is None:
+        return reason
+    target = Path(os.fsdecode(target))
+    m = _TEMPORARY.fullmatch(target.name)
+    return f"{reason} writing {target.with_name(m.group(1)) if m else target}"
+
+
+@contextmanager
+def naming(path: str | os.PathLike) -> Iterator[None]:
+    """An OSError without a file name (a failed write to an open file has none) gets ``path``, so
+    :func:`write_failure` can say what could not be written."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.filename is not None or exc.errno is None:
+            raise
+        raise OSError(exc.errno, exc.strerror, os.fspath(path)) from exc
+
+
 def write_rollouts(path: Path, rows: Sequence[dict]) -> None:
     """rollouts.parquet, atomically (write to a temporary file, then rename)."""
     table = pa.Table.from_pylist(list(rows), schema=rollouts_schema())
     buf = io.BytesIO()
     pq.write_table(table, buf, compression="zstd", compression_level=3)
-    write_atomic(path, buf.getvalue())
+    with naming(path):
+        write_atomic(path, buf.getvalue())
 
 
 def read_rollouts(path: Path) -> list[dict]:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +28,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from eval.geodesic import ROOM_HALF, GeodesicOracle
-from eval.rollouts import SCORED_COLUMNS
+from eval.rollouts import SCORED_COLUMNS, format_problem
 
 # The condition vocabulary is the simulator's registry, read at call time; importing it loads numpy
 # only (no SAPIEN, torch or open3d: tests/test_score.py checks in a fresh process).
@@ -83,6 +84,10 @@ BOX_FIELDS = {
     "height": "float64",
 }
 ROLLOUT_COLUMNS = SCORED_COLUMNS  # the columns a rollouts file must have: one definition, eval.rollouts
+START_TOLERANCE = 1e-3
+"""metres: a rollout's first position must be its job's start to within this (the simulator's float32
+pose is about 1e-7 m off)."""
+MAX_SEED = 2**63 - 1  # rollouts.parquet stores seeds as int64
 
 
 class ScoreInputError(Exception):
@@ -454,6 +459,7 @@ def rollouts_from_table(table: pa.Table, name: str) -> Rollouts:
         problems.append(
             f"{name}: rollouts with no positions: {_examples([(ids[r], int(seeds[r])) for r in empty])}"
         )
+    problems += _blocks_problems(table, counts, ids, seeds, name)
     if problems:
         raise ScoreInputError(problems)
     offsets = np.zeros(len(counts) + 1, dtype=np.int64)
@@ -461,6 +467,48 @@ def rollouts_from_table(table: pa.Table, name: str) -> Rollouts:
     points = values.to_numpy(zero_copy_only=False).astype(np.float64, copy=False).reshape(-1, 2)
     success = table.column("success").to_numpy()
     return Rollouts(ids, seeds.astype(np.int64), offsets, points, np.asarray(success, dtype=bool))
+
+
+def _blocks_problems(
+    table: pa.Table, counts: np.ndarray, ids: list, seeds: np.ndarray, name: str
+) -> list[str]:
+    """The optional ``blocks`` column (goinav's runner writes it) must count the positions' blocks:
+    a file whose diagnostics disagree with its positions was edited or written by a broken writer."""
+    if "blocks" not in table.column_names:
+        return []
+    col = table.column("blocks")
+    if not pa.types.is_integer(col.type):
+        return [f"{name}: column 'blocks' has type {col.type}, expected an integer type"]
+    if col.null_count:
+        return [f"{name}: column 'blocks' has {col.null_count} null values"]
+    # Rollouts without positions are reported on their own.
+    off = np.flatnonzero((col.to_numpy().astype(np.int64) != counts - 1) & (counts > 0))
+    if not off.size:
+        return []
+    return [
+        f"{name}: column 'blocks' disagrees with positions (blocks != len(positions) - 1) in {off.size} "
+        f"rollouts: {_examples([(ids[r], int(seeds[r])) for r in off])}"
+    ]
+
+
+def _start_problems(ro: Rollouts, suite: Suite, name: str) -> list[str]:
+    """Every rollout must start at its job's start: a moved start changes d0 and so SoftSPL."""
+    row_of = dict(zip(suite.job_ids, suite.jobs["row"].to_list(), strict=True))
+    rs = [r for r in range(len(ro)) if ro.job_id[r] in row_of and ro.offsets[r + 1] > ro.offsets[r]]
+    if not rs:
+        return []
+    rows = np.array([row_of[ro.job_id[r]] for r in rs], dtype=np.int64)
+    start = suite.jobs.select(["start_x", "start_z"]).to_numpy().astype(np.float64)[rows]
+    first = ro.points[ro.offsets[np.array(rs, dtype=np.int64)]]
+    with np.errstate(invalid="ignore"):
+        off = np.hypot(*(first - start).T) > START_TOLERANCE
+    bad = sorted((ro.job_id[r], int(ro.seed[r])) for r, o in zip(rs, off, strict=True) if o)
+    if not bad:
+        return []
+    return [
+        f"{name}: first position is not the job's start (off by more than {START_TOLERANCE * 1000:g} mm) "
+        f"in {len(bad)} rollouts: {_examples(bad)}"
+    ]
 
 
 def validate_rollouts(
@@ -479,6 +527,10 @@ def validate_rollouts(
         problems.append(
             f"{name}: positions outside the room (|x| or |z| > {ROOM_HALF} m) in {len(bad)} rollouts: {_examples(bad)}"
         )
+    negative = sorted({(ro.job_id[r], int(ro.seed[r])) for r in np.flatnonzero(ro.seed < 0)})
+    if negative:
+        problems.append(f"{name}: negative seeds in {len(negative)} rollouts: {_examples(negative)}")
+    problems += _start_problems(ro, suite, name)
     df = pl.DataFrame({"job_id": ro.job_id, "seed": ro.seed}, schema={"job_id": pl.String, "seed": pl.Int64})
     dup = df.filter(pl.struct("job_id", "seed").is_duplicated()).unique().sort(["job_id", "seed"]).rows()
     if dup:
@@ -498,7 +550,7 @@ def validate_rollouts(
         problems.append(
             f"{name}: jobs have different seed sets: {_examples(['{' + s + '}' for s in distinct])}"
         )
-    elif distinct and run_seeds is not None:
+    elif distinct and run_seeds is not None and not negative:  # negative seeds: reported above
         have = [int(s) for s in distinct[0].split(",")]
         if sorted(set(run_seeds)) != have:
             problems.append(
@@ -508,7 +560,7 @@ def validate_rollouts(
         problems.append(f"{name}: no rollouts")
     covered = len(set(ro.job_id) & known)
     missing = [j for j in suite.job_ids if j not in set(ro.job_id)]
-    if missing and not partial:
+    if missing and not partial and len(ro):
         problems.append(
             f"{name}: {len(missing)} of {len(known)} suite jobs have no rollouts (score with --partial to accept): {_examples(missing)}"
         )
@@ -685,31 +737,109 @@ class ScoreReport:
     notes: list[str] = field(default_factory=list)
 
 
-def find_runs(root: Path) -> tuple[list[Path], list[str]]:
-    """Run folders at or below ``root`` (folders holding run.json), and discovery problems."""
-    if not root.exists():
-        return [], [f"{root}: no such file or directory"]
-    if root.is_file():
-        return [], [f"{root}: expected a results directory or a run folder"]
-    if (root / "run.json").is_file():
-        runs = [root]
-    else:
-        runs = sorted(p.parent for p in root.rglob("run.json"))
+def _real(path: Path) -> Path:
+    return Path(os.path.realpath(path))
+
+
+def _holds_run(folder: Path) -> bool:
+    return folder.is_dir() and next(folder.rglob("run.json"), None) is not None
+
+
+def _symlinked_folder(link: Path, root: Path, base: Path) -> tuple[str | None, str | None]:
+    """(problem, note) of a symlinked folder below ``root`` (``base`` = its real path). Never followed:
+    leading outside, its runs would be scored from files outside DIR (refused); leading inside, its
+    target is scored where it lies (noted, so a run is never skipped without a word)."""
+    target = _real(link)
+    if not _holds_run(target):
+        return None, None
+    if target.is_relative_to(base):
+        return None, f"{link}: a symlink to {target}, not followed (the runs there are scored where they lie)"
+    return (
+        f"{link}: a symlinked run folder leading to {target}, outside {root}: move it into {root} or score it there",
+        None,
+    )
+
+
+def _run_file_problems(run_dir: Path, root: Path, base: Path) -> list[str]:
+    """A run's run.json and rollouts.parquet must be files that resolve inside DIR (no symlink out)."""
     problems = []
-    for p in sorted(root.rglob("rollouts.parquet")):
-        if not (p.parent / "run.json").is_file():
-            problems.append(f"{p.parent / 'run.json'}: missing run.json beside {p}")
-    for r in runs:
-        if not (r / "rollouts.parquet").is_file():
-            problems.append(f"{r / 'rollouts.parquet'}: missing rollouts file for run {r / 'run.json'}")
+    for leaf in ("run.json", "rollouts.parquet"):
+        p = run_dir / leaf
+        if p.is_symlink() and not p.exists():
+            problems.append(f"{p}: a broken symlink (to {os.readlink(p)})")
+        elif p.exists() and not _real(p).is_relative_to(base):
+            problems.append(f"{p}: resolves to {_real(p)}, outside {root}: scored files must lie inside it")
+        elif leaf == "rollouts.parquet" and not p.is_file():
+            problems.append(f"{p}: missing rollouts file for run {run_dir / 'run.json'}")
+    return problems
+
+
+def find_runs(root: Path) -> tuple[list[Path], list[str], list[str]]:
+    """Run folders at or below ``root`` (folders holding run.json) whose files are sound, the discovery
+    problems and notes. Symlinked folders are never followed (:func:`_symlinked_folder`)."""
+    if not root.exists():
+        return [], [f"{root}: no such file or directory"], []
+    if root.is_file():
+        return [], [f"{root}: expected a results directory or a run folder"], []
+    base = _real(root)
+    if (root / "run.json").exists() or (root / "run.json").is_symlink():
+        problems = _run_file_problems(root, root, base)
+        return ([] if problems else [root]), problems, []
+    runs, problems, notes = [], [], []
+    # os.walk lists symlinked folders among dirnames but does not enter them (followlinks=False).
+    for dirpath, dirnames, filenames in os.walk(root):
+        d = Path(dirpath)
+        dirnames.sort()
+        for sub in dirnames:
+            if (d / sub).is_symlink():
+                problem, note = _symlinked_folder(d / sub, root, base)
+                problems += [problem] if problem else []
+                notes += [note] if note else []
+        if "run.json" in filenames:
+            run_problems = _run_file_problems(d, root, base)
+            problems += run_problems
+            runs += [] if run_problems else [d]
+        elif "rollouts.parquet" in filenames:
+            problems.append(f"{d / 'run.json'}: missing run.json beside {d / 'rollouts.parquet'}")
     if not runs and not problems:
         problems.append(f"{root}: no run.json found (expected {root}/<run>/run.json or {root}/run.json)")
-    return runs, problems
+    return sorted(runs), problems, notes
+
+
+def _seed_problems(seeds: object, name: str) -> list[str]:
+    if (
+        not isinstance(seeds, list)
+        or not seeds
+        or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)
+    ):
+        return [f"{name}: 'seeds' must be a non-empty list of integers"]
+    bad = [s for s in seeds if not 0 <= s <= MAX_SEED]
+    if bad:
+        return [f"{name}: 'seeds' must be non-negative integers below 2**63 (found {_examples(bad)})"]
+    if len(set(seeds)) != len(seeds):
+        return [f"{name}: 'seeds' must be distinct (found {sorted(seeds)})"]
+    return []
+
+
+def _costs_problems(costs: object, name: str) -> list[str]:
+    if costs is None:
+        return []
+    if not isinstance(costs, dict):
+        return [f"{name}: 'costs' must be an object"]
+    bad = [
+        k
+        for k in COST_KEYS
+        if costs.get(k) is not None
+        and (
+            isinstance(costs[k], bool) or not isinstance(costs[k], int | float) or not math.isfinite(costs[k])
+        )
+    ]
+    return [f"{name}: costs {bad} must be finite numbers"] if bad else []
 
 
 def read_run_json(path: Path) -> tuple[dict, list[str]]:
-    """Parse and check run.json: ``name`` string, ``suite_sha256`` hex string, ``seeds`` list of ints,
-    optional ``costs`` mapping of numbers."""
+    """Parse and check run.json: ``format`` a goinav-rollouts/1 tag, ``name`` string, ``suite_sha256``
+    hex string, ``seeds`` distinct non-negative integers, optional ``costs`` mapping of numbers."""
     name = str(path)
     try:
         meta = json.loads(path.read_text())
@@ -718,64 +848,90 @@ def read_run_json(path: Path) -> tuple[dict, list[str]]:
     if not isinstance(meta, dict):
         return {}, [f"{name}: expected a JSON object"]
     problems = []
+    fmt = format_problem(meta.get("format"))
+    if fmt:
+        problems.append(f"{name}: {fmt}")
     if not isinstance(meta.get("name"), str) or not meta.get("name"):
         problems.append(f"{name}: missing or empty string field 'name'")
     sha = meta.get("suite_sha256")
     if not isinstance(sha, str) or len(sha) != 64 or any(c not in "0123456789abcdefABCDEF" for c in sha):
         problems.append(f"{name}: 'suite_sha256' must be the 64-hex-digit sha256 of the suite file")
-    seeds = meta.get("seeds")
-    if (
-        not isinstance(seeds, list)
-        or not seeds
-        or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)
-    ):
-        problems.append(f"{name}: 'seeds' must be a non-empty list of integers")
-    costs = meta.get("costs")
-    if costs is not None:
-        if not isinstance(costs, dict):
-            problems.append(f"{name}: 'costs' must be an object")
-        else:
-            bad = [
-                k
-                for k in COST_KEYS
-                if costs.get(k) is not None
-                and (
-                    isinstance(costs[k], bool)
-                    or not isinstance(costs[k], int | float)
-                    or not math.isfinite(costs[k])
-                )
-            ]
-            if bad:
-                problems.append(f"{name}: costs {bad} must be finite numbers")
-    for key in ("suite", "dataset"):
+    problems += _seed_problems(meta.get("seeds"), name)
+    problems += _costs_problems(meta.get("costs"), name)
+    for key in ("suite", "suite_from_run", "dataset"):
         if key in meta and not isinstance(meta[key], str):
             problems.append(f"{name}: {key!r} must be a path string")
     return meta, problems
 
 
-def resolve_suite_path(run_dir: Path, meta: dict, override: Path | None) -> tuple[Path | None, str | None]:
-    """Where a run's suite is: ``--suite``, else run.json ``suite`` (the suite file), else run.json
-    ``dataset`` (a dataset root holding suite.parquet). Relative paths are tried against the run
-    folder first, then the current directory."""
-    if override is not None:
-        return override, None
-    for key, leaf in (("suite", None), ("dataset", "suite.parquet")):
+def suite_candidates(run_dir: Path, meta: dict) -> list[Path]:
+    """Where a run's suite may be, in lookup order: run.json ``suite`` (absolute as goinav writes it;
+    an older relative one against the run folder, then the current directory), ``suite_from_run``
+    (relative to the run folder), then ``dataset``'s suite.parquet (relative: as ``suite``)."""
+    out: list[Path] = []
+    for key, leaf in (("suite", None), ("suite_from_run", None), ("dataset", "suite.parquet")):
         value = meta.get(key)
-        if isinstance(value, str) and value:
-            p = Path(value)
-            cands = [p] if p.is_absolute() else [run_dir / p, Path.cwd() / p]
-            cands = [c / leaf if leaf else c for c in cands]
-            for c in cands:
-                if c.is_file():
-                    return c, None
-            return (
-                None,
-                f"{run_dir / 'run.json'}: {key} {value!r} does not lead to a suite file (tried {', '.join(map(str, cands))})",
-            )
-    return (
-        None,
-        f"{run_dir / 'run.json'}: names no suite: record 'suite' (file) or 'dataset' (root), or pass --suite",
-    )
+        if not isinstance(value, str) or not value:
+            continue
+        p = Path(value)
+        if p.is_absolute():
+            bases = [p]
+        else:
+            bases = [run_dir / p] if key == "suite_from_run" else [run_dir / p, Path.cwd() / p]
+        out += [b / leaf if leaf else b for b in bases]
+    return list(dict.fromkeys(out))
+
+
+def _sha(path: Path, hashes: dict[Path, str | None]) -> str | None:
+    key = _real(path)
+    if key not in hashes:
+        try:
+            hashes[key] = sha256_file(path)
+        except OSError:
+            hashes[key] = None  # unreadable: reported by read_suite if it is the one chosen
+    return hashes[key]
+
+
+def resolve_suite_path(
+    run_dir: Path, meta: dict, override: Path | None, hashes: dict[Path, str | None] | None = None
+) -> tuple[Path | None, str | None]:
+    """The run's suite: ``--suite`` if given, else the first of :func:`suite_candidates` that exists
+    and whose sha256 is run.json's ``suite_sha256``, else the first that exists (the caller reads it
+    and reports its problems or the hash mismatch); (None, one line) when none exists."""
+    hashes = {} if hashes is None else hashes
+    if override is not None:
+        return (override, None) if override.is_file() else (None, f"{override}: suite file not found")
+    cands = suite_candidates(run_dir, meta)
+    if not cands:
+        return (
+            None,
+            f"{run_dir / 'run.json'}: names no suite: record 'suite' (file) or 'dataset' (root), or pass --suite FILE",
+        )
+    found = [c for c in cands if c.is_file()]
+    for c in found:
+        if _sha(c, hashes) == meta["suite_sha256"].lower():
+            return c, None
+    if found:
+        return found[0], None
+    return None, f"{run_dir / 'run.json'}: no suite file at {', '.join(map(str, cands))} (pass --suite FILE)"
+
+
+def _read_run_rollouts(run_dir: Path) -> tuple[Rollouts | None, list[str]]:
+    """rollouts.parquet of a run: its format tag (schema metadata ``format``) and columns checked."""
+    rname = str(run_dir / "rollouts.parquet")
+    try:
+        table = _read_parquet(run_dir / "rollouts.parquet", rname)
+        # The file's key-value metadata: pyarrow puts schema metadata there, polars' `metadata=` too.
+        try:
+            tag = (pq.read_metadata(run_dir / "rollouts.parquet").metadata or {}).get(b"format")
+        except (OSError, pa.ArrowException) as exc:
+            return None, [f"{rname}: not a readable Parquet file ({str(exc).splitlines()[0]})"]
+        fmt = format_problem(None if tag is None else tag.decode("utf-8", "replace"))
+        if fmt:
+            return None, [f"{rname}: {fmt} in the Parquet schema metadata key 'format'"]
+        return rollouts_from_table(table, rname), []
+    except ScoreInputError as exc:
+        return None, exc.problems
 
 
 def _load_run(
@@ -784,9 +940,11 @@ def _load_run(
     partial: bool,
     suites: dict[Path, Suite | None],
     names: dict[str, Path],
+    hashes: dict[Path, str | None],
 ) -> tuple[tuple | None, list[str]]:
     """(run_dir, meta, suite, rollouts, jobs covered) of one run folder, or None, and its problems.
-    ``suites`` caches the suites read so far (None: unreadable); ``names`` the run names taken."""
+    ``suites`` caches the suites read so far (None: unreadable), ``names`` the run names taken,
+    ``hashes`` the suite candidates' sha256."""
     meta, problems = read_run_json(run_dir / "run.json")
     if problems:
         return None, problems
@@ -795,11 +953,11 @@ def _load_run(
             f"{run_dir / 'run.json'}: run name {meta['name']!r} is also used by {names[meta['name']] / 'run.json'}"
         ]
     names[meta["name"]] = run_dir
-    spath, err = resolve_suite_path(run_dir, meta, override)
+    spath, err = resolve_suite_path(run_dir, meta, override, hashes)
     if err:
         return None, [err]
     assert spath is not None
-    key = spath.resolve() if spath.exists() else spath
+    key = _real(spath)
     if key not in suites:
         try:
             suites[key] = read_suite(spath)
@@ -813,14 +971,12 @@ def _load_run(
         return None, [
             f"{run_dir / 'run.json'}: suite_sha256 {meta['suite_sha256']} does not match {spath} (sha256 {st.sha256})"
         ]
-    if not (run_dir / "rollouts.parquet").is_file():
-        return None, problems  # already reported by find_runs
-    rname = str(run_dir / "rollouts.parquet")
-    try:
-        ro = rollouts_from_table(_read_parquet(run_dir / "rollouts.parquet", rname), rname)
-    except ScoreInputError as exc:
-        return None, problems + exc.problems
-    ro_problems, covered = validate_rollouts(ro, st, rname, meta["seeds"], partial)
+    ro, ro_problems = _read_run_rollouts(run_dir)
+    if ro is None:
+        return None, problems + ro_problems
+    ro_problems, covered = validate_rollouts(
+        ro, st, str(run_dir / "rollouts.parquet"), meta["seeds"], partial
+    )
     if ro_problems:
         return None, problems + ro_problems
     return (run_dir, meta, st, ro, covered), problems
@@ -834,19 +990,20 @@ def score_directory(root: str | Path, suite: str | Path | None = None, partial: 
     """
     root = Path(root)
     override = Path(suite) if suite is not None else None
-    run_dirs, problems = find_runs(root)
+    run_dirs, problems, notes = find_runs(root)
     suites: dict[Path, Suite | None] = {}
+    hashes: dict[Path, str | None] = {}
     loaded = []
     names: dict[str, Path] = {}
     for run_dir in run_dirs:
-        run, run_problems = _load_run(run_dir, override, partial, suites, names)
+        run, run_problems = _load_run(run_dir, override, partial, suites, names, hashes)
         problems += run_problems
         if run is not None:
             loaded.append(run)
     if problems:
-        raise ScoreInputError(problems)
+        raise ScoreInputError(list(dict.fromkeys(problems)))  # one --suite's problem, once for all runs
     oracle = GeodesicOracle()
-    report = ScoreReport(root, [])
+    report = ScoreReport(root, [], notes=list(notes))
     for run_dir, meta, st, ro, covered in loaded:
         per = score_rollouts(st, ro, oracle)
         report.runs.append(

@@ -3,7 +3,8 @@
 Nothing here touches the simulator: jobs are job dicts of docs/contracts.md written by hand from the paper's
 layout rules (A.1.1 barrier and start/goal ranges, A.1.2 conditions, A.1.6 composition), so the
 scorer can be tested on its own. ``synthetic_suite_jobs()`` gives the 218-job A.1.6 composition over
-30 test layouts; ``make_run`` writes ``run.json`` and ``rollouts.parquet`` the way docs/contracts.md says.
+30 test layouts; ``make_run`` writes ``run.json`` and ``rollouts.parquet`` the way docs/contracts.md says (format
+tags included).
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from eval.rollouts import FORMAT
 
 # The vocabulary is the condition registry's (numpy only, no simulator), read at call time.
 from goinav_sim.condition import aligned_variants, geometries, noises
@@ -210,6 +213,14 @@ def rollouts_table(
     )
 
 
+def with_format(table: pa.Table, tag: str | None = FORMAT) -> pa.Table:
+    """``table`` with the rollouts format tag in its schema metadata (None: without one)."""
+    meta = {k: v for k, v in (table.schema.metadata or {}).items() if k != b"format"}
+    if tag is not None:
+        meta[b"format"] = tag.encode()
+    return table.replace_schema_metadata(meta or None)
+
+
 def make_run(
     run_dir: Path,
     name: str,
@@ -223,8 +234,9 @@ def make_run(
     """Write ``run_dir/run.json`` and ``run_dir/rollouts.parquet`` (docs/contracts.md, "Rollouts and results")."""
     run_dir.mkdir(parents=True, exist_ok=True)
     table = rows if isinstance(rows, pa.Table) else rollouts_table(rows)
-    pq.write_table(table, run_dir / "rollouts.parquet")
+    pq.write_table(with_format(table), run_dir / "rollouts.parquet")
     meta = {
+        "format": FORMAT,
         "name": name,
         "suite_sha256": suite_sha256 or hashlib.sha256(suite_path.read_bytes()).hexdigest(),
         "seeds": list(seeds),

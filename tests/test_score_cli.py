@@ -18,6 +18,7 @@ from score_factories import (
     rollouts_table,
     synthetic_job,
     synthetic_rollout_rows,
+    with_format,
     write_suite,
 )
 from typer.testing import CliRunner
@@ -137,7 +138,7 @@ def test_single_run_folder_and_suite_override(results, tmp_path):
 def test_partial_scores_what_is_there(results, tmp_path):
     t = pq.read_table(results / "run-a" / "rollouts.parquet")
     keep = [j != _jobs()[5]["job_id"] for j in t.column("job_id").to_pylist()]
-    pq.write_table(t.filter(pa.array(keep)), results / "run-a" / "rollouts.parquet")
+    pq.write_table(with_format(t.filter(pa.array(keep))), results / "run-a" / "rollouts.parquet")
     res = invoke(results)
     assert res.exit_code == 2
     assert "run-a/rollouts.parquet: 1 of 6 suite jobs have no rollouts" in res.stderr
@@ -166,7 +167,7 @@ def test_plots(results):
 
 def _rewrite(results: Path, run: str, table: pa.Table) -> Path:
     path = results / run / "rollouts.parquet"
-    pq.write_table(table, path)
+    pq.write_table(with_format(table), path)
     return path
 
 
@@ -319,7 +320,7 @@ def test_polars_written_rollouts_with_categorical_ids(results):
 
     before = invoke(results, "--json").stdout
     df = pl.from_arrow(_table(results)).with_columns(pl.col("job_id").cast(pl.Categorical))
-    df.write_parquet(results / "run-a" / "rollouts.parquet")
+    df.write_parquet(results / "run-a" / "rollouts.parquet", metadata={"format": "goinav-rollouts/1"})
     assert (
         pq.read_schema(results / "run-a" / "rollouts.parquet").field("positions").type
         != ROLLOUT_SCHEMA.field("positions").type
