@@ -355,8 +355,25 @@ class _TermTable:
         return self.fixed + [c for b in self.blocks[:n] for c in b]
 
 
-def _terminal_tables(report: ScoreReport, by_condition: bool) -> list[_TermTable]:
-    """The scores (Aligned and Inconsistent always), the costs and the conditions (one run always)."""
+def _condition_tables(report: ScoreReport, width: int | None) -> list[_TermTable]:
+    """The conditions with every run side by side where they fit (``width`` None: always), else one
+    table per run, so no run is left out."""
+    cond = _columns(*condition_table(report))
+    if width is None or _table_width(cond, True) <= width or len(report.runs) == 1:
+        return [_TermTable("By condition", cond[:2], _pairs(cond, 2), len(report.runs))]
+    return [
+        _TermTable(
+            f"By condition: {run.name}",
+            cond[:2],
+            [[_Column(c.label.rsplit("\n", 1)[1], c.cells) for c in pair]],
+            1,
+        )
+        for run, pair in zip(report.runs, _pairs(cond, 2), strict=True)
+    ]
+
+
+def _terminal_tables(report: ScoreReport, by_condition: bool, width: int | None) -> list[_TermTable]:
+    """The scores (Aligned and Inconsistent always), the costs and the conditions (every run)."""
     header, rows = table_rows(report)
     n_cost = len(cost_keys_present(report))
     cut = len(header) - n_cost
@@ -367,8 +384,7 @@ def _terminal_tables(report: ScoreReport, by_condition: bool) -> list[_TermTable
         costs = _columns(["Method", *header[cut:]], [[r[0], *r[cut:]] for r in rows], _two_lines)
         out.append(_TermTable("Costs per action (run.json)", costs[:1], [[c] for c in costs[1:]], 0))
     if by_condition:
-        cond = _columns(*condition_table(report))
-        out.append(_TermTable("By condition", cond[:2], _pairs(cond, 2), 1))
+        out += _condition_tables(report, width)
     return out
 
 
@@ -381,7 +397,7 @@ def print_rich(
     from rich.console import Console
 
     width = width or (shutil.get_terminal_size().columns if file.isatty() else 240)
-    tables = _terminal_tables(report, by_condition)
+    tables = _terminal_tables(report, by_condition, None if wide else width)
     if wide:
         width = max([width] + [_table_width(t.columns(len(t.blocks)), False) for t in tables])
     console = Console(file=file, width=width)

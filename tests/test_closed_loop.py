@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -343,6 +344,36 @@ def test_oracle_in_sapien_scores(tmp_path, sim_env):
     report = score_directory(tmp_path / "results")
     (run,) = report.runs
     assert run.per_rollout["success"].to_list() == [True, True, True]
+
+
+def test_run_json_finds_its_suite_from_any_folder(tmp_path, monkeypatch):
+    """run.json records the suite absolute and relative to the run folder (issue 17): `goinav score`
+    finds it from any folder, and after the results and the dataset moved together."""
+    import shutil
+
+    import polars as pl
+
+    from eval.score import score_directory
+    from goinav_data.suite import SUITE_SCHEMA, job_row, write_parquet_atomic
+    from goinav_sim.jobs import job_condition
+
+    rows = [job_row(j, job_condition(j), j["job_id"], C.MAX_BLOCKS, C.SUCCESS_RADIUS) for j in JOBS[:1]]
+    (tmp_path / "data").mkdir()
+    write_parquet_atomic(
+        pl.DataFrame(rows, schema=SUITE_SCHEMA, orient="row"), tmp_path / "data" / "suite.parquet"
+    )
+    monkeypatch.chdir(tmp_path)
+    evaluate(Path("data/suite.parquet"), [42], ReferencePolicyFactory("oracle"), Path("results/toy"),
+             env_factory=ToyEnv, progress=False)  # fmt: skip
+    run = json.loads((tmp_path / "results" / "toy" / "run.json").read_text())
+    assert run["suite"] == str((tmp_path / "data" / "suite.parquet").resolve())
+    assert run["suite_from_run"] == "../../data/suite.parquet"
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    assert len(score_directory(tmp_path / "results").runs) == 1
+    for d in ("data", "results"):
+        shutil.move(tmp_path / d, tmp_path / "elsewhere" / d)
+    assert len(score_directory(Path("results")).runs) == 1
 
 
 # ------------------------------------------------------------------------------------------ the CLI

@@ -330,3 +330,128 @@ def test_polars_written_rollouts_with_categorical_ids(results):
     res = invoke(results, "--json")
     assert res.exit_code == 0, res.output
     assert res.stdout == before
+
+
+# ------------------------------------------------------------------------- where the suite is
+
+
+def _meta(run_dir: Path, **changes) -> None:
+    meta = json.loads((run_dir / "run.json").read_text())
+    meta.update(changes)
+    for k in [k for k, v in changes.items() if v is None]:
+        del meta[k]
+    (run_dir / "run.json").write_text(json.dumps(meta))
+
+
+def test_suite_found_relative_to_the_run_folder(results, tmp_path, monkeypatch):
+    # The tree moved: the recorded absolute path is gone, the path relative to the run folder holds.
+    _meta(results / "run-a", suite="/moved/away/suite.parquet", suite_from_run="../../data/suite.parquet")
+    monkeypatch.chdir(tmp_path / "data")  # from any folder
+    res = invoke(results / "run-a", "--json")
+    assert res.exit_code == 0, res.output
+
+
+def test_old_relative_suite_path_still_works_where_it_did(results, tmp_path, monkeypatch):
+    # Runs written before issue 17 recorded the suite relative to where `goinav eval` ran.
+    _meta(results / "run-a", suite="data/suite.parquet")
+    monkeypatch.chdir(tmp_path)
+    assert invoke(results / "run-a").exit_code == 0
+    monkeypatch.chdir(results)
+    res = invoke(results / "run-a")
+    assert res.exit_code == 2 and "no suite file at" in res.stderr and "pass --suite FILE" in res.stderr
+    assert invoke(results / "run-a", "--suite", tmp_path / "data" / "suite.parquet").exit_code == 0
+
+
+def test_the_candidate_with_the_recorded_hash_wins(results, tmp_path):
+    # Another suite at the first place looked: the lookup goes on to the one whose sha256 matches.
+    other = tmp_path / "other" / "suite.parquet"
+    write_suite(other, _jobs()[:2])
+    _meta(results / "run-a", suite=str(other), suite_from_run="../../data/suite.parquet")
+    assert invoke(results / "run-a").exit_code == 0
+    _meta(results / "run-a", suite_from_run=None)
+    res = invoke(results / "run-a")
+    assert res.exit_code == 2
+    assert res.stderr.strip().endswith(
+        f"does not match {other} (sha256 {hashlib.sha256(other.read_bytes()).hexdigest()})"
+    )
+
+
+# ------------------------------------------------------------------------- the terminal table
+
+SCORE = r"\d+\.\d\d ± \d+\.\d\d"
+
+
+def _render(results: Path, width: int, wide: bool = False, by: str | None = None) -> str:
+    import io
+    import re
+
+    from eval.report import print_rich, table_rows
+    from eval.score import score_directory
+
+    report = score_directory(results)
+    buf = io.StringIO()
+    print_rich(report, by == "condition", buf, width=width, wide=wide)
+    out = buf.getvalue()
+    assert "…" not in out
+    if not wide:
+        assert max(len(line) for line in out.splitlines()) <= width
+    # Every number shown is whole: each printed "mean ± sd" is one of the table's cells.
+    header, rows = table_rows(report)
+    cells = {c for r in rows for c in r[1:]}
+    if by == "condition":
+        from eval.report import condition_table
+
+        cells |= {c for r in condition_table(report)[1] for c in r[2:]}
+    assert set(re.findall(SCORE, out)) <= cells
+    return out
+
+
+def _shown(out: str, results: Path, group: str) -> bool:
+    from eval.report import GROUP_LABELS, fmt_pm
+    from eval.score import score_directory
+
+    runs = score_directory(results).runs
+    label = GROUP_LABELS[group].split()[0]
+    table = out.split("Not shown")[0]  # the hint names the hidden groups
+    return label in table and all(fmt_pm(r.groups[group].sr, r.groups[group].sr_std) in out for r in runs)
+
+
+def test_table_at_80_columns_shows_the_headline_and_says_how_to_see_the_rest(results):
+    _meta(results / "run-a", name="geomamba-paper-cem-seed-sweep-with-a-long-name")
+    out = _render(results, 80)
+    assert "Method" in out and _shown(out, results, "aligned") and _shown(out, results, "inconsistent")
+    assert out.count("SoftSPL") >= 2
+    assert not _shown(out, results, "multi_factor")
+    assert "`--wide`" in out and "`--by" in out and "scores.md" in out and "scores.csv" in out
+    # The long name folds onto several lines, whole: no character is lost.
+    assert "geomamba-paper-cem-seed-sweep-with-a-long-name" in "".join(
+        line.split("│")[0].strip() for line in out.splitlines() if "│" in line
+    )
+
+
+def test_table_at_200_columns_shows_every_group(results):
+    out = _render(results, 200)
+    assert all(
+        _shown(out, results, g)
+        for g in ("aligned", "inconsistent", "geometry", "deformation", "noise", "multi_factor")
+    )
+    assert "Median latency" in out and "43.41M" in out
+
+
+def test_wide_shows_everything_at_any_width(results):
+    out = _render(results, 80, wide=True)
+    assert all(_shown(out, results, g) for g in ("geometry", "multi_factor"))
+    assert "Peak memory" in out and "Not shown" not in out
+
+
+def test_conditions_fit_80_columns_one_table_per_run(results):
+    out = _render(results, 80, by="condition")
+    assert "By condition: run-a" in out and "By condition: run-b" in out
+    wide = _render(results, 200, by="condition")  # side by side where they fit
+    assert "By condition" in wide and "By condition:" not in wide
+
+
+def test_wide_option_on_the_command_line(results):
+    res = invoke(results, "--wide")
+    assert res.exit_code == 0, res.output
+    assert "Multi-factor" in res.stdout and "…" not in res.stdout
