@@ -22,8 +22,8 @@ def score(
     suite: Path | None = typer.Option(
         None,
         "--suite",
-        help="The suite.parquet to score against; default: run.json's 'suite' (file) or 'dataset' "
-        "(root holding suite.parquet). Its sha256 must equal run.json's suite_sha256.",
+        help="The suite.parquet to score against; default: found from run.json (its 'suite', "
+        "'suite_from_run' or 'dataset'). Its sha256 must equal run.json's suite_sha256.",
     ),
     as_json: bool = typer.Option(
         False, "--json", help="Print score JSON of docs/contracts.md on stdout and nothing else there."
@@ -52,7 +52,9 @@ def score(
 
     Writes DIR/scores.md, DIR/scores.csv and DIR/scores.json (and scores_by_condition.csv, plots/).
 
-    Bad input (missing or mistyped columns, NaN/inf or out-of-room positions, duplicate (job_id, seed), unknown job_id, suite hash mismatch, different seed sets across jobs, missing run.json, missing suite jobs without --partial) prints one line per problem on stderr, writes nothing and exits with code 2.
+    Bad input (a missing or unknown format tag, mistyped columns, bad positions or seeds, a start off the job's, blocks against the positions, files outside DIR, a suite hash mismatch, missing suite jobs without --partial; docs/contracts.md, "Scoring") prints one line per problem on stderr, writes nothing and exits with code 2. A score file that cannot be written (full disk, no permission) is one line and exit 1, and leaves no temporary.
+
+    The terminal table fits the terminal and names what it leaves out; --wide shows everything.
 
     A rollout that starts in the goal's cell (d0 = 0) scores SoftSPL 1 if it ends there, else 0; infinite geodesic distances are null in the JSON.
     """

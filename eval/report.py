@@ -12,6 +12,10 @@ Files written next to the scored runs (``DIR`` of ``goinav score DIR``):
   ``<group>_softspl_std``, ``<group>_jobs`` for the six groups, coverage and the cost columns;
 - ``scores.md``: the same table in Markdown (plus the per-condition tables with ``--by condition``);
 - ``scores_by_condition.csv`` (only with ``--by condition``): one row per (run, condition).
+
+They are written all or none, and a failed write is one line (:func:`score_command`). The terminal
+table fits the terminal: Aligned and Inconsistent always, more columns while whole ones fit, the rest
+named with how to see them (:func:`print_rich`).
 """
 
 from __future__ import annotations

@@ -4,7 +4,8 @@ Implements docs/contracts.md, sections "Scoring", "Groups" and "Score JSON": suc
 ``success_radius`` ends a rollout, SoftSPL = P * E against the physical-scene geodesic oracle
 (:mod:`eval.geodesic`), per-seed means over a group's jobs in percent, mean and sample sd over seeds.
 The contract's decisions for d0 = 0, an unreachable start and infinite distances (``null`` in JSON)
-are taken here. :func:`score_directory` reads and checks every run below a folder before scoring any;
+are taken here. :func:`score_directory` reads and checks every run below a folder before scoring any (format tags,
+seeds, starts, files inside the folder, the suite by sha256: contracts.md lists them);
 :func:`contract_json` is the JSON.
 
 This module imports only numpy, pyarrow and polars (and :mod:`eval.geodesic`, numpy only, and
