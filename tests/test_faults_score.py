@@ -654,3 +654,26 @@ def test_write_failure_names_the_target():
     e = OSError(errno.EACCES, "Permission denied", "/r/plots/.x.png.12.tmp.png")
     assert write_failure(e) == "permission denied writing /r/plots/x.png"
     assert write_failure(OSError(errno.ENOSPC, "x"), "/r/out") == "no space left on device writing /r/out"
+
+
+def test_a_side_car_line_cut_by_a_full_disk_does_not_hide_later_rows(tmp_path):
+    """A side-car whose last line a full disk cut short: the resume cuts it off, so the rows it
+    appends stay readable by a further resume (before, they ran into the fragment and were redone)."""
+    from test_closed_loop import JOBS, ToyEnv, zero_clock
+
+    from eval.closed_loop import evaluate
+    from eval.policies import ReferencePolicyFactory
+    from eval.rollouts import SIDE_CAR
+
+    def run(fail_on_reset=None, resume=False):
+        return evaluate(JOBS, [42, 43], ReferencePolicyFactory("oracle"), tmp_path / "r", resume=resume,
+                        env_factory=lambda: ToyEnv(fail_on_reset=fail_on_reset), progress=False, clock=zero_clock)  # fmt: skip
+
+    with pytest.raises(KeyboardInterrupt):
+        run(fail_on_reset=3)
+    with open(tmp_path / "r" / SIDE_CAR, "a") as f:
+        f.write('{"job_id": "L0001-aligned-can')  # the disk filled up mid-line
+    with pytest.raises(KeyboardInterrupt):
+        run(fail_on_reset=3, resume=True)  # two more rollouts, then cut again
+    res = run(resume=True)
+    assert (res.skipped, res.ran) == (4, 2)
