@@ -85,7 +85,7 @@ def test_json_contract_for_the_three_models(runs, tmp_path):
     docs = {}
     for name, run in paths.items():
         res = _diagnose("--checkpoint", run, "--dataset", ds, "--clips", 12, "--starts", 2, "--json",
-                        "--out", tmp_path / name)  # fmt: skip
+                        "--out", tmp_path / name, "--cache-root", ds.parent / "features")  # fmt: skip
         assert res.exit_code == 0, res.output
         doc = json.loads((tmp_path / name / "diagnostics.json").read_text())
         assert list(doc)[1:] == list(TOP_LEVEL) and doc["format_version"] == 1
@@ -102,6 +102,7 @@ def test_json_contract_for_the_three_models(runs, tmp_path):
         assert isinstance(headline(g, p), float), p
     assert g["history"]["t0"]["cka"] == pytest.approx(1.0) and g["history"]["t0"]["mse"] == 0.0
     assert g["clips"]["n"] == 12 and g["ranking"]["fused"]["starts"] == 2
+    assert g["clips"]["tokens"] == "cache"  # the run's feature cache holds every mix view, val included
     # DINO-WM + Geometry: geometry, no SSM, no aux head
     assert isinstance(n["stats"]["zg"]["erank"], float) and isinstance(n["perturbation"]["delta_fused"], float)
     assert n["stats"]["hidden"]["erank"] is None and "SSM" in n["stats"]["hidden"]["erank_reason"]
@@ -142,10 +143,7 @@ def test_errors_exit_2_with_one_line(runs, synthetic_dataset, tmp_path):  # noqa
 
 
 def test_dataset_without_validation_split(synthetic_dataset, tmp_path):  # noqa: F811
-    import shutil
-
     from eval.diagnose.run import DiagnoseError, _clip_source
 
     with pytest.raises(DiagnoseError, match="no validation split"):
         _clip_source(Path(synthetic_dataset), None, 4, None)
-    assert shutil  # the dataset stays untouched (read-only fixture)

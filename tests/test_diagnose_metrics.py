@@ -201,3 +201,13 @@ def test_constant_zg_is_flagged_and_a_healthy_toy_is_not(constant_zg):
     else:
         assert found == [], found
         assert stats["zg"]["erank"] > 1.0 and pert["delta_fused"] > 0.01
+
+
+def test_a_model_without_diagnostic_parts_is_refused_in_one_line():
+    from eval.diagnose.collect import NoParts, collect_clips
+    from geomamba.world_model import WorldModel
+
+    wm = _toy_model(False)
+    wm.diagnostic_parts = lambda *a, **k: WorldModel.diagnostic_parts(wm, *a, **k)  # the base default: None
+    with pytest.raises(NoParts, match="implement WorldModel.diagnostic_parts"):
+        collect_clips(wm, _toy_batches())

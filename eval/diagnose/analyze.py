@@ -135,8 +135,8 @@ def perturbation(c: ClipLatents) -> dict:
 
 def cka(c: ClipLatents, w: WindowLatents | None, w_reason: str) -> dict:
     """Centered linear CKA of each pair of representations (upper triangle, ``cka[a][b]``): frames
-    1..T-1 of the clips (where the one-step prediction exists); pred_h8 against the encoded latents
-    of the window's frame 8."""
+    1..T-1 of the clips (where the one-step prediction exists); pred_h8 against the latents of the
+    window's frame 8 encoded from a fresh state."""
     frames = {"zo": c.zo, "zg": c.zg, "zg_hat": c.zg_hat, "fused": c.fused, "hidden": c.hidden}
     here = {k: (None if v is None else _flat(v[:, 1:])) for k, v in frames.items()}
     here["pred_h1"] = _flat(c.pred_h1)
@@ -156,7 +156,7 @@ def cka(c: ClipLatents, w: WindowLatents | None, w_reason: str) -> dict:
                 elif enc is None:
                     row[b] = Missing(why.get(other, "not collected"))
                 else:
-                    row[b] = _or_missing(M.linear_cka(enc[:, HORIZON], w.pred[:, HORIZON - 1]), "a constant latent")
+                    row[b] = _or_missing(M.linear_cka(enc[:, -1], w.pred[:, HORIZON - 1]), "a constant latent")
                 continue
             x, y = here.get(a), here.get(b)
             if x is None or y is None:

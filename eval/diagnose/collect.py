@@ -4,7 +4,7 @@ Task: balanced clips of the validation split (:func:`balanced_indices`), batched
 :class:`ClipBatch` (:func:`dataset_batches`; tests build them by hand), encoded step by step with
 ``diagnostic_parts`` (persistent SSM state, and per-step reset for Table 26), one-step predictions
 with ``rollout``, the geometry perturbation with ``fuse`` (Table 13), and for windows of 1 + 8 frames
-the autoregressive predictions h = 1..8 (Table 22). Tokens are mean-pooled (A.2.9) except Z_g and the
+the autoregressive predictions h = 1..8 (Table 22) from the first frame. Tokens are mean-pooled (A.2.9) except Z_g and the
 corrected geometry, whose K tokens are each an observation (Table 15): Z_g at a clip's first frame,
 the corrected geometry at its last, where the SSM has seen the clip. Probe targets come from the
 positions, the episode's goal and physical barrier and the view's map barrier (``physical_boxes[0]``,
@@ -23,6 +23,10 @@ import torch
 
 HORIZON = 8
 """Longest prediction horizon probed (Table 22) and the CEM horizon (A.2.6)."""
+
+
+class NoParts(ValueError):
+    """The model's ``diagnostic_parts`` returns None: it exposes no latents."""
 
 
 @dataclass
@@ -144,22 +148,27 @@ class ClipLatents:
 
 
 @torch.no_grad()
-def _encode(wm, b: ClipBatch, device, reset: bool) -> dict[str, list]:
+def _encode(wm, b: ClipBatch, device, reset: bool, frames: tuple[int, ...] | None = None) -> dict[str, list]:
+    """Step through the frames with the state carried over (``frames`` None) and, with ``reset``,
+    A.8's reset-state step beside it; or encode only ``frames``, each from a fresh state."""
     obs, prior = _tensor(b.obs, device), _tensor(b.prior, device)
     actions = _tensor(b.actions, device)
     steps: dict[str, list] = {k: [] for k in ("z_o", "z_g", "z_g_hat", "h", "z_f", "h_reset")}
+    # a frozen encoder's Z_g may be handed back in (uses_cached_geometry): the reset step reuses it
+    reuse_zg = type(wm).uses_cached_geometry(wm.cfg)
     state = None
-    for t in range(obs.shape[1]):
+    for t in range(obs.shape[1]) if frames is None else frames:
         a_prev = actions[:, t - 1] if t > 0 else None
         parts = wm.diagnostic_parts(obs[:, t], prior[:, t], state=state, a_prev=a_prev)
         if parts is None:
-            raise ValueError(f"{type(wm).__name__} exposes no diagnostic parts (WorldModel.diagnostic_parts)")
-        state = parts.get("state") or None
+            raise NoParts(f"{type(wm).__name__} exposes no latents to diagnose (implement WorldModel.diagnostic_parts)")
+        state = (parts.get("state") or None) if frames is None else None
         for k in ("z_o", "z_g", "z_g_hat", "h", "z_f"):
             steps[k].append(parts.get(k))
         if reset and parts.get("h") is not None:
             # A.8's reset-state step: the same observation and action from the initial state
-            fresh = parts if t == 0 else wm.diagnostic_parts(obs[:, t], prior[:, t], state=None, a_prev=a_prev)
+            geo = dict(z_g=parts["z_g"]) if reuse_zg and parts.get("z_g") is not None else dict(prior=prior[:, t])
+            fresh = parts if t == 0 else wm.diagnostic_parts(obs[:, t], state=None, a_prev=a_prev, **geo)
             steps["h_reset"].append(fresh["h"])
     return steps
 
@@ -192,7 +201,7 @@ def collect_clips(wm, batches: Iterable[ClipBatch], device="cpu") -> ClipLatents
         if s["h"][0] is not None:
             add("hidden", _stack_frames([_pool(z) for z in s["h"]]))
             add("hidden_reset", _stack_frames([_pool(z) for z in s["h_reset"]]))
-        df, dp = _perturb(wm, s, actions)
+        df, dp = _perturb(wm, s, actions, preds)
         add("delta_fused", df)
         add("delta_pred", dp)
         for k, v in frame_targets(b).items():
@@ -214,7 +223,7 @@ def collect_clips(wm, batches: Iterable[ClipBatch], device="cpu") -> ClipLatents
     )  # fmt: skip
 
 
-def _perturb(wm, s: dict, actions: torch.Tensor) -> tuple[np.ndarray | None, np.ndarray | None]:
+def _perturb(wm, s: dict, actions: torch.Tensor, preds: list) -> tuple[np.ndarray | None, np.ndarray | None]:
     """Table 13: the corrected geometry tokens of clip i fused with clip (i - 1)'s (a cyclic shift
     over the batch: a permutation with no fixed point), visual tokens and actions fixed; the
     relative change of the fused latent and of its one-step prediction, per (clip, frame)."""
@@ -228,7 +237,7 @@ def _perturb(wm, s: dict, actions: torch.Tensor) -> tuple[np.ndarray | None, np.
         df.append(_rel(z_tilde, z_f))
         if k < actions.shape[1]:
             a = actions[:, k : k + 1]
-            dp.append(_rel(wm.rollout(z_tilde, a)[:, 0], wm.rollout(z_f, a)[:, 0]))
+            dp.append(_rel(wm.rollout(z_tilde, a)[:, 0], preds[k]))
     return np.stack(df, 1), np.stack(dp, 1)
 
 
@@ -239,7 +248,8 @@ def _rel(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
 
 @dataclass
 class WindowLatents:
-    """Windows of 1 + H frames: encoded latents (n, 1 + H, d) and predictions (n, H, d) from frame 0."""
+    """Windows of 1 + H frames: predictions (n, H, d) from frame 0, and the encoded latents (n, 2, d)
+    of frames 0 and H."""
 
     fused: np.ndarray
     pred: np.ndarray
@@ -248,18 +258,21 @@ class WindowLatents:
     zg_hat: np.ndarray | None
     hidden: np.ndarray | None
     targets: dict[str, np.ndarray]
+    """(n, 1 + H) per target."""
     layout: np.ndarray
 
 
 @torch.no_grad()
 def collect_windows(wm, batches: Iterable[ClipBatch], device="cpu") -> WindowLatents:
-    """Encode each window (persistent state) and roll the predictor out from its first frame with
-    the recorded actions: the prediction at h is compared with frame h (Table 22)."""
+    """Encode each window's first and last frame, each from a fresh state (as a CEM solve starts from
+    an observation and is compared with an encoded goal), and roll the predictor out from the first
+    with the recorded actions: the prediction at h is compared with frame h (Table 22). Encoding
+    only two of the nine frames keeps the default run's geometry-encoder passes to 2 per window."""
     acc: dict[str, list] = {}
     targets: dict[str, list] = {}
     layouts = []
     for b in batches:
-        s = _encode(wm, b, device, reset=False)
+        s = _encode(wm, b, device, reset=False, frames=(0, b.actions.shape[1]))
         actions = _tensor(b.actions, device)
         pred = wm.rollout(s["z_f"][0], actions)
         acc.setdefault("pred", []).append(_pool(pred.flatten(0, 1)).reshape(pred.shape[0], pred.shape[1], -1))

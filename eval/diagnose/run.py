@@ -79,10 +79,17 @@ def stage0_latent_use(ckpt: Path, cfg) -> Any:
 
 
 def _clip_source(root: Path, wm, clip_len: int, cache_root):
-    """A ClipDataset of the validation split reading the run's feature cache when it exists."""
+    """A ClipDataset over the validation views of both mixes (the views training validates on and
+    a default feature cache holds), reading the run's feature cache when it has them, else RGB."""
     from goinav_data.cache import FeatureCacheError
-    from goinav_data.dataset import ClipDataset, DatasetError
+    from goinav_data.dataset import ClipDataset, DatasetError, mix_views
 
+    try:
+        views = sorted(set(mix_views(root, "aligned", "val")) | set(mix_views(root, "variational-90-10", "val")))
+    except DatasetError as exc:
+        raise DiagnoseError(str(exc)) from None
+    if not views:
+        raise DiagnoseError(f"{root} has no validation split (its mixes list no 'val' views)")
     enc = None
     vision = getattr(wm, "vision", None)
     if vision is not None and hasattr(vision, "encoder"):  # eval.wm_adapter.RegistryVision
@@ -93,12 +100,11 @@ def _clip_source(root: Path, wm, clip_len: int, cache_root):
         enc = FrozenDinoV2(vision)
     try:
         try:
-            return ClipDataset(root, "val", clip_len=clip_len, mix=None, features=enc, cache_root=cache_root), "cache"
-        except FeatureCacheError as exc:  # e.g. a cache of the training views only: encode RGB instead
-            return ClipDataset(root, "val", clip_len=clip_len, mix=None), f"rgb ({' '.join(str(exc).split())[:120]})"
+            return ClipDataset(root, "val", clip_len=clip_len, views=views, features=enc, cache_root=cache_root), "cache"
+        except FeatureCacheError as exc:  # no cache of these views: encode RGB with the model's encoder
+            reason = " ".join(str(exc).split())[:120]
+            return ClipDataset(root, "val", clip_len=clip_len, views=views), f"rgb ({reason})"
     except DatasetError as exc:
-        if "no views in split" in str(exc):
-            raise DiagnoseError(f"{root} has no validation split (no views in split 'val')") from None
         raise DiagnoseError(str(exc)) from None
 
 
@@ -144,7 +150,10 @@ def diagnose(checkpoint: Path, dataset: Path, cfg: DiagnoseConfig | None = None,
     ds, source = _clip_source(dataset, wm, CLIP_LEN, cfg.cache_root)
     idx = C.balanced_indices(C.clip_conditions(ds), cfg.clips, cfg.seed)
     log(f"collecting {len(idx)} clips ({source})")
-    clips = C.collect_clips(wm, C.dataset_batches(ds, idx, cfg.batch_size), cfg.device)
+    try:
+        clips = C.collect_clips(wm, C.dataset_batches(ds, idx, cfg.batch_size), cfg.device)
+    except C.NoParts as exc:
+        raise DiagnoseError(str(exc)) from None
     windows, w_reason = None, ""
     wds, _ = _clip_source(dataset, wm, 1 + C.HORIZON, cfg.cache_root)
     if len(wds) == 0:
