@@ -1,6 +1,6 @@
 """Benchmark: training-clip throughput of ``goinav_data.ClipDataset`` against the in-memory limit (issue 3).
 
-Four loaders, the same sampler indices (the dataset's mix, default ``aligned``), the same DataLoader
+Five loaders, the same sampler indices (the dataset's mix, default ``aligned``), the same DataLoader
 (``--workers``, ``--batch-size``, default collate), measured in this run one after the other:
 
 - image clips: ``ClipDataset`` reading raw frames and priors by ``pread`` at stored offsets, applying
@@ -9,16 +9,17 @@ Four loaders, the same sampler indices (the dataset's mix, default ``aligned``),
   corrupted), prior and pose the views have;
 - feature clips: ``ClipDataset(features=ENCODER)`` reading tokens from the memory-mapped cache
   (built first with ``build_feature_cache`` if missing);
-- feature in-memory limit: the same clips sliced from the cache shards loaded into RAM.
-
+- feature in-memory limit: the same clips sliced from the cache shards loaded into RAM;
 - image clips unchecked: ``ClipDataset(verify=False)``, without the integrity check of every file
   (manifest sha256 and MCAP CRCs, ``goinav_data.integrity``) that the loaders make before reading.
 
-Both sides build the same item dict, so the ratio isolates storage. The checked image loader starts
-every pass with an empty check cache, so its workers check each file they touch within the pass
-(a training run checks each file once per run: this is the worst case). Targets: feature clips >= 50 %
-of their in-memory limit; image clips >= 400/s with 2 workers; checked >= 90 % of unchecked. Timed
-after a warm-up (worker start and first page-cache reads excluded), best of ``--repeats``.
+Both sides build the same item dict, so the ratio isolates storage. The checked image loader's
+every pass is charged with checking all its files again (``ClipDataset`` checks them once when built,
+in the parent, and the workers inherit it; a run pays this once, a pass here every time: the worst
+case). On a loaded machine that rate ratio is noisy, so the check's CPU seconds are also measured
+against the unchecked pass's own (``process_time``). Targets: feature clips >= 50 % of their in-memory limit; image clips >= 400/s
+with 2 workers; checked >= 90 % of unchecked. Timed after a warm-up (worker start and first
+page-cache reads excluded), best of ``--repeats``.
 
     .venv/bin/python bench/loader.py                  # builds /tmp/goinav-mini-bench if missing
     .venv/bin/python bench/loader.py --dataset datasets/goinav-mini --workers 2 --json
@@ -125,7 +126,8 @@ def clips_per_second(
     dataset, indices: list[int], workers: int, batch_size: int, warmup: int, repeats: int, cold: bool = False
 ) -> float:
     """Best of ``repeats`` timed passes over ``indices`` (after ``warmup`` batches) through a DataLoader;
-    ``cold``: forget every integrity check first, so the pass checks the files again."""
+    ``cold``: forget every integrity check first and charge the pass with checking its dataset's files
+    again, as ``ClipDataset`` does when it is built (in this process, before the workers start)."""
     import torch
     from torch.utils.data import DataLoader
 
@@ -134,8 +136,12 @@ def clips_per_second(
     best = 0.0
     checked = integrity.verified_keys()
     for _ in range(repeats):
+        extra = 0.0
         if cold:
             integrity.forget()
+            c0 = time.perf_counter()
+            dataset.tables.check_files(sorted({r["episode_id"] for r in dataset.view_rows}))
+            extra = time.perf_counter() - c0
         loader = DataLoader(
             dataset,
             batch_size=batch_size,
@@ -152,10 +158,35 @@ def clips_per_second(
         for batch in it:
             n += int(batch["actions"].shape[0])
             assert isinstance(batch["prior"], torch.Tensor)
-        best = max(best, n / (time.perf_counter() - t0))
+        best = max(best, n / (time.perf_counter() - t0 + extra))
         del it, loader
     integrity.trust(checked)  # the other loaders start from the checks this process had made
     return best
+
+
+def check_cpu(checked: ClipDataset, unchecked: ClipDataset, indices: list[int], batch_size: int) -> dict:
+    """CPU seconds (``process_time``, so other load on the machine hardly matters) of checking every
+    episode file of the dataset's views once, against the unchecked pass itself through an in-process
+    DataLoader (reading and collate; workers add transport on top, so the share is an upper bound)."""
+    from goinav_data import integrity
+
+    t = checked.tables
+    ids = sorted({r["episode_id"] for r in checked.view_rows})
+    files = sorted({t.episode(e).file for e in ids})
+    kept = integrity.verified_keys()
+    integrity.forget()
+    c0 = time.process_time()
+    t.check_files(ids)
+    check_s = time.process_time() - c0
+    integrity.trust(kept)
+    from torch.utils.data import DataLoader
+
+    c0 = time.process_time()
+    for _ in DataLoader(unchecked, batch_size=batch_size, sampler=indices, num_workers=0):
+        pass
+    read_s = time.process_time() - c0
+    nbytes = sum((t.root / f).stat().st_size for f in files)
+    return {"files": len(files), "bytes": nbytes, "check_cpu_s": check_s, "read_cpu_s": read_s}
 
 
 def ensure_dataset(root: Path, workers: int) -> Path:
@@ -224,6 +255,7 @@ def main(argv: list[str] | None = None) -> dict:
         "feature_in_memory": mem_feat,
         "feature_transport": TransportOnly(feat, features=True),
     }
+    cpu = check_cpu(img, unchecked, idx, a.batch_size)
     runs = []
     for w in workers:
         rates = {k: 0.0 for k in loaders}
@@ -237,6 +269,7 @@ def main(argv: list[str] | None = None) -> dict:
         r["image_ratio"] = rates["image"] / rates["image_in_memory"]
         r["feature_ratio"] = rates["feature"] / rates["feature_in_memory"]
         r["check_ratio"] = rates["image"] / rates["image_unchecked"]  # with / without the integrity check
+        r["check_cpu_fraction"] = cpu["check_cpu_s"] / cpu["read_cpu_s"]  # checks once, before the pass
         r["check_target_met"] = bool(r["check_ratio"] >= 0.9)
         r["image_target_met"] = bool(rates["image"] >= 400) if w == 2 else None
         r["feature_target_met"] = bool(r["feature_ratio"] >= 0.5)
@@ -253,6 +286,7 @@ def main(argv: list[str] | None = None) -> dict:
         "token_dtype": str(feat.features.dtype),
         "cpu_count": os.cpu_count(),
         "preload_seconds": preload_s,
+        "check_cpu": cpu,
         "runs": runs,
     }
     if a.json:
@@ -271,7 +305,9 @@ def main(argv: list[str] | None = None) -> dict:
                   f"({target}: {'n/a' if met is None else 'met' if met else 'NOT met'})")  # fmt: skip
         print(f"  integrity check: image clips {r['image_clips_per_s']:7.0f}/s checked, "
               f"{r['image_unchecked_clips_per_s']:7.0f}/s unchecked, ratio {r['check_ratio']:.3f} "
-              f"(>= 0.90: {'met' if r['check_target_met'] else 'NOT met'})")  # fmt: skip
+              f"(>= 0.90: {'met' if r['check_target_met'] else 'NOT met'}); CPU: checking the pass's "
+              f"{cpu['files']} files ({cpu['bytes'] / 1e9:.2f} GB) {cpu['check_cpu_s']:.2f} s, the pass itself "
+              f"{cpu['read_cpu_s']:.2f} s in-process: +{100 * r['check_cpu_fraction']:.1f} %")  # fmt: skip
     return res
 
 

@@ -117,6 +117,8 @@ class ClipDataset:
         for r in self.view_rows:
             if (r["episode_id"], r["map_variant"]) not in self.tables.prior_start:
                 raise DatasetError(f"view {r['view_id']}: no local prior {r['map_variant']!r} stored")
+        # every file checked once here, in the parent: workers inherit it (goinav_data.integrity)
+        self.tables.check_files(sorted({r["episode_id"] for r in self.view_rows}))
         self.view_frames = n_frames
         self.view_clips = np.maximum(n_frames - clip_len + 1, 0)
         self.clip_offsets = np.concatenate([[0], np.cumsum(self.view_clips)]).astype(np.int64)

@@ -9,8 +9,8 @@ the cache travels with a pickled reader to DataLoader workers (forked ones inher
 one line naming the file, which the CLIs print as ``goinav <verb>: ...`` with exit code 1.
 
 Readers that go through it: ``DatasetTables`` (the Parquet indexes at open, every episode file at
-its first ``pread``: clips, the feature cache's builder, the training batch sources) and the feature
-cache's shards (against ``cache.json``). The cost, measured by ``bench/loader.py``: docs/data.md,
+its first ``pread``: clips, the feature cache's builder, the training batch sources; ``ClipDataset``
+checks its views' files when built, so workers inherit the checks) and the feature cache's shards. The cost, measured by ``bench/loader.py``: docs/data.md,
 section "Integrity on every read".
 """
 

@@ -206,6 +206,16 @@ class DatasetTables:
         if n != mv.nbytes:
             raise DatasetError(f"{rel}: short read at byte {offset} ({n} of {mv.nbytes}): truncated file?")
 
+    def check_files(self, episode_ids: list[str] | None = None) -> None:
+        """Check the episode files of ``episode_ids`` (default: all) now, in this process, so the
+        DataLoader workers it forks (or pickles to) inherit the checks instead of each making its own
+        every epoch; files already checked cost a ``stat``. No-op when ``verify`` is off."""
+        if self.checker is None:
+            return
+        ids = sorted(self.episodes) if episode_ids is None else episode_ids
+        for rel in sorted({self.episode(e).file for e in ids}):
+            self.checker.check(rel, mcap=True)
+
     # ---- reads
 
     def episode(self, episode_id: str) -> EpisodeRows:

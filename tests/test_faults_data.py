@@ -115,17 +115,18 @@ def test_flipped_prior_float_is_refused(root, which, forged):
     pr = pl.read_parquet(root / "priors.parquet").filter(
         (pl.col("episode_id") == ep["episode_id"]) & (pl.col("step") == k)
     ).sort("map_variant").row(0, named=True)
+    clean = DatasetTables(root, verify=False).read_prior(ep["episode_id"], pr["map_variant"], k, 1)
     _flip(root / ep["file"], pr["offset"] + 4 * 7 + 3, 0x40)  # an exponent byte: 0.0 -> 2.0, x -> x * 2^128
     if forged:
         _rehash(root, ep["file"])
-    ds = ClipDataset(root, "train", mix=None)
-    view = next(i for i, r in enumerate(ds.view_rows) if r["episode_id"] == ep["episode_id"]
-                and r["map_variant"] == pr["map_variant"])  # fmt: skip
+    silent = DatasetTables(root, verify=False).read_prior(ep["episode_id"], pr["map_variant"], k, 1)
+    assert not np.array_equal(silent, clean)  # the fault is real: unchecked, it would be read
     with pytest.raises(IntegrityError) as e:
-        ds.tables.read_prior(ep["episode_id"], pr["map_variant"], k, 1)
+        DatasetTables(root).read_prior(ep["episode_id"], pr["map_variant"], k, 1)
     _one_line(e.value, ep["file"])
-    with pytest.raises(IntegrityError):  # and through a clip
-        ds[ds.clip_index(view, min(k, int(ds.view_clips[view]) - 1))]
+    with pytest.raises(IntegrityError) as e:  # a clip dataset checks its views' files when built
+        ClipDataset(root, "train", mix=None)
+    _one_line(e.value, ep["file"])
 
 
 @pytest.mark.parametrize("cut", ["half", "last-byte", "empty", "index"])
