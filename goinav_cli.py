@@ -4,15 +4,15 @@ Each package owns its verbs in ``<package>/cli.py`` and keeps heavy imports (sap
 the command functions, so ``goinav --help`` and ``goinav score`` stay fast and light.
 """
 
-import typer
-
 from eval.cli import app as eval_app
 from eval.diagnose.command import register as register_diagnose
 from geomamba.cli import app as model_app
 from goinav_data.cli import app as data_app
 from goinav_sim.cli import app as sim_app
+from goinav_sim.cli_grammar import make_app
 
-app = typer.Typer(
+# make_app: one line `goinav <verb>: ...` per error, exit 2 for a mistake (goinav_sim/cli_grammar.py)
+app = make_app(
     name="goinav",
     help="GOI-NAV benchmark and GeoMamba-WM: simulate, generate datasets, train, evaluate, score.",
     no_args_is_help=True,

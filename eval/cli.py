@@ -1,14 +1,17 @@
 """Command-line verbs of `eval` (a typer sub-app composed by `goinav_cli`).
 
 Each verb is a thin wrapper over a library function; heavy imports stay inside the functions so
-``goinav --help`` stays fast.
+``goinav --help`` stays fast. Errors are lines ``goinav <verb>: ...`` on stderr (goinav_sim.cli_grammar).
 """
 
+import io
 from pathlib import Path
 
 import typer
 
-app = typer.Typer(no_args_is_help=True)
+from goinav_sim.cli_grammar import make_app, say
+
+app = make_app()
 
 
 @app.command("score")
@@ -60,9 +63,14 @@ def score(
     """
     from eval.report import score_command
 
-    code = score_command(
-        directory, suite=suite, as_json=as_json, by=by, partial=partial, plots=plots, wide=wide
-    )
+    # score_command words its refusals and notes for any caller; the CLI gives each line its verb
+    err = io.StringIO()
+    try:
+        code = score_command(directory, suite=suite, as_json=as_json, by=by, partial=partial, plots=plots,
+                             wide=wide, stderr=err)  # fmt: skip
+    finally:
+        for line in err.getvalue().splitlines():
+            say(line)
     if code:
         raise typer.Exit(code)
 

@@ -1,12 +1,12 @@
 """``goinav eval``: closed-loop evaluation of a world model or a reference policy (paper 3.6, A.1.6,
 A.2.6, A.2.7). A thin typer wrapper over :mod:`eval.closed_loop`; register it with :func:`register`.
 
-    goinav eval --policy oracle --dataset datasets/goinav-mini --suite aligned --seeds 42 43 44 --out results/oracle
-    goinav eval --checkpoint runs/geomamba --dataset datasets/goinav-v1 --planner-preset cpu --out results/geomamba
+    goinav eval --policy oracle -d datasets/goinav-mini-v2 --group aligned --seeds 42 43 44 -o results/oracle
+    goinav eval --checkpoint runs/geomamba -d datasets/goinav-v2 --planner-preset cpu -o results/geomamba
 
-Every (job, seed) of the dataset's ``suite.parquet`` is played in ``goinav_sim``; ``OUT/run.json`` and
-``OUT/rollouts.parquet`` follow docs/contracts.md, section "Rollouts and results"; ``goinav score``
-scores them.
+Every (job, seed) of the dataset's ``suite.parquet`` (or of one ``--group``) is played in ``goinav_sim``;
+``OUT/run.json`` and ``OUT/rollouts.parquet`` follow docs/contracts.md, section "Rollouts and results";
+``goinav score`` scores them. Errors are one line ``goinav eval: ...`` and exit 2 (goinav_sim.cli_grammar).
 """
 
 from __future__ import annotations
@@ -14,6 +14,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+
+from goinav_sim.cli_grammar import dataset_option, fail, renamed
 
 EVAL_CONTEXT_SETTINGS = {"allow_extra_args": True, "ignore_unknown_options": False}
 """Lets ``--seeds 42 43 44`` take several values (the extra ones arrive as ``ctx.args``)."""
@@ -62,6 +64,15 @@ def planning_overrides(sets: list[str]) -> list[str]:
         if "=" not in item or key not in PLANNING_KEYS:
             raise ValueError(f"--set {item!r}: expected key=value with key one of {', '.join(PLANNING_KEYS)}")
     return list(sets)
+
+
+def _list_planning_keys() -> None:
+    """``goinav eval --set help``: the planning-time keys with their help (geomamba.config)."""
+    from geomamba.config import describe_fields
+
+    docs = describe_fields()
+    for key in PLANNING_KEYS:
+        typer.echo(f"{key}: {docs.get(key, '')}")
 
 
 def load_world_model(checkpoint: Path, device: str = "cpu", vision=None):
@@ -113,15 +124,10 @@ def _registry_vision(ckpt: Path):
     return vision
 
 
-def _fail(msg: str) -> None:
-    typer.echo(f"goinav eval: {msg}", err=True)
-    raise typer.Exit(2)
-
-
 def _seeds(first: list[int] | None, extra: list[str]) -> list[int]:
     if first is None:
         if extra:
-            _fail(f"unexpected arguments {' '.join(extra)}")
+            fail(f"unexpected arguments {' '.join(extra)}")
         from goinav_sim.constants import EVAL_SEEDS
 
         return list(EVAL_SEEDS)
@@ -130,11 +136,11 @@ def _seeds(first: list[int] | None, extra: list[str]) -> list[int]:
         try:
             seeds.append(int(a))
         except ValueError:
-            _fail(f"unexpected argument {a!r} (--seeds takes integers)")
+            fail(f"unexpected argument {a!r} (--seeds takes integers)")
     if len(set(seeds)) != len(seeds):
-        _fail("--seeds must be distinct")
+        fail("--seeds must be distinct")
     if any(s < 0 for s in seeds):
-        _fail("--seeds must be non-negative")
+        fail("--seeds must be non-negative")
     return seeds
 
 
@@ -146,19 +152,23 @@ def _device(name: str) -> str:
     try:
         dev = torch.device(name)
     except RuntimeError:
-        _fail(f"unknown --device {name!r}")
+        fail(f"unknown --device {name!r}")
     if dev.type == "cuda" and not torch.cuda.is_available():
-        _fail("--device cuda asked for, but torch sees no CUDA device")
+        fail("--device cuda asked for, but torch sees no CUDA device")
     return name
 
 
 def eval_command(
     ctx: typer.Context,
-    dataset: Path = typer.Option(
-        ..., "--dataset", help="Dataset root (from `goinav generate`) whose suite.parquet lists the jobs."
+    dataset: Path | None = dataset_option(
+        "Dataset root (from `goinav generate`) whose suite.parquet lists the jobs; required."
     ),
-    out: Path = typer.Option(
-        ..., "--out", help="Run folder, e.g. results/NAME: run.json and rollouts.parquet go here."
+    out: Path | None = typer.Option(
+        None,
+        "--out",
+        "-o",
+        help="Run folder, e.g. results/NAME: run.json and rollouts.parquet go here; required.",
+        show_default=False,
     ),
     checkpoint: Path | None = typer.Option(
         None, "--checkpoint", help="Training run (checkpoint) of the world model to plan with."
@@ -166,9 +176,10 @@ def eval_command(
     policy: str | None = typer.Option(
         None, "--policy", help="Reference policy instead of a model: oracle (privileged A*) or random."
     ),
-    suite: str = typer.Option("all", "--suite", help="Which jobs: aligned, inconsistent or all (A.1.6)."),
+    group: str = typer.Option("all", "--group", help="Which jobs: aligned, inconsistent or all (A.1.6)."),
+    old_group: str | None = typer.Option(None, "--suite", hidden=True, help="Deprecated: --group."),
     limit: int | None = typer.Option(
-        None, "--limit", min=1, help="Only the first N jobs of the chosen suite."
+        None, "--limit", min=1, help="Only the first N jobs of the chosen group."
     ),
     per_condition: int | None = typer.Option(
         None,
@@ -220,9 +231,8 @@ def eval_command(
     sets: list[str] | None = typer.Option(
         None,
         "--set",
-        help="Planning-time override of the checkpoint's config, key=value (repeatable): "
-        + ", ".join(PLANNING_KEYS)
-        + " (e.g. odometry.infer_radius=0.1 for Table 17's noisy inference).",
+        help="Planning-time override of the checkpoint's config, KEY=VALUE (repeatable), e.g. the "
+        "noisy inference of Table 17; `--set help` lists the keys.",
     ),
 ) -> None:
     """Play every (job, seed) of a suite in the simulator and write the rollouts (docs/contracts.md)."""
@@ -230,26 +240,34 @@ def eval_command(
     from eval.planners import PlannerError, get_planner
     from eval.policies import POLICY_NAMES, ReferencePolicyFactory
 
+    if sets == ["help"]:
+        return _list_planning_keys()
     seed_list = _seeds(seeds, list(ctx.args))
+    if dataset is None:
+        fail("missing option --dataset/-d DIR")
+    if out is None:
+        fail("missing option --out/-o DIR")
+    # one meaning per option (issue 17): --suite is a file (goinav score), the group selector --group
+    suite = renamed(group, old_group, name="group", new="--group", old="--suite GROUP")
     if (checkpoint is None) == (policy is None):
-        _fail("pass exactly one of --checkpoint RUN and --policy oracle|random")
+        fail("pass exactly one of --checkpoint RUN and --policy oracle|random")
     if policy is not None and policy not in POLICY_NAMES:
-        _fail(f"unknown --policy {policy!r} (choose from {', '.join(POLICY_NAMES)})")
+        fail(f"unknown --policy {policy!r} (choose from {', '.join(POLICY_NAMES)})")
     if suite not in SUITES:
-        _fail(f"unknown --suite {suite!r} (choose from {', '.join(SUITES)})")
+        fail(f"unknown --group {suite!r} (choose from {', '.join(SUITES)})")
     try:
         spec = get_planner(planner)
     except PlannerError as exc:
-        _fail(f"--planner: {exc}")
+        fail(f"--planner: {exc}")
     try:
         planner_cfg = spec.config(planner_preset)
     except PlannerError as exc:
-        _fail(f"--planner-preset: {exc}")
+        fail(f"--planner-preset: {exc}")
     suite_file = dataset_suite_path(dataset)
     if not suite_file.is_file():
-        _fail(f"{dataset} is not a dataset root (no suite.parquet); run `goinav generate` first")
+        fail(f"{dataset} is not a dataset root (no suite.parquet); run `goinav generate` first")
     if workers > 1 and checkpoint is not None:
-        _fail("--workers > 1 is for reference policies; plan many jobs at once with --batch-envs")
+        fail("--workers > 1 is for reference policies; plan many jobs at once with --batch-envs")
     common = dict(
         dataset=dataset, suite=suite, limit=limit, per_condition=per_condition, resume=resume, record=record, batch_envs=batch_envs,
         name=name, progress=progress,
@@ -270,13 +288,16 @@ def eval_command(
             if overrides:
                 from geomamba.config import apply_overrides
 
-                wm.cfg = apply_overrides(wm.cfg, overrides)
+                try:
+                    wm.cfg = apply_overrides(wm.cfg, overrides)
+                except ValueError as exc:
+                    fail(f"--set {exc}")
                 common["meta"] = {"overrides": overrides}
             res = evaluate_model(
                 wm, planner_cfg, suite_file, seed_list, out, checkpoint=checkpoint, planner=planner, **common
             )
     except (CheckpointError, FileExistsError, FileNotFoundError, ValueError) as exc:
-        _fail(str(exc))
+        fail(str(exc))
         return
     except OSError as exc:  # a full disk or no permission: one line (the writes left no temporary)
         from eval.rollouts import write_failure

@@ -455,11 +455,11 @@ def score_command(
 
             written += write_plots(report, Path(directory) / "plots")
     except WriteFailure as exc:
-        print(f"goinav score: {exc}", file=stderr)
+        print(str(exc), file=stderr)  # the CLI puts "goinav score: " before each line
         return 1
     except OSError as exc:  # the plots: every PNG is atomic, the ones done stay
         print(
-            f"goinav score: {write_failure(exc, None if exc.filename else Path(directory) / 'plots')}",
+            str(write_failure(exc, None if exc.filename else Path(directory) / "plots")),
             file=stderr,
         )
         return 1

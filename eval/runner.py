@@ -299,5 +299,5 @@ def check_selection(out_dir: Path, done: Mapping[EpisodeKey, dict], order: Mappi
         raise ValueError(
             f"cannot resume {out_dir}: {len(outside)} finished rollouts (e.g. {outside[0][0]} seed "
             f"{outside[0][1]}) lie outside the selection; resume with the same or a wider "
-            "--suite/--limit/--per-condition"
+            "--group/--limit/--per-condition"
         )

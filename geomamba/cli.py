@@ -3,8 +3,9 @@
 ``goinav train`` (paper 5.1, A.2.2, A.2.4, A.2.5): stage 0 (geometry autoencoder), stage 1 (aligned) and
 stage 2 (90/10 variational with the frozen stage-1 teacher) over a dataset root, through
 ``geomamba.train.train`` and the batch sources of ``geomamba.data``. Heavy imports (torch) stay inside
-the command so ``goinav --help`` is fast. A user's mistake is one line on stderr and exit code 2; a
-corrupt dataset file or a failed write (full disk, no permission) is one line and exit code 1.
+the command so ``goinav --help`` is fast. A user's mistake is one line ``goinav train: ...`` on stderr
+and exit code 2; a corrupt dataset file or a failed write (full disk, no permission) is one line and
+exit code 1 (goinav_sim.cli_grammar); ``--set help`` and ``--ablation help`` list the names.
 """
 
 from __future__ import annotations
@@ -17,32 +18,13 @@ from pathlib import Path
 
 import typer
 
-app = typer.Typer(no_args_is_help=True)
+from goinav_sim.cli_grammar import dataset_option, fail, failed, make_app
+
+app = make_app()
 
 STAGES = ("0", "1", "2", "all")
 RGB = "rgb"  # --features value: ignore caches, encode RGB on the fly
-
-
-def _fail(msg: str) -> None:
-    typer.echo(f"goinav train: {msg}", err=True)
-    raise typer.Exit(2)
-
-
-def _failed(e: Exception) -> None:
-    """A run that failed on the machine, not on the user's input (a corrupt dataset file, a full
-    disk, no permission): one line and the error's ``exit_code`` (1)."""
-    from goinav_sim.files import failure_line
-
-    line, code = failure_line(e)
-    typer.echo(f"goinav train: {line}", err=True)
-    raise typer.Exit(code)
-
-
-def _set_help() -> str:
-    return (
-        "Override a config field, key=value (repeatable), e.g. train.stage1_epochs=2, "
-        "fusion.kind=adaln; `--set help` lists every key."
-    )
+HELP = "help"  # --set help, --ablation help: list the names instead of training
 
 
 class _MetricsFollower:
@@ -108,7 +90,7 @@ def _init_distributed(device: str):
         device = "cuda" if torch.cuda.is_available() else "cpu"
     if device == "cuda":
         if not torch.cuda.is_available():
-            _fail("--device cuda: no CUDA device is available (use --device auto or cpu)")
+            fail("--device cuda: no CUDA device is available (use --device auto or cpu)")
         device = f"cuda:{local}"
         torch.cuda.set_device(local)
     if world > 1:
@@ -136,11 +118,15 @@ def _find_cache(dataset: Path, enc, cache_root: Path | None) -> bool:
 
 @app.command("train")
 def train_command(
-    dataset: Path = typer.Option(
-        ..., "--dataset", "-d", help="Dataset root (the directory holding dataset.json)."
-    ),
+    dataset: Path | None = dataset_option(),
     preset_name: str = typer.Option("cpu", "--preset", "-p", help="Config preset: paper, cpu or tiny."),
-    out: Path = typer.Option(..., "--out", "-o", help="Run directory (config.json, metrics, checkpoints)."),
+    out: Path | None = typer.Option(
+        None,
+        "--out",
+        "-o",
+        help="Run directory (config.json, metrics, checkpoints); required.",
+        show_default=False,
+    ),
     stage: str = typer.Option(
         "all",
         "--stage",
@@ -150,7 +136,12 @@ def train_command(
     resume: bool = typer.Option(
         False, "--resume", help="Continue the run in --out exactly where it stopped."
     ),
-    overrides: list[str] = typer.Option([], "--set", help=_set_help()),
+    overrides: list[str] = typer.Option(
+        [],
+        "--set",
+        help="Override a config field, KEY=VALUE (repeatable), e.g. fusion.kind=adaln; "
+        "`--set help` lists every key.",
+    ),
     features: str = typer.Option(
         "dinov2",
         "--features",
@@ -161,7 +152,7 @@ def train_command(
         None, "--cache-root", help="Where caches live (default: DATASET/.features)."
     ),
     ablation: str | None = typer.Option(
-        None, "--ablation", help="A named ablation of the paper's tables (see geomamba.config.ABLATIONS)."
+        None, "--ablation", help="A named ablation of the paper's tables; `--ablation help` lists them."
     ),
     device_name: str = typer.Option(
         "auto", "--device", help="auto (CUDA when available, else CPU), cpu or cuda."
@@ -184,12 +175,21 @@ def train_command(
     ),
 ) -> None:
     """Train GeoMamba-WM (or a baseline / ablation) on a dataset: stage 0, stage 1, stage 2."""
-    from geomamba.config import describe_fields
+    from geomamba.config import ABLATIONS, describe_fields
 
-    if overrides == ["help"]:
+    if overrides == [HELP]:
         for key, doc in describe_fields().items():
             typer.echo(f"{key}: {doc}" if doc else key)
         return
+    if ablation == HELP:
+        for name, sets in ABLATIONS.items():
+            typer.echo(f"{name}: {' '.join(sets)}")
+        return
+    # not required in click's sense, so that the two listings above need nothing else
+    if dataset is None:
+        fail("missing option --dataset/-d DIR")
+    if out is None:
+        fail("missing option --out/-o DIR")
     cfg = _config(
         dataset, preset_name, overrides, ablation, bf16, stage, device_name, stop_after_steps, epoch_clips
     )
@@ -273,24 +273,29 @@ def _progress_bar():
 def _config(dataset: Path, preset_name: str, overrides: list[str], ablation: str | None, bf16: bool,
             stage: str, device_name: str, stop_after_steps: int | None, epoch_clips: int | None):  # fmt: skip
     """The run's config from the options, after checking each option (one line and exit 2 if not)."""
-    from geomamba.config import ABLATIONS, preset
+    from geomamba.config import ABLATIONS, apply_overrides, preset
 
     if stage not in STAGES:
-        _fail(f"--stage {stage!r}: expected one of {', '.join(STAGES)}")
+        fail(f"--stage {stage!r}: expected one of {', '.join(STAGES)}")
     if device_name not in ("auto", "cpu", "cuda"):
-        _fail(f"--device {device_name!r}: expected auto, cpu or cuda")
+        fail(f"--device {device_name!r}: expected auto, cpu or cuda")
     if ablation is not None and ablation not in ABLATIONS:
-        _fail(f"unknown ablation {ablation!r}; choose from {', '.join(ABLATIONS)}")
+        fail(f"unknown ablation {ablation!r}; choose from {', '.join(ABLATIONS)}")
     if stop_after_steps is not None and stop_after_steps < 1:
-        _fail("--stop-after-steps must be >= 1")
+        fail("--stop-after-steps must be >= 1")
     if epoch_clips is not None and epoch_clips < 1:
-        _fail("--epoch-clips must be >= 1")
-    if not (dataset / "dataset.json").is_file():
-        _fail(f"{dataset}: not a dataset root (no dataset.json)")
+        fail("--epoch-clips must be >= 1")
     try:
-        return preset(preset_name, list(overrides) + (["train.bf16=true"] if bf16 else []), ablation=ablation)
+        cfg = preset(preset_name, ablation=ablation)
     except ValueError as e:
-        _fail(str(e))
+        fail(str(e))
+    try:  # the same config as preset(name, overrides, ablation), with errors that say they are --set's
+        cfg = apply_overrides(cfg, list(overrides) + (["train.bf16=true"] if bf16 else []))
+    except ValueError as e:
+        fail(f"--set {e}")
+    if not (dataset / "dataset.json").is_file():
+        fail(f"{dataset}: not a dataset root (no dataset.json)")
+    return cfg
 
 
 def _check_out_dir(out: Path, cfg, phases: list[dict], stage: str, resume: bool) -> bool:
@@ -298,7 +303,7 @@ def _check_out_dir(out: Path, cfg, phases: list[dict], stage: str, resume: bool)
     from geomamba.config import strip_retired
 
     if stage == "2" and len(phases) < 2:
-        _fail(f"curriculum {cfg.train.curriculum} has one phase: there is no stage 2")
+        fail(f"curriculum {cfg.train.curriculum} has one phase: there is no stage 2")
     ckpt_dir = out / "checkpoints"
     has_ckpt = ckpt_dir.is_dir() and any(ckpt_dir.glob("*.safetensors"))
     config_path = out / "config.json"
@@ -306,18 +311,18 @@ def _check_out_dir(out: Path, cfg, phases: list[dict], stage: str, resume: bool)
         try:
             saved = json.loads(config_path.read_text())["config"]
         except (OSError, ValueError, KeyError):
-            _fail(f"{config_path}: not a goinav training config")
+            fail(f"{config_path}: not a goinav training config")
         if strip_retired(saved) != json.loads(cfg.to_json()):
-            _fail(
+            fail(
                 f"{out} holds a run with a different config; use the same --preset/--set/--ablation or a new --out"
             )
     if stage == "2":
         first = ckpt_dir / f"{phases[0]['name']}_best.safetensors"
         if not first.is_file():
-            _fail(f"--stage 2 needs the stage-1 checkpoint {first}: run --stage 1 first")
+            fail(f"--stage 2 needs the stage-1 checkpoint {first}: run --stage 1 first")
         return True
     if has_ckpt and not resume:
-        _fail(f"{out} already holds checkpoints: pass --resume or choose a new --out")
+        fail(f"{out} already holds checkpoints: pass --resume or choose a new --out")
     return resume
 
 
@@ -337,8 +342,8 @@ def _open_data(dataset: Path, cfg, features: str, cache_root: Path | None, epoch
             enc = _dinov2(cfg, "cpu") if features == "dinov2" else load_encoder(features)
             if not _find_cache(dataset, enc, cache_root):
                 if features != "dinov2":
-                    _fail(
-                        f"no feature cache for encoder {features} in {dataset}; run `goinav encode {dataset} --encoder {features}`"
+                    fail(
+                        f"no feature cache for encoder {features} in {dataset}; run `goinav encode -d {dataset} --encoder {features}`"
                     )
                 enc = None
         if enc is None:
@@ -358,15 +363,15 @@ def _open_data(dataset: Path, cfg, features: str, cache_root: Path | None, epoch
                 encoder_info.update({k: v for k, v in enc.info.items() if k not in encoder_info})
         dataset_sha = read_dataset_sha256(dataset)
     except IntegrityError as e:
-        _failed(e)
+        failed(e)
     except (DataError, DatasetError, EncoderError) as e:
-        _fail(str(e))
+        fail(str(e))
     except (OSError, ValueError) as e:  # weights file named in the config
-        _fail(f"vision encoder: {e}")
+        fail(f"vision encoder: {e}")
     if vision is not None and dev.type == "cpu":
         why = "--features rgb" if features == RGB else "no feature cache for dinov2"
         con.say(f"note: {why}: encoding RGB on the fly with the frozen ViT, slow on CPU "
-                f"(run `goinav encode {dataset} --encoder dinov2` once to train from cached tokens)")  # fmt: skip
+                f"(run `goinav encode -d {dataset} --encoder dinov2` once to train from cached tokens)")  # fmt: skip
     return data, vision, encoder_info, dataset_sha
 
 
@@ -390,7 +395,7 @@ def _run_stages(cfg, data, con: _Console, follower, rank: int, world: int, *, ou
         point_batches = data.point_source(rank, world) if pretrains else None
         if stage == "0":
             if point_batches is None:
-                _fail("stage 0 trains the frozen geometry encoder; this config has none to pretrain")
+                fail("stage 0 trains the frozen geometry encoder; this config has none to pretrain")
             if con.main:
                 body = json.dumps({"config": json.loads(cfg.to_json()), "run_info": run_info}, indent=2) + "\n"
                 write_atomic(out / "config.json", body.encode())
@@ -402,13 +407,13 @@ def _run_stages(cfg, data, con: _Console, follower, rank: int, world: int, *, ou
         follower()
     except (IntegrityError, WriteError) as e:  # a corrupt file read, a full disk: exit 1
         con.stop()
-        _failed(e)
+        failed(e)
     except (DataError, DatasetError, FileExistsError) as e:
         con.stop()
-        _fail(str(e))
+        fail(str(e))
     except OSError as e:  # any other failed file operation, still one line
         con.stop()
-        _failed(e)
+        failed(e)
     finally:
         con.stop()
         data.close()

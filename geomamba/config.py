@@ -475,30 +475,35 @@ def preset(name: str, overrides: typing.Sequence[str] = (), ablation: str | None
 
 
 def _parse_value(raw: str, hint, key: str):
+    """``raw`` as the field's type; a ValueError names the key, the value and the type expected."""
     origin = typing.get_origin(hint)
     args = typing.get_args(hint)
+    optional = ""
     if origin in (typing.Union, types.UnionType) and type(None) in args:
         if raw.strip().lower() in ("none", "null", ""):
             return None
         (hint,) = [a for a in args if a is not type(None)]
+        optional = " or none"
     if hint is bool:
         low = raw.strip().lower()
         if low in ("1", "true", "yes", "on"):
             return True
         if low in ("0", "false", "no", "off"):
             return False
-        raise ValueError(f"{key}: {raw!r} is not a boolean")
-    if hint is int:
-        return int(raw)
-    if hint is float:
-        return float(raw)
+        raise ValueError(f"{key}={raw!r}: expected a boolean (true or false){optional}")
+    if hint is int or hint is float:
+        try:
+            return hint(raw)
+        except ValueError:
+            kind = "an integer" if hint is int else "a number"
+            raise ValueError(f"{key}={raw!r}: expected {kind}{optional}") from None
     if hint is str:
         return raw
     try:
         value = ast.literal_eval(raw)
-    except (ValueError, SyntaxError) as exc:
-        raise ValueError(f"{key}: cannot parse {raw!r}") from exc
-    return tuple(tuple(v) if isinstance(v, list | tuple) else v for v in value)
+        return tuple(tuple(v) if isinstance(v, list | tuple) else v for v in value)
+    except (ValueError, SyntaxError, TypeError) as exc:
+        raise ValueError(f"{key}={raw!r}: expected a tuple such as ((5, 0.0), (5, 0.1)){optional}") from exc
 
 
 def apply_overrides(cfg: GeoMambaConfig, overrides: typing.Sequence[str]) -> GeoMambaConfig:
@@ -510,22 +515,22 @@ def apply_overrides(cfg: GeoMambaConfig, overrides: typing.Sequence[str]) -> Geo
     cfg = GeoMambaConfig.from_dict(cfg.to_dict())  # a deep copy: the caller's config stays untouched
     for item in overrides:
         if "=" not in item:
-            raise ValueError(f"override {item!r} is not key=value")
+            raise ValueError(f"{item!r}: expected KEY=VALUE")
         key, raw = item.split("=", 1)
         key = key.strip()
         parts = key.split(".")
         target = cfg
         for p in parts[:-1]:
             if not dataclasses.is_dataclass(target) or p not in {f.name for f in dataclasses.fields(target)}:
-                raise ValueError(f"unknown config key {key!r}")
+                raise ValueError(f"{key}: unknown config key")
             target = getattr(target, p)
         if not dataclasses.is_dataclass(target) or parts[-1] not in {
             f.name for f in dataclasses.fields(target)
         }:
-            raise ValueError(f"unknown config key {key!r}")
+            raise ValueError(f"{key}: unknown config key")
         hint = typing.get_type_hints(type(target))[parts[-1]]
         if dataclasses.is_dataclass(hint):
-            raise ValueError(f"{key!r} is a section; set one of its fields")
+            raise ValueError(f"{key}: a section, not a field; set one of its fields")
         setattr(target, parts[-1], _parse_value(raw, hint, key))
     return cfg.validate()
 

@@ -1,6 +1,6 @@
 """Frozen-encoder feature cache (paper A.2.4 "clips are sampled offline from the cached observation").
 
-``goinav encode D --encoder NAME`` (:func:`build_feature_cache`) runs a frozen encoder
+``goinav encode -d D --encoder NAME`` (:func:`build_feature_cache`) runs a frozen encoder
 (:mod:`goinav_data.encoders`) once over every frame stream the dataset's mixes need (an episode's
 frames under one corruption, shared by the views with equal pixels) and the loaders read the tokens
 back instead of pixels (``ClipDataset(..., features=NAME)``). Layout:
@@ -467,7 +467,7 @@ def open_feature_cache(
     base = cache_root_of(root, cache_root)
     directory = base / cache_key(enc)
     name = encoder if isinstance(encoder, str) else enc.encoder_id  # the registry name the CLI takes
-    fix = f"rerun `goinav encode {root} --encoder {name}" + (
+    fix = f"rerun `goinav encode -d {root} --encoder {name}" + (
         f" --cache-root {cache_root}`" if cache_root else "`"
     )
     if not (directory / CACHE_MANIFEST).is_file():

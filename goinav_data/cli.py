@@ -1,7 +1,9 @@
 """Command-line verbs of `goinav_data` (a typer sub-app composed by `goinav_cli`).
 
-Each verb parses options and calls one library function. A user's mistake (a bad recipe, a missing
-directory) is one line on stderr and exit code 2; heavy imports stay inside the command functions.
+Each verb parses options and calls one library function. The dataset is ``--dataset/-d DIR`` and the
+recipe ``--recipe/-r FILE`` in every verb (the old positional spellings still work for one release);
+a user's mistake is one line ``goinav <verb>: ...`` on stderr and exit code 2, a failed check or write
+(full disk, no permission) one line and exit code 1 (goinav_sim.cli_grammar).
 """
 
 from __future__ import annotations
@@ -10,22 +12,18 @@ from pathlib import Path
 
 import typer
 
-app = typer.Typer(no_args_is_help=True)
+from goinav_sim.cli_grammar import (
+    FAILED,
+    dataset_option,
+    dataset_root,
+    fail,
+    failed,
+    make_app,
+    old_positional,
+    renamed,
+)
 
-
-def _fail(msg: str, code: int = 2) -> typer.Exit:
-    typer.echo(f"error: {msg}", err=True)
-    return typer.Exit(code)
-
-
-def _failed(verb: str, e: Exception) -> typer.Exit:
-    """A command that failed on the machine, not on the user's input (a full disk, no permission, a
-    corrupt file): one line ``goinav <verb>: ...`` and the error's ``exit_code`` (1)."""
-    from goinav_sim.files import failure_line
-
-    line, code = failure_line(e)
-    typer.echo(f"goinav {verb}: {line}", err=True)
-    return typer.Exit(code)
+app = make_app()
 
 
 def _recipe(path: Path):
@@ -34,17 +32,22 @@ def _recipe(path: Path):
     try:
         return load_recipe(path)
     except RecipeError as e:
-        raise _fail(str(e)) from None
+        fail(str(e))
 
 
 @app.command("suite")
 def suite_cmd(
-    recipe: Path = typer.Argument(..., help="Recipe TOML file, e.g. datasets/goinav-v1.toml."),
+    recipe: Path | None = typer.Option(
+        None, "--recipe", "-r", help="Recipe TOML file, e.g. datasets/goinav-v2.toml; required."
+    ),
     out: Path = typer.Option(..., "-o", "--out", help="Where to write the suite (Parquet)."),
+    old_recipe: Path | None = old_positional("RECIPE"),
 ) -> None:
     """Write the recipe's evaluation suite (suite.parquet) without simulating anything."""
     from goinav_data.suite import write_suite
 
+    recipe = renamed(recipe, old_recipe, name="recipe", new="--recipe/-r FILE", old="a positional RECIPE",
+                     required=True)  # fmt: skip
     r = _recipe(recipe)
     df = write_suite(r, out)
     typer.echo(
@@ -68,7 +71,7 @@ def generate_cmd(
         False, "--resume", help="Continue an interrupted generation: do exactly the missing episodes."
     ),
     executor: str = typer.Option(
-        "local", "--executor", help="local (process pool) or ray (needs goinav[ray])."
+        "local", "--executor", help="local (process pool) or ray (needs the ray extra of goinav)."
     ),
     progress: bool = typer.Option(
         True, "--progress/--no-progress", help="Show the progress bar (episodes/s, ETA)."
@@ -81,9 +84,9 @@ def generate_cmd(
     try:
         res = generate(r, out, workers=workers, resume=resume, executor=executor, progress=progress)
     except GenerateError as e:
-        raise _fail(str(e)) from None
+        fail(str(e))
     except OSError as e:  # a full disk or a permission error: WriteError names the file
-        raise _failed("generate", e) from None
+        failed(e)
     typer.echo(
         f"{out}: {res.episodes_total} episodes ({res.episodes_run} simulated now) in {res.seconds:.1f} s; "
         f"dataset_sha256 {res.dataset_sha256}"
@@ -92,33 +95,40 @@ def generate_cmd(
 
 @app.command("validate")
 def validate_cmd(
-    root: Path = typer.Argument(..., help="Dataset root (the directory holding dataset.json)."),
+    dataset: Path | None = dataset_option(),
+    old_dataset: Path | None = old_positional("DATASET"),
 ) -> None:
-    """Check manifest hashes, every MCAP's structure and CRCs, index/file agreement and paths. Exit 1 on problems."""
+    """Check manifest hashes, every MCAP's structure and CRCs, index/file agreement and paths. Prints one
+    line per problem and exits 1 when there are any."""
     from goinav_data.validate import validate
 
+    root = dataset_root(dataset, old_dataset)
+    if not root.is_dir():
+        fail(f"{root}: not a directory")
     problems = validate(root)
     for p in problems:
         typer.echo(p)
     if problems:
-        raise typer.Exit(1)
+        fail(f"{root}: {len(problems)} problem{'s' if len(problems) > 1 else ''}", FAILED)
     typer.echo(f"{root}: OK")
 
 
 @app.command("info")
 def info_cmd(
-    root: Path = typer.Argument(..., help="Dataset root (the directory holding dataset.json)."),
+    dataset: Path | None = dataset_option(),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+    old_dataset: Path | None = old_positional("DATASET"),
 ) -> None:
     """Counts by split, family and condition, sizes and hashes of a dataset root."""
     import json
 
     from goinav_data.validate import info
 
+    root = dataset_root(dataset, old_dataset)
     try:
         d = info(root)
     except (OSError, ValueError, KeyError, TypeError) as e:
-        raise _fail(f"{root}: not a readable dataset root ({e})") from None
+        fail(f"{root}: not a readable dataset root ({e})")
     if as_json:
         typer.echo(json.dumps(d, indent=1, sort_keys=True))
         return

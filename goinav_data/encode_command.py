@@ -1,9 +1,10 @@
-"""``goinav encode D --encoder NAME``: build the frozen-encoder feature cache of a dataset root.
+"""``goinav encode -d D --encoder NAME``: build the frozen-encoder feature cache of a dataset root.
 
-A typer command function (registered by the lead in ``goinav_data/cli.py`` with
+A typer command function (registered in ``goinav_data/cli.py`` with
 ``app.command("encode")(encode_command)``); the work is :func:`goinav_data.cache.build_feature_cache`.
-A user's mistake (no such root, unknown encoder, bad option) is one line on stderr and exit code 2;
-a corrupt dataset file or a failed write (full disk) is one line ``goinav encode: ...`` and exit 1.
+``goinav encode --list`` alone lists the encoders. A user's mistake (no such root, unknown encoder, bad
+option) is one line ``goinav encode: ...`` on stderr and exit code 2; a corrupt dataset file or a failed
+write (full disk) is one line and exit code 1 (goinav_sim.cli_grammar).
 """
 
 from __future__ import annotations
@@ -12,15 +13,17 @@ from pathlib import Path
 
 import typer
 
+from goinav_sim.cli_grammar import dataset_option, dataset_root, fail, failed, old_positional
+
 
 def encode_command(
-    dataset: Path = typer.Argument(..., help="Dataset root (the directory holding dataset.json)."),
-    encoder: str = typer.Option(
-        ...,
+    dataset: Path | None = dataset_option(),
+    encoder: str | None = typer.Option(
+        None,
         "--encoder",
         "-e",
-        help="Registered frozen encoder (built-in: pixelpool, pixelpool-384; "
-        "model packages add theirs through the goinav.encoders entry points).",
+        help="Registered frozen encoder, e.g. pixelpool, pixelpool-384 or dinov2 (model packages add "
+        "theirs through the goinav.encoders entry points); `--list` shows them.",
     ),
     batch_size: int = typer.Option(32, "--batch-size", "-b", help="Frames per encoder call."),
     dtype: str = typer.Option(
@@ -30,7 +33,10 @@ def encode_command(
         None, "--cache-root", help="Where caches live (default: DATASET/.features)."
     ),
     force: bool = typer.Option(False, "--force", help="Rebuild even if an up-to-date cache exists."),
-    list_encoders: bool = typer.Option(False, "--list", help="List the available encoders and exit."),
+    list_encoders: bool = typer.Option(
+        False, "--list", help="List the available encoders and exit (needs nothing else)."
+    ),
+    old_dataset: Path | None = old_positional("DATASET"),
 ) -> None:
     """Encode every frame (clean and corrupted) that the dataset's mixes need and store the tokens."""
     from goinav_data.encoders import EncoderError, available_encoders
@@ -42,9 +48,11 @@ def encode_command(
     from goinav_data.cache import build_feature_cache
     from goinav_data.dataset import DatasetError, IntegrityError
 
+    dataset = dataset_root(dataset, old_dataset)
+    if encoder is None:
+        fail("missing option --encoder/-e NAME (`goinav encode --list` shows them)")
     if not (dataset / "dataset.json").is_file():
-        typer.echo(f"error: {dataset}: not a dataset root (no dataset.json)", err=True)
-        raise typer.Exit(2)
+        fail(f"{dataset}: not a dataset root (no dataset.json)")
     bar = None
     try:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -70,13 +78,8 @@ def encode_command(
         if bar is not None:
             bar.stop()
         if isinstance(e, IntegrityError | OSError):  # a corrupt file, a full disk: exit 1
-            from goinav_sim.files import failure_line
-
-            line, code = failure_line(e)
-            typer.echo(f"goinav encode: {line}", err=True)
-            raise typer.Exit(code) from None
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(2) from None
+            failed(e)
+        fail(str(e))
     bar.stop()
     import json
 

@@ -7,14 +7,10 @@ from pathlib import Path
 
 import typer
 
+from goinav_sim.cli_grammar import FAILED, fail, make_app, say
 from goinav_sim.identifiability import DEFAULT_LAYOUTS
 
-app = typer.Typer(no_args_is_help=True)
-
-
-def _fail(message: str) -> None:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(2)
+app = make_app()
 
 
 @app.command("show")
@@ -32,7 +28,7 @@ def show(
         "aligned-canonical",
         "--condition",
         help="Condition name, e.g. 'aligned-canonical', 'deformable' or "
-        "'surprise_static_obstacle+deformable+occlusion' (see goinav_sim.condition).",
+        "'shuffled_map_barrier+deformable+gaussian' (see goinav_sim.condition).",
     ),
     seed: int = typer.Option(0, "--seed", help="Episode seed (draws the visual corruption's parameters)."),
     all_families: bool = typer.Option(
@@ -49,14 +45,14 @@ def show(
     from goinav_sim.condition import Condition
 
     if layout < 0:
-        _fail(f"--layout must be >= 0, got {layout}")
+        fail(f"--layout must be >= 0, got {layout}")
     if seed < 0:
-        _fail(f"--seed must be >= 0, got {seed}")
+        fail(f"--seed must be >= 0, got {seed}")
     setting = "quality" if quality else "default"
     _check_scene(scene)
     if all_families:
         if out.exists() and not out.is_dir():
-            _fail(f"with --all, -o must be a directory; {out} is a file")
+            fail(f"with --all, -o must be a directory; {out} is a file")
         from goinav_sim.sheet import make_family_sheets
 
         for path in make_family_sheets(
@@ -67,11 +63,11 @@ def show(
     try:
         cond = Condition.parse(condition)
     except ValueError as e:
-        _fail(f"{e}; names look like 'aligned-canonical' or 'shuffled_map_barrier+deformable+gaussian'")
+        fail(f"{e}; names look like 'aligned-canonical' or 'shuffled_map_barrier+deformable+gaussian'")
     if out.suffix.lower() != ".png":
-        _fail(f"-o must name a .png file, got {out}")
+        fail(f"-o must name a .png file, got {out}")
     if out.is_dir():
-        _fail(f"-o names a directory ({out}); give a .png file or use --all")
+        fail(f"-o names a directory ({out}); give a .png file or use --all")
     from goinav_sim.jobs import make_job
     from goinav_sim.sheet import make_sheet
 
@@ -83,7 +79,7 @@ def _check_scene(scene: int) -> None:
     from goinav_sim.scene import SCENE_VERSIONS
 
     if scene not in SCENE_VERSIONS:
-        _fail(f"--scene must be one of {', '.join(map(str, SCENE_VERSIONS))}, got {scene}")
+        fail(f"--scene must be one of {', '.join(map(str, SCENE_VERSIONS))}, got {scene}")
 
 
 @app.command("identify")
@@ -111,9 +107,9 @@ def identify(
     for s in scenes:
         _check_scene(s)
     if any(x < 0 for x in layouts):
-        _fail("--layout must be >= 0")
+        fail("--layout must be >= 0")
     if not spacing >= 0.35 - 1e-9:
-        _fail(f"--spacing must be at least 0.35 m, got {spacing}")
+        fail(f"--spacing must be at least 0.35 m, got {spacing}")
     results = []
     for s in scenes:
         results += check(s, layouts, spacing, progress=lambda m: typer.echo(m, err=True))
@@ -123,10 +119,9 @@ def identify(
     else:
         typer.echo(_identify_table(rows))
     failed = sorted({r["scene"] for r in rows if not r["ok"]})
-    typer.echo(
-        "every scene passes" if not failed else f"fails in scene {', '.join(map(str, failed))}", err=True
-    )
-    raise typer.Exit(1 if failed else 0)
+    if failed:
+        fail(f"the check fails in scene {', '.join(map(str, failed))}", FAILED)
+    say("every scene passes")
 
 
 def _identify_table(rows: list[dict]) -> str:

@@ -287,16 +287,19 @@ def test_encode_command(synthetic_dataset, tmp_path):
     app.command("encode")(encode_command)
     app.command("other")(lambda: None)  # keep typer in multi-command mode, as in goinav_data.cli
     r = CliRunner().invoke(
-        app, ["encode", str(synthetic_dataset), "--encoder", "pixelpool", "--cache-root", str(tmp_path)]
+        app, ["encode", "-d", str(synthetic_dataset), "--encoder", "pixelpool", "--cache-root", str(tmp_path)]
     )
     assert r.exit_code == 0, r.output
     assert "tokens (256, 48) float16" in r.output
     assert (tmp_path / cache_key(E.PixelPoolEncoder()) / CACHE_MANIFEST).is_file()
     bad = CliRunner().invoke(
-        app, ["encode", str(synthetic_dataset), "--encoder", "nope", "--cache-root", str(tmp_path)]
+        app, ["encode", "-d", str(synthetic_dataset), "--encoder", "nope", "--cache-root", str(tmp_path)]
     )
-    assert bad.exit_code == 2 and "unknown encoder 'nope'" in bad.output and "Traceback" not in bad.output
-    missing = CliRunner().invoke(app, ["encode", str(tmp_path / "none"), "--encoder", "pixelpool"])
-    assert missing.exit_code == 2 and "not a dataset root" in missing.output
-    listed = CliRunner().invoke(app, ["encode", str(synthetic_dataset), "--encoder", "x", "--list"])
+    assert bad.exit_code == 2 and "unknown encoder 'nope'" in bad.stderr and "Traceback" not in bad.output
+    assert bad.stderr.startswith("goinav encode: ") and len(bad.stderr.splitlines()) == 1
+    missing = CliRunner().invoke(
+        app, ["encode", "--dataset", str(tmp_path / "none"), "--encoder", "pixelpool"]
+    )
+    assert missing.exit_code == 2 and "not a dataset root" in missing.stderr
+    listed = CliRunner().invoke(app, ["encode", "--list"])  # alone: no dataset, no encoder
     assert listed.exit_code == 0 and "pixelpool" in listed.output.split()

@@ -65,7 +65,7 @@ def v1_suite(tmp_path_factory) -> sc.Suite:
     from goinav_cli import app
 
     out = tmp_path_factory.mktemp("v1") / "suite.parquet"
-    res = CliRunner().invoke(app, ["suite", str(recipe), "-o", str(out)])
+    res = CliRunner().invoke(app, ["suite", "-r", str(recipe), "-o", str(out)])
     assert res.exit_code == 0, res.output
     return sc.read_suite(out)  # also validates every column against docs/contracts.md
 

@@ -148,25 +148,31 @@ def test_safe_path_rules(tmp_path):
 
 def test_cli_exit_codes_and_info(root, tmp_path):
     ok = subprocess.run(
-        [*GOINAV, "validate", str(root)], capture_output=True, text=True, cwd=ROOT, timeout=300
+        [*GOINAV, "validate", "-d", str(root)], capture_output=True, text=True, cwd=ROOT, timeout=300
     )
     assert ok.returncode == 0 and "OK" in ok.stdout
     _episode(root).unlink()
     bad = subprocess.run(
-        [*GOINAV, "validate", str(root)], capture_output=True, text=True, cwd=ROOT, timeout=300
+        [*GOINAV, "validate", "--dataset", str(root)], capture_output=True, text=True, cwd=ROOT, timeout=300
     )
+    # a failed check: the problems on stdout, one summary line on stderr, exit 1
     assert bad.returncode == 1 and "missing" in bad.stdout and "Traceback" not in bad.stdout + bad.stderr
+    n = len(bad.stdout.strip().splitlines())
+    assert bad.stderr.strip().splitlines() == [f"goinav validate: {root}: {n} problems"] and n > 1
     none = subprocess.run(
-        [*GOINAV, "validate", str(tmp_path / "nope")], capture_output=True, text=True, cwd=ROOT, timeout=300
+        [*GOINAV, "validate", "-d", str(tmp_path / "nope")], capture_output=True, text=True, cwd=ROOT, timeout=300
     )
-    assert none.returncode == 1 and len(none.stdout.strip().splitlines()) == 1
+    # no such directory is the user's mistake: exit 2, one line
+    assert none.returncode == 2 and none.stdout == ""
+    assert none.stderr.strip().splitlines() == [f"goinav validate: {tmp_path / 'nope'}: not a directory"]
     d = info(root)
     assert d["counts"]["episodes"] == 3 and d["dataset_sha256"] and d["bytes_total"] > 0
     out = subprocess.run(
-        [*GOINAV, "info", str(root), "--json"], capture_output=True, text=True, cwd=ROOT, timeout=300
+        [*GOINAV, "info", "-d", str(root), "--json"], capture_output=True, text=True, cwd=ROOT, timeout=300
     )
     assert out.returncode == 0 and json.loads(out.stdout)["name"] == "goinav-tiny"
     err = subprocess.run(
-        [*GOINAV, "info", str(tmp_path / "nope")], capture_output=True, text=True, cwd=ROOT, timeout=300
+        [*GOINAV, "info", "-d", str(tmp_path / "nope")], capture_output=True, text=True, cwd=ROOT, timeout=300
     )
     assert err.returncode == 2 and "Traceback" not in err.stderr
+    assert err.stderr.startswith("goinav info: ") and len(err.stderr.strip().splitlines()) == 1
