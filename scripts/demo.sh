@@ -30,10 +30,10 @@ else
 fi
 
 step "3/7 validate it"
-$GOINAV validate "$DATA"
+$GOINAV validate --dataset "$DATA"
 
 step "4/7 encode every frame view once with the frozen encoder ($ENCODER)"
-$GOINAV encode "$DATA" --encoder "$ENCODER"
+$GOINAV encode --dataset "$DATA" --encoder "$ENCODER"
 
 step "5/7 train GeoMamba-WM ($PRESET preset: stage 0 geometry autoencoder, stage 1 aligned, stage 2 90/10)"
 # A smoke test of the pipeline, seconds of training: its stage 0 is expected to warn that the decoder
