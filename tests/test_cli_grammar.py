@@ -100,6 +100,7 @@ def test_help_fits_80_columns(path, columns80):
 
 # A bad option value per command: (args, a piece of the expected line). Checked before any real work.
 BAD_VALUE = {
+    ("diagnose",): (["--checkpoint", "{tmp}", "-d", "{tmp}", "--threads", "-1"], "'--threads'"),
     ("encode",): (["-d", "{tmp}", "--encoder", "pixelpool", "--batch-size", "many"], "'--batch-size'"),
     ("eval",): (["-d", "{tmp}", "-o", "{tmp}/o", "--policy", "oracle", "--group", "odd"], "unknown --group"),
     ("generate",): (["-r", "{tmp}/none.toml", "-o", "{tmp}/o", "--workers", "two"], "'--workers'"),

@@ -13,19 +13,16 @@ from pathlib import Path
 
 import typer
 
-
-def _fail(msg: str) -> None:
-    typer.echo(f"goinav diagnose: {msg}", err=True)
-    raise typer.Exit(2)
+from goinav_sim.cli_grammar import FAILED, fail
 
 
 def diagnose_command(
     checkpoint: Path = typer.Option(..., "--checkpoint", help="Training run (or checkpoint file) to diagnose."),
-    dataset: Path = typer.Option(..., "--dataset", help="Dataset root the run was trained on (its val split and suite)."),
+    dataset: Path = typer.Option(..., "--dataset", "-d", help="Dataset root the run was trained on (its val split and suite)."),
     clips: int = typer.Option(2500, "--clips", help="Validation clips, balanced across conditions (A.2.9: 2500)."),
     starts: int = typer.Option(150, "--starts", help="Start states of the CEM ranking study (A.7: 150; 0 skips it)."),
     as_json: bool = typer.Option(False, "--json", help="Print diagnostics.json on stdout instead of the table."),
-    out: Path | None = typer.Option(None, "--out", help="Output folder (default RUN/diagnostics/)."),
+    out: Path | None = typer.Option(None, "--out", "-o", help="Output folder (default RUN/diagnostics/)."),
     cache_root: Path | None = typer.Option(None, "--cache-root", help="Where feature caches live (default DATASET/.features)."),
     threads: int = typer.Option(0, "--threads", min=0, help="Torch CPU threads (0 = torch's default)."),
 ) -> None:
@@ -41,14 +38,13 @@ def diagnose_command(
     try:
         doc = diagnose(checkpoint, dataset, cfg, log=lambda m: typer.echo(m, err=True))
     except (DiagnoseError, FileNotFoundError) as exc:
-        _fail(str(exc))
-        return
+        fail(str(exc))
     run_dir = checkpoint if checkpoint.is_dir() else checkpoint.parent.parent
     target = out if out is not None else run_dir / "diagnostics"
     try:
         write_outputs(doc, target)
     except OSError as exc:
-        _fail(f"cannot write {target}: {exc}")
+        fail(f"cannot write {target}: {exc}", FAILED)
     typer.echo(json.dumps(doc, indent=2) if as_json else table(doc) + f"\nwritten to {target}")
 
 
