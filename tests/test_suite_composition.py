@@ -55,7 +55,7 @@ def assert_paper_composition(suite: sc.Suite) -> None:
 
 @pytest.fixture(scope="module")
 def v1_suite(tmp_path_factory) -> sc.Suite:
-    """goinav-v1's suite written by `goinav suite datasets/goinav-v1.toml -o FILE` (no simulation)."""
+    """goinav-v1's suite written by `goinav suite -r datasets/goinav-v1.toml -o FILE` (no simulation)."""
     pytest.importorskip("goinav_data.suite")
     recipe = ROOT / "datasets" / "goinav-v1.toml"
     if not recipe.is_file():
