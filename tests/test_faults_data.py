@@ -210,7 +210,7 @@ def test_a_sound_root_reads_and_each_file_is_checked_once(root, monkeypatch):
 def _encode(root: Path, *extra: str):
     from goinav_cli import app
 
-    return CliRunner().invoke(app, ["encode", str(root), "--encoder", ENCODER, *extra])
+    return CliRunner().invoke(app, ["encode", "-d", str(root), "--encoder", ENCODER, *extra])
 
 
 def _cli_one_line(res, needle: str, code: int = 1) -> None:
@@ -278,7 +278,7 @@ def test_validate_requires_every_key_info_prints(root, key):
         info(root)
     from goinav_cli import app
 
-    res = CliRunner().invoke(app, ["info", str(root)])
+    res = CliRunner().invoke(app, ["info", "-d", str(root)])
     assert res.exit_code != 0 and "None" not in res.output and "Traceback" not in res.output
     assert len(res.stderr.strip().splitlines()) == 1 and leaf in res.stderr
 

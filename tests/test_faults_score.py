@@ -503,7 +503,8 @@ def test_no_runs_and_no_folder(tmp_path):
         "(expected " + f"{tmp_path / 'empty'}/<run>/run.json or {tmp_path / 'empty'}/run.json)"
     )
     res = invoke(tmp_path / "nowhere")
-    assert res.exit_code == 2 and res.stderr.strip() == f"{tmp_path / 'nowhere'}: no such file or directory"
+    assert res.exit_code == 2
+    assert res.stderr.strip() == f"goinav score: {tmp_path / 'nowhere'}: no such file or directory"
 
 
 def test_start_within_the_tolerance_is_accepted(tree):
