@@ -18,7 +18,8 @@ every pass is charged with checking all its files again (``ClipDataset`` checks 
 in the parent, and the workers inherit it; a run pays this once, a pass here every time: the worst
 case). On a loaded machine that rate ratio is noisy, so the check's CPU seconds are also measured
 against the unchecked pass's own (``process_time``). Targets: feature clips >= 50 % of their in-memory limit; image clips >= 400/s
-with 2 workers; checked >= 90 % of unchecked. Timed after a warm-up (worker start and first
+with 2 workers; checked >= 90 % of unchecked, per pass checked anew (the worst case) and over a
+`cpu`-preset training run's epochs, checked once (what a run pays). Timed after a warm-up (worker start and first
 page-cache reads excluded), best of ``--repeats``.
 
     .venv/bin/python bench/loader.py                  # builds /tmp/goinav-mini-bench if missing
@@ -175,9 +176,9 @@ def check_cpu(checked: ClipDataset, unchecked: ClipDataset, indices: list[int], 
     files = sorted({t.episode(e).file for e in ids})
     kept = integrity.verified_keys()
     integrity.forget()
-    c0 = time.process_time()
+    c0, w0 = time.process_time(), time.perf_counter()
     t.check_files(ids)
-    check_s = time.process_time() - c0
+    check_s, check_wall = time.process_time() - c0, time.perf_counter() - w0
     integrity.trust(kept)
     from torch.utils.data import DataLoader
 
@@ -186,7 +187,20 @@ def check_cpu(checked: ClipDataset, unchecked: ClipDataset, indices: list[int], 
         pass
     read_s = time.process_time() - c0
     nbytes = sum((t.root / f).stat().st_size for f in files)
-    return {"files": len(files), "bytes": nbytes, "check_cpu_s": check_s, "read_cpu_s": read_s}
+    return {
+        "files": len(files), "bytes": nbytes, "check_cpu_s": check_s, "check_wall_s": check_wall,
+        "read_cpu_s": read_s,
+    }  # fmt: skip
+
+
+def run_epochs_and_length(dataset: ClipDataset) -> tuple[int, int]:
+    """(epochs, clips per epoch) of a `cpu`-preset training run on ``dataset``: the stage-1 and stage-2
+    epochs of ``geomamba.config`` and the aligned sampler's default epoch length (A.2.4)."""
+    from geomamba.config import preset
+    from goinav_data.sampler import AlignedSampler
+
+    t = preset("cpu").train
+    return t.stage1_epochs + t.stage2_epochs, len(AlignedSampler(dataset))
 
 
 def ensure_dataset(root: Path, workers: int) -> Path:
@@ -271,6 +285,12 @@ def main(argv: list[str] | None = None) -> dict:
         r["check_ratio"] = rates["image"] / rates["image_unchecked"]  # with / without the integrity check
         r["check_cpu_fraction"] = cpu["check_cpu_s"] / cpu["read_cpu_s"]  # checks once, before the pass
         r["check_target_met"] = bool(r["check_ratio"] >= 0.9)
+        # A run pays the check once (ClipDataset checks when built, workers inherit): over a `cpu`-preset
+        # run's epochs the loader's rate with the check against without it.
+        epochs, per_epoch = run_epochs_and_length(img)
+        load_s = epochs * per_epoch / rates["image_unchecked"]
+        r["run_epochs"], r["run_epoch_clips"] = epochs, per_epoch
+        r["check_run_ratio"] = load_s / (load_s + cpu["check_wall_s"])
         r["image_target_met"] = bool(rates["image"] >= 400) if w == 2 else None
         r["feature_target_met"] = bool(r["feature_ratio"] >= 0.5)
         runs.append(r)
@@ -304,10 +324,14 @@ def main(argv: list[str] | None = None) -> dict:
                   f"DataLoader transport limit {r[f'{kind}_transport_clips_per_s']:7.0f}/s   "
                   f"({target}: {'n/a' if met is None else 'met' if met else 'NOT met'})")  # fmt: skip
         print(f"  integrity check: image clips {r['image_clips_per_s']:7.0f}/s checked, "
-              f"{r['image_unchecked_clips_per_s']:7.0f}/s unchecked, ratio {r['check_ratio']:.3f} "
-              f"(>= 0.90: {'met' if r['check_target_met'] else 'NOT met'}); CPU: checking the pass's "
-              f"{cpu['files']} files ({cpu['bytes'] / 1e9:.2f} GB) {cpu['check_cpu_s']:.2f} s, the pass itself "
-              f"{cpu['read_cpu_s']:.2f} s in-process: +{100 * r['check_cpu_fraction']:.1f} %")  # fmt: skip
+              f"{r['image_unchecked_clips_per_s']:7.0f}/s unchecked, ratio {r['check_ratio']:.3f} per pass "
+              f"checked anew (>= 0.90: {'met' if r['check_target_met'] else 'NOT met'}); CPU: checking the "
+              f"{cpu['files']} files ({cpu['bytes'] / 1e9:.2f} GB) {cpu['check_cpu_s']:.2f} s "
+              f"({cpu['check_wall_s']:.2f} s wall), the pass itself {cpu['read_cpu_s']:.2f} s in-process: "
+              f"+{100 * r['check_cpu_fraction']:.1f} %")  # fmt: skip
+        print(f"  integrity check over a cpu-preset run ({r['run_epochs']} epochs of {r['run_epoch_clips']} clips, "
+              f"checked once): ratio {r['check_run_ratio']:.3f} (>= 0.90: "
+              f"{'met' if r['check_run_ratio'] >= 0.9 else 'NOT met'})")  # fmt: skip
     return res
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -213,8 +214,12 @@ class DatasetTables:
         if self.checker is None:
             return
         ids = sorted(self.episodes) if episode_ids is None else episode_ids
-        for rel in sorted({self.episode(e).file for e in ids}):
-            self.checker.check(rel, mcap=True)
+        files = sorted({self.episode(e).file for e in ids})
+        # sha256, crc32 and zstd release the GIL: one thread per core checks files side by side. The
+        # results are taken in file order, so the error raised is the same whatever the thread count.
+        with ThreadPoolExecutor(max_workers=max(1, min(len(files), os.cpu_count() or 1))) as pool:
+            for _ in pool.map(lambda rel: self.checker.check(rel, mcap=True), files):
+                pass
 
     # ---- reads
 

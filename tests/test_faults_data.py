@@ -91,9 +91,11 @@ def _frame(n: int, which: str) -> int:
 def test_flipped_rgb_byte_is_refused(root, which, forged):
     ep = _episode(root)
     k = _frame(ep["n_frames"], which)
-    step = pl.read_parquet(root / "steps.parquet").filter(
-        (pl.col("episode_id") == ep["episode_id"]) & (pl.col("step") == k)
-    ).row(0, named=True)
+    step = (
+        pl.read_parquet(root / "steps.parquet")
+        .filter((pl.col("episode_id") == ep["episode_id"]) & (pl.col("step") == k))
+        .row(0, named=True)
+    )
     clean = DatasetTables(root).read_rgb(ep["episode_id"], k, 1)
     integrity.forget()
     _flip(root / ep["file"], step["rgb_offset"] + 1234)
@@ -112,9 +114,12 @@ def test_flipped_rgb_byte_is_refused(root, which, forged):
 def test_flipped_prior_float_is_refused(root, which, forged):
     ep = _episode(root)
     k = _frame(ep["n_frames"], which)
-    pr = pl.read_parquet(root / "priors.parquet").filter(
-        (pl.col("episode_id") == ep["episode_id"]) & (pl.col("step") == k)
-    ).sort("map_variant").row(0, named=True)
+    pr = (
+        pl.read_parquet(root / "priors.parquet")
+        .filter((pl.col("episode_id") == ep["episode_id"]) & (pl.col("step") == k))
+        .sort("map_variant")
+        .row(0, named=True)
+    )
     clean = DatasetTables(root, verify=False).read_prior(ep["episode_id"], pr["map_variant"], k, 1)
     _flip(root / ep["file"], pr["offset"] + 4 * 7 + 3, 0x40)  # an exponent byte: 0.0 -> 2.0, x -> x * 2^128
     if forged:
@@ -204,6 +209,20 @@ def test_a_sound_root_reads_and_each_file_is_checked_once(root, monkeypatch):
     assert len(calls) == n_episodes + 4  # every episode file once and the 4 indexes (mix=None: no mixes)
 
 
+def test_parallel_file_checks_report_the_first_bad_file_in_file_order(root):
+    """check_files checks files on one thread per core; the error is the first bad file by path."""
+    files = sorted(pl.read_parquet(root / "episodes.parquet")["file"].to_list())
+    assert len(files) >= 3
+    for rel in (files[1], files[-1]):
+        _flip(root / rel, 100)
+    tables = DatasetTables(root)
+    for _ in range(3):  # whichever thread finishes first
+        integrity.forget()
+        with pytest.raises(IntegrityError) as e:
+            tables.check_files()
+        assert str(e.value).startswith(files[1])
+
+
 # ------------------------------------------------------------------------------------- the CLIs
 
 
@@ -250,7 +269,11 @@ def test_train_stops_on_a_corrupt_prior_with_one_line(root, tmp_path):
 
     build_feature_cache(root, ENCODER)
     ep = _episode(root)
-    pr = pl.read_parquet(root / "priors.parquet").filter(pl.col("episode_id") == ep["episode_id"]).row(0, named=True)
+    pr = (
+        pl.read_parquet(root / "priors.parquet")
+        .filter(pl.col("episode_id") == ep["episode_id"])
+        .row(0, named=True)
+    )
     _flip(root / ep["file"], pr["offset"] + 3, 0x40)
     integrity.forget()
     res = _train(root, tmp_path / "run")
@@ -329,7 +352,9 @@ def _fail_parquet(monkeypatch, code: int, name: str) -> None:
     def fake(self, file, *a, **kw):
         if name in str(file):
             Path(file).write_bytes(b"PAR1")  # a partial file, as polars leaves it
-            raise pl.exceptions.ComputeError(f"parquet: underlying IO error: {os.strerror(code)} (os error {code})")
+            raise pl.exceptions.ComputeError(
+                f"parquet: underlying IO error: {os.strerror(code)} (os error {code})"
+            )
         return real(self, file, *a, **kw)
 
     monkeypatch.setattr(pl.DataFrame, "write_parquet", fake)
@@ -343,7 +368,9 @@ GENERATE_SITES = ["episode", "state-file", "index-parquet", "manifest"]
 def _generate(out: Path, *extra: str):
     from goinav_cli import app
 
-    return CliRunner().invoke(app, ["generate", "--recipe", "tiny.toml", "--out", str(out), "--no-progress", *extra])
+    return CliRunner().invoke(
+        app, ["generate", "--recipe", "tiny.toml", "--out", str(out), "--no-progress", *extra]
+    )
 
 
 @pytest.fixture
@@ -359,7 +386,9 @@ def synthetic_generate(monkeypatch):
 
 @pytest.mark.parametrize("err", list(ERRNOS))
 @pytest.mark.parametrize("site", GENERATE_SITES)
-def test_generate_failed_write_is_one_line_and_leaves_no_temporaries(synthetic_generate, monkeypatch, tmp_path, site, err):
+def test_generate_failed_write_is_one_line_and_leaves_no_temporaries(
+    synthetic_generate, monkeypatch, tmp_path, site, err
+):
     import goinav_sim.files as F
 
     code, reason = ERRNOS[err]
@@ -398,6 +427,7 @@ def test_encode_failed_write_is_one_line_and_leaves_no_temporaries(root, monkeyp
     code, reason = ERRNOS[err]
     with monkeypatch.context() as mp:
         if site == "shard":
+
             def fallocate(fd, off, n):
                 raise OSError(code, os.strerror(code))
 
@@ -458,7 +488,9 @@ def cached_root(root):
 
 @pytest.mark.parametrize("err", list(ERRNOS))
 @pytest.mark.parametrize("site", TRAIN_SITES)
-def test_train_failed_write_is_one_line_and_leaves_no_temporaries(cached_root, monkeypatch, tmp_path, site, err):
+def test_train_failed_write_is_one_line_and_leaves_no_temporaries(
+    cached_root, monkeypatch, tmp_path, site, err
+):
     import geomamba.train as T
     import goinav_sim.files as F
 
@@ -475,7 +507,9 @@ def test_train_failed_write_is_one_line_and_leaves_no_temporaries(cached_root, m
             def save_file(tensors, path, metadata=None):
                 if "checkpoints" in str(path):
                     Path(path).write_bytes(b"partial")
-                    raise RuntimeError(f"Error while serializing: I/O error: {os.strerror(code)} (os error {code})")
+                    raise RuntimeError(
+                        f"Error while serializing: I/O error: {os.strerror(code)} (os error {code})"
+                    )
                 return real(tensors, path, metadata=metadata)
 
             mp.setattr(T, "save_file", save_file)
