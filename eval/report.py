@@ -1,21 +1,16 @@
 """Score tables: the paper's Table 1 layout as a rich table, ``scores.md``, ``scores.csv`` and ``scores.json``.
 
-Table 1 (paper section 6) has one row per method and, for Aligned, Inconsistent and the Geometry,
-Deformation and Noise marginals, SR and SoftSPL in percent; the appendix tables (e.g. Table 12) give
-them as mean +- sd over the three evaluation seeds, which is what we print, adding the Multi-factor
-marginal of A.1.6. Costs recorded in run.json (``costs``) become extra columns.
-
-Files written next to the scored runs (``DIR`` of ``goinav score DIR``):
-
-- ``scores.json``: exactly score JSON of docs/contracts.md (:func:`eval.score.contract_json`);
-- ``scores.csv``: one row per run, ``<group>_sr``, ``<group>_sr_std``, ``<group>_softspl``,
-  ``<group>_softspl_std``, ``<group>_jobs`` for the six groups, coverage and the cost columns;
-- ``scores.md``: the same table in Markdown (plus the per-condition tables with ``--by condition``);
-- ``scores_by_condition.csv`` (only with ``--by condition``): one row per (run, condition).
-
-They are written all or none, and a failed write is one line (:func:`score_command`). The terminal
-table fits the terminal: Aligned and Inconsistent always, more columns while whole ones fit, the rest
-named with how to see them (:func:`print_rich`).
+Table 1 (paper section 6): one row per method; Aligned, Inconsistent and the Geometry, Deformation,
+Noise (and A.1.6's Multi-factor) marginals, SR and SoftSPL in percent as mean +- sd over the seeds
+(as the appendix tables, e.g. Table 12, give them); run.json ``costs`` become extra columns.
+Files written next to the scored runs (``DIR`` of ``goinav score DIR``): ``scores.json`` (exactly the
+score JSON of docs/contracts.md, :func:`eval.score.contract_json`); ``scores.csv`` (per run
+``<group>_sr``, ``_sr_std``, ``_softspl``, ``_softspl_std``, ``_jobs`` for the six groups, coverage,
+costs); ``scores.md`` (the same in Markdown, with ``--by condition`` the per-condition tables); and
+with ``--by condition`` ``scores_by_condition.csv`` (one row per run and condition). They are written
+all or none; a failed write is one line (:func:`score_command`). The terminal table fits the
+terminal: Aligned and Inconsistent always, more columns while whole ones fit, the rest named with
+how to see them (:func:`print_rich`).
 """
 
 from __future__ import annotations

@@ -8,12 +8,10 @@ from (seed, job id)), costed by each available target (fused: the model's planni
 goal; fused + hidden: their sum) and by the oracle: the geodesic distance to the goal (the scorer's
 field, ``eval.geodesic``, on the physical scene) after :func:`execute_planar`.
 
-Contact in :func:`execute_planar` (a kinematic stand-in for the simulator's drive): each displacement
-is walked in sub-steps of at most 1 cm on the scorer's occupancy grid (rigid boxes inflated by the
-agent radius, the room walls at |x|, |z| > 3.84; deformable and dynamic boxes are free, as for the
-scorer). A sub-step into an occupied cell slides along x alone, else z alone, else the agent stays
-for that sub-step; a candidate that comes within the success radius after a block stops there, as
-an evaluation ends at its first successful block.
+Contact in :func:`execute_planar` (a kinematic stand-in for the drive): each displacement is walked
+in sub-steps of at most 1 cm on the scorer's occupancy grid (rigid boxes inflated by the agent radius,
+walls at |x|, |z| > 3.84; deformable and dynamic boxes free, as for the scorer); a blocked sub-step
+slides along x, else z, else stays; a candidate within the success radius after a block stops there.
 """
 
 from __future__ import annotations
