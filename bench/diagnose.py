@@ -19,7 +19,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run(run_dir: Path, dataset: Path, clips: int | None, starts: int | None, threads: int, out: Path) -> float:
+def run(
+    run_dir: Path, dataset: Path, clips: int | None, starts: int | None, threads: int, out: Path
+) -> float:
     cmd = [sys.executable, "-m", "goinav_cli", "diagnose", "--checkpoint", str(run_dir), "--dataset", str(dataset),
            "--threads", str(threads), "--out", str(out)]  # fmt: skip
     if clips is not None:

@@ -397,7 +397,9 @@ def _run_stages(cfg, data, con: _Console, follower, rank: int, world: int, *, ou
             if point_batches is None:
                 fail("stage 0 trains the frozen geometry encoder; this config has none to pretrain")
             if con.main:
-                body = json.dumps({"config": json.loads(cfg.to_json()), "run_info": run_info}, indent=2) + "\n"
+                body = (
+                    json.dumps({"config": json.loads(cfg.to_json()), "run_info": run_info}, indent=2) + "\n"
+                )
                 write_atomic(out / "config.json", body.encode())
             pretrain_geometry(cfg, point_batches, out, dev, con.say)
         else:

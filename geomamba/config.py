@@ -315,7 +315,13 @@ class GeoMambaConfig:
         t = self.train
 
         def phase(name: str, epochs: int, lr: float, fraction: float = 0.0, teacher: bool = False) -> dict:
-            return {"name": name, "epochs": epochs, "lr": lr, "variational_fraction": fraction, "teacher": teacher}
+            return {
+                "name": name,
+                "epochs": epochs,
+                "lr": lr,
+                "variational_fraction": fraction,
+                "teacher": teacher,
+            }
 
         if t.curriculum == "two_stage":
             return [

@@ -150,7 +150,9 @@ def build_feature_cache(
     shutil.rmtree(tmp, ignore_errors=True)
     _writing(tmp.mkdir, tmp)
     try:
-        arrays = [_shard(tmp / f"shard-{i:05d}.npy", dtype, (rows, *token_shape)) for i, rows in enumerate(shards)]
+        arrays = [
+            _shard(tmp / f"shard-{i:05d}.npy", dtype, (rows, *token_shape)) for i, rows in enumerate(shards)
+        ]
         _encode_streams(enc, tables, streams, frames, placed, arrays, batch_size, token_shape, progress)
         for a in arrays:
             a.flush()

@@ -99,7 +99,12 @@ def _sha256_fd(fd: int, size: int) -> str:
 
 
 def check_open_file(
-    fd: int, path: Path, rel: str, expected: tuple[str, int | None] | None, source: str, mcap: bool,
+    fd: int,
+    path: Path,
+    rel: str,
+    expected: tuple[str, int | None] | None,
+    source: str,
+    mcap: bool,
     hint: str,
 ) -> None:
     """Check the file open at ``fd`` (``rel`` in messages) against ``expected`` = (sha256, bytes) of
@@ -113,11 +118,15 @@ def check_open_file(
     if key in _VERIFIED:
         return
     if nbytes is not None and st.st_size != nbytes:
-        raise IntegrityError(f"{rel}: {st.st_size} bytes, {source} says {nbytes} (truncated or replaced); {hint}")
+        raise IntegrityError(
+            f"{rel}: {st.st_size} bytes, {source} says {nbytes} (truncated or replaced); {hint}"
+        )
     data = _read_all(fd, st.st_size, rel) if mcap else None
     got = hashlib.sha256(data).hexdigest() if data is not None else _sha256_fd(fd, st.st_size)
     if got != sha:
-        raise IntegrityError(f"{rel}: sha256 {got[:12]}... differs from {source}'s (the content changed); {hint}")
+        raise IntegrityError(
+            f"{rel}: sha256 {got[:12]}... differs from {source}'s (the content changed); {hint}"
+        )
     if data is not None:  # the manifest may have been rewritten over damaged bytes: the CRCs still tell
         try:
             check_mcap_crcs(data, rel)
@@ -126,7 +135,9 @@ def check_open_file(
     _VERIFIED.add(key)
 
 
-def check_path(path: Path, rel: str, expected: tuple[str, int | None] | None, source: str, mcap: bool, hint: str) -> None:
+def check_path(
+    path: Path, rel: str, expected: tuple[str, int | None] | None, source: str, mcap: bool, hint: str
+) -> None:
     """:func:`check_open_file` for a path (opened and closed here)."""
     try:
         fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))

@@ -36,7 +36,9 @@ def make_val_dataset(root: Path) -> Path:
     recipe = parse_recipe(d, origin="<diagnose test>")
     specs = episode_specs(recipe)
     for spec in specs:
-        write_atomic(root / spec.file, encode_episode(synthetic_episode(spec, n_steps=9), **asdict(recipe.format)))
+        write_atomic(
+            root / spec.file, encode_episode(synthetic_episode(spec, n_steps=9), **asdict(recipe.format))
+        )
     write_manifest_and_card(root, recipe, specs)
     build_feature_cache(root, TINY_ENCODER, cache_root=root.parent / "features")
     return root
@@ -69,7 +71,9 @@ def _nulls_have_reasons(obj, path=""):
     if isinstance(obj, dict):
         for k, v in obj.items():
             if v is None:
-                assert isinstance(obj.get(f"{k}_reason"), str) and obj[f"{k}_reason"], f"{path}{k} has no reason"
+                assert isinstance(obj.get(f"{k}_reason"), str) and obj[f"{k}_reason"], (
+                    f"{path}{k} has no reason"
+                )
             _nulls_have_reasons(v, f"{path}{k}.")
     elif isinstance(obj, list):
         for v in obj:
@@ -104,13 +108,17 @@ def test_json_contract_for_the_three_models(runs, tmp_path):
     assert g["clips"]["n"] == 12 and g["ranking"]["fused"]["starts"] == 2
     assert g["clips"]["tokens"] == "cache"  # the run's feature cache holds every mix view, val included
     # DINO-WM + Geometry: geometry, no SSM, no aux head
-    assert isinstance(n["stats"]["zg"]["erank"], float) and isinstance(n["perturbation"]["delta_fused"], float)
+    assert isinstance(n["stats"]["zg"]["erank"], float) and isinstance(
+        n["perturbation"]["delta_fused"], float
+    )
     assert n["stats"]["hidden"]["erank"] is None and "SSM" in n["stats"]["hidden"]["erank_reason"]
     assert n["history"]["t1"]["cka"] is None and n["ranking"]["hidden"]["spearman"] is None
     # DINO-WM: no geometry at all
     assert d["stats"]["zg"]["erank"] is None and d["perturbation"]["delta_fused"] is None
     assert d["stats"]["geometry_latent_use"] is None and d["probes"]["zg"]["nearest_obstacle"]["r2"] is None
-    assert isinstance(d["stats"]["zo"]["erank"], float) and isinstance(d["ranking"]["fused"]["spearman"], float)
+    assert isinstance(d["stats"]["zo"]["erank"], float) and isinstance(
+        d["ranking"]["fused"]["spearman"], float
+    )
     # the same frozen tokens feed Z_o of every model
     assert g["stats"]["zo"]["erank"] == pytest.approx(d["stats"]["zo"]["erank"])
 
@@ -119,9 +127,14 @@ def test_default_out_is_the_run_and_the_table_is_printed(runs):
     ds, paths = runs
     res = _diagnose("--checkpoint", paths["dino_wm"], "--dataset", ds, "--clips", 4, "--starts", 0)
     assert res.exit_code == 0, res.output
-    assert "stats.zo.erank" in res.output and (paths["dino_wm"] / "diagnostics" / "diagnostics.json").is_file()
+    assert (
+        "stats.zo.erank" in res.output and (paths["dino_wm"] / "diagnostics" / "diagnostics.json").is_file()
+    )
     doc = json.loads((paths["dino_wm"] / "diagnostics" / "diagnostics.json").read_text())
-    assert doc["ranking"]["fused"]["spearman"] is None and "--starts 0" in doc["ranking"]["fused"]["spearman_reason"]
+    assert (
+        doc["ranking"]["fused"]["spearman"] is None
+        and "--starts 0" in doc["ranking"]["fused"]["spearman_reason"]
+    )
 
 
 def _one_line_error(res, needle):
@@ -135,7 +148,9 @@ def test_errors_exit_2_with_one_line(runs, synthetic_dataset, tmp_path):  # noqa
     _one_line_error(_diagnose("--checkpoint", tmp_path / "nope", "--dataset", ds), "no checkpoint")
     _one_line_error(_diagnose("--checkpoint", paths["geomamba"], "--dataset", tmp_path), "not a dataset root")
     # the synthetic tiny dataset has no validation split, and it is not what the run was trained on
-    _one_line_error(_diagnose("--checkpoint", paths["geomamba"], "--dataset", synthetic_dataset), "trained on dataset")
+    _one_line_error(
+        _diagnose("--checkpoint", paths["geomamba"], "--dataset", synthetic_dataset), "trained on dataset"
+    )
     bad = tmp_path / "bad.safetensors"
     bad.write_bytes(b"not a checkpoint")
     _one_line_error(_diagnose("--checkpoint", bad, "--dataset", ds), "cannot load")

@@ -124,9 +124,15 @@ def test_ranking_metrics_on_hand_built_candidates():
     worst = M.ranking_metrics(-oracle, oracle, reached, k=2)
     assert worst["spearman"] == pytest.approx(-1.0)
     assert worst["elite_remaining"] == pytest.approx(4.5) and worst["elite_regret"] == pytest.approx(4.0)
-    assert worst["overlap"] == 0.0 and worst["goal_rate"] == 0.0 and worst["chance_overlap"] == pytest.approx(1 / 3)
+    assert (
+        worst["overlap"] == 0.0
+        and worst["goal_rate"] == 0.0
+        and worst["chance_overlap"] == pytest.approx(1 / 3)
+    )
     # two starts: means over them and a standard error
-    two = M.ranking_metrics(np.vstack([oracle, -oracle]), np.vstack([oracle, oracle]), np.vstack([reached, reached]), 2)
+    two = M.ranking_metrics(
+        np.vstack([oracle, -oracle]), np.vstack([oracle, oracle]), np.vstack([reached, reached]), 2
+    )
     assert two["spearman"] == pytest.approx(0.0) and two["spearman_se"] == pytest.approx(1.0)
     assert not M.better_than_chance(two["spearman"], two["spearman_se"])
     assert M.better_than_chance(0.3, 0.05) and not M.better_than_chance(0.3, 0.2)
@@ -145,7 +151,9 @@ def test_planar_execution_slides_along_walls_and_stalls_on_boxes():
     assert 3.8 < pos[0, 0] < 3.85 and pos[0, 1] == pytest.approx(0.6)
     box = occupancy(rigid_box_array([{"kind": "rigid", "cx": 1.0, "cz": 0.0, "size_x": 0.2, "size_z": 2.0}]))
     pos, _ = execute_planar((0.0, 0.0), np.full((1, 4, 2), [0.4, 0.0]), box, (3.0, 0.0), 0.35)
-    assert 0.6 < pos[0, 0] < 0.9 and pos[0, 1] == 0.0  # stalled in front of the box (no z component to slide on)
+    assert (
+        0.6 < pos[0, 0] < 0.9 and pos[0, 1] == 0.0
+    )  # stalled in front of the box (no z component to slide on)
 
 
 # --- warnings on toy models ---------------------------------------------------------------------------
@@ -176,7 +184,9 @@ def _toy_model(constant_zg: bool):
     torch.manual_seed(0)
     wm = build_model(preset("tiny")).eval()
     with torch.no_grad():
-        for prm in wm.parameters():  # zero-initialised gates would hide every input (as in a trained model they do not)
+        for prm in (
+            wm.parameters()
+        ):  # zero-initialised gates would hide every input (as in a trained model they do not)
             if prm.abs().sum() == 0:
                 prm.copy_(torch.randn(prm.shape) * 0.05)
         if constant_zg:  # a collapsed geometry encoder: its final LayerNorm emits its bias only

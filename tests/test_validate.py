@@ -160,7 +160,11 @@ def test_cli_exit_codes_and_info(root, tmp_path):
     n = len(bad.stdout.strip().splitlines())
     assert bad.stderr.strip().splitlines() == [f"goinav validate: {root}: {n} problems"] and n > 1
     none = subprocess.run(
-        [*GOINAV, "validate", "-d", str(tmp_path / "nope")], capture_output=True, text=True, cwd=ROOT, timeout=300
+        [*GOINAV, "validate", "-d", str(tmp_path / "nope")],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
     )
     # no such directory is the user's mistake: exit 2, one line
     assert none.returncode == 2 and none.stdout == ""

@@ -87,10 +87,14 @@ def probes(c: ClipLatents, w: WindowLatents | None, w_reason: str) -> dict:
                      ("agent_x", "agent_z", "nearest_obstacle", "nonwalkable_fraction")}  # fmt: skip
     else:
         zg = _flat(c.zg)
-        out["zg"] = {k: M.holdout_probe(zg, tg[k], groups) for k in ("agent_x", "agent_z", "nonwalkable_fraction")}
+        out["zg"] = {
+            k: M.holdout_probe(zg, tg[k], groups) for k in ("agent_x", "agent_z", "nonwalkable_fraction")
+        }
         has = np.isfinite(tg["nearest_dx"])
         if has.sum() < 4:
-            out["zg"]["nearest_obstacle"] = _missing_block(("r", "r2"), "fewer than 4 queries hold a non-walkable point")
+            out["zg"]["nearest_obstacle"] = _missing_block(
+                ("r", "r2"), "fewer than 4 queries hold a non-walkable point"
+            )
         else:
             px = M.holdout_probe(zg[has], tg["nearest_dx"][has], groups[has])
             pz = M.holdout_probe(zg[has], tg["nearest_dz"][has], groups[has])
@@ -119,7 +123,9 @@ def _horizon_probes(w: WindowLatents | None, reason: str) -> dict:
         z = w.fused[:, 0] if h == 0 else w.pred[:, h - 1]
         res = {k: M.holdout_probe(z, w.targets[k][:, h], w.layout) for k in TABLE22_TARGETS}
         r2 = [v["r2"] for v in res.values() if v["r2"] is not None]
-        res["mean_r2"] = float(np.mean(r2)) if r2 else Missing("every target is constant on the held-out layouts")
+        res["mean_r2"] = (
+            float(np.mean(r2)) if r2 else Missing("every target is constant on the held-out layouts")
+        )
         out[f"h{h}"] = res
     return out
 
@@ -150,13 +156,17 @@ def cka(c: ClipLatents, w: WindowLatents | None, w_reason: str) -> dict:
                 if w is None:
                     row[b] = Missing(w_reason)
                     continue
-                enc = {"zo": w.zo, "zg": w.zg, "zg_hat": w.zg_hat, "fused": w.fused, "hidden": w.hidden}.get(other)
+                enc = {"zo": w.zo, "zg": w.zg, "zg_hat": w.zg_hat, "fused": w.fused, "hidden": w.hidden}.get(
+                    other
+                )
                 if other == "pred_h1":
                     row[b] = Missing("pred_h1 and pred_h8 come from different samples")
                 elif enc is None:
                     row[b] = Missing(why.get(other, "not collected"))
                 else:
-                    row[b] = _or_missing(M.linear_cka(enc[:, -1], w.pred[:, HORIZON - 1]), "a constant latent")
+                    row[b] = _or_missing(
+                        M.linear_cka(enc[:, -1], w.pred[:, HORIZON - 1]), "a constant latent"
+                    )
                 continue
             x, y = here.get(a), here.get(b)
             if x is None or y is None:
@@ -172,7 +182,10 @@ def history(c: ClipLatents) -> dict:
     """Table 26: persistent against per-step reset SSM states at each frame of the clips."""
     t = c.zo.shape[1]
     if c.hidden is None:
-        return {f"t{k}": _missing_block(("cka", "mse", "erank_persistent", "erank_reset"), NO_SSM) for k in range(t)}
+        return {
+            f"t{k}": _missing_block(("cka", "mse", "erank_persistent", "erank_reset"), NO_SSM)
+            for k in range(t)
+        }
     out = {}
     for k in range(t):
         p, r = c.hidden[:, k], c.hidden_reset[:, k]

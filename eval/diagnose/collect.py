@@ -161,13 +161,19 @@ def _encode(wm, b: ClipBatch, device, reset: bool, frames: tuple[int, ...] | Non
         a_prev = actions[:, t - 1] if t > 0 else None
         parts = wm.diagnostic_parts(obs[:, t], prior[:, t], state=state, a_prev=a_prev)
         if parts is None:
-            raise NoParts(f"{type(wm).__name__} exposes no latents to diagnose (implement WorldModel.diagnostic_parts)")
+            raise NoParts(
+                f"{type(wm).__name__} exposes no latents to diagnose (implement WorldModel.diagnostic_parts)"
+            )
         state = (parts.get("state") or None) if frames is None else None
         for k in ("z_o", "z_g", "z_g_hat", "h", "z_f"):
             steps[k].append(parts.get(k))
         if reset and parts.get("h") is not None:
             # A.8's reset-state step: the same observation and action from the initial state
-            geo = dict(z_g=parts["z_g"]) if reuse_zg and parts.get("z_g") is not None else dict(prior=prior[:, t])
+            geo = (
+                dict(z_g=parts["z_g"])
+                if reuse_zg and parts.get("z_g") is not None
+                else dict(prior=prior[:, t])
+            )
             fresh = parts if t == 0 else wm.diagnostic_parts(obs[:, t], state=None, a_prev=a_prev, **geo)
             steps["h_reset"].append(fresh["h"])
     return steps
@@ -276,7 +282,13 @@ def collect_windows(wm, batches: Iterable[ClipBatch], device="cpu") -> WindowLat
         actions = _tensor(b.actions, device)
         pred = wm.rollout(s["z_f"][0], actions)
         acc.setdefault("pred", []).append(_pool(pred.flatten(0, 1)).reshape(pred.shape[0], pred.shape[1], -1))
-        for k, name in (("z_f", "fused"), ("z_o", "zo"), ("z_g", "zg"), ("z_g_hat", "zg_hat"), ("h", "hidden")):
+        for k, name in (
+            ("z_f", "fused"),
+            ("z_o", "zo"),
+            ("z_g", "zg"),
+            ("z_g_hat", "zg_hat"),
+            ("h", "hidden"),
+        ):
             if s[k][0] is not None:
                 acc.setdefault(name, []).append(_stack_frames([_pool(z) for z in s[k]]))
         for k, v in frame_targets(b).items():
@@ -335,7 +347,10 @@ def _box(b: dict) -> list[float]:
 def dataset_batches(ds, indices: np.ndarray, batch_size: int = 64) -> Iterator[ClipBatch]:
     """:class:`ClipBatch` es of a ``ClipDataset`` (features when it reads a cache, else RGB)."""
     meta = episode_meta(ds.root)
-    maps = {r["view_id"]: r["map_boxes"] for r in ds.tables.views.select("view_id", "map_boxes").iter_rows(named=True)}
+    maps = {
+        r["view_id"]: r["map_boxes"]
+        for r in ds.tables.views.select("view_id", "map_boxes").iter_rows(named=True)
+    }
     for start in range(0, len(indices), batch_size):
         items = [ds[int(i)] for i in indices[start : start + batch_size]]
         key = "features" if "features" in items[0] else "rgb"

@@ -17,13 +17,25 @@ from goinav_sim.cli_grammar import FAILED, fail
 
 
 def diagnose_command(
-    checkpoint: Path = typer.Option(..., "--checkpoint", help="Training run (or checkpoint file) to diagnose."),
-    dataset: Path = typer.Option(..., "--dataset", "-d", help="Dataset root the run was trained on (its val split and suite)."),
-    clips: int = typer.Option(2500, "--clips", help="Validation clips, balanced across conditions (A.2.9: 2500)."),
-    starts: int = typer.Option(150, "--starts", help="Start states of the CEM ranking study (A.7: 150; 0 skips it)."),
-    as_json: bool = typer.Option(False, "--json", help="Print diagnostics.json on stdout instead of the table."),
+    checkpoint: Path = typer.Option(
+        ..., "--checkpoint", help="Training run (or checkpoint file) to diagnose."
+    ),
+    dataset: Path = typer.Option(
+        ..., "--dataset", "-d", help="Dataset root the run was trained on (its val split and suite)."
+    ),
+    clips: int = typer.Option(
+        2500, "--clips", help="Validation clips, balanced across conditions (A.2.9: 2500)."
+    ),
+    starts: int = typer.Option(
+        150, "--starts", help="Start states of the CEM ranking study (A.7: 150; 0 skips it)."
+    ),
+    as_json: bool = typer.Option(
+        False, "--json", help="Print diagnostics.json on stdout instead of the table."
+    ),
     out: Path | None = typer.Option(None, "--out", "-o", help="Output folder (default RUN/diagnostics/)."),
-    cache_root: Path | None = typer.Option(None, "--cache-root", help="Where feature caches live (default DATASET/.features)."),
+    cache_root: Path | None = typer.Option(
+        None, "--cache-root", help="Where feature caches live (default DATASET/.features)."
+    ),
     threads: int = typer.Option(0, "--threads", min=0, help="Torch CPU threads (0 = torch's default)."),
 ) -> None:
     """The paper's latent diagnostics of a checkpoint: representation statistics, linear probes, geometry perturbation, CKA, CEM ranking quality, SSM history, warnings (A.2.9, A.7, A.8)."""
@@ -34,7 +46,9 @@ def diagnose_command(
         import torch
 
         torch.set_num_threads(threads)
-    cfg = DiagnoseConfig(clips=clips, starts=starts, cache_root=None if cache_root is None else str(cache_root))
+    cfg = DiagnoseConfig(
+        clips=clips, starts=starts, cache_root=None if cache_root is None else str(cache_root)
+    )
     try:
         doc = diagnose(checkpoint, dataset, cfg, log=lambda m: typer.echo(m, err=True))
     except (DiagnoseError, FileNotFoundError) as exc:

@@ -218,7 +218,9 @@ def ranking_metrics(target_costs, oracle_dist, reached, k: int) -> dict:
     d = np.asarray(oracle_dist, dtype=np.float64)
     g = np.asarray(reached, dtype=bool)
     if c.ndim != 2 or c.shape != d.shape or c.shape != g.shape:
-        raise ValueError(f"costs, distances and reached must be (S, N) alike: {c.shape}, {d.shape}, {g.shape}")
+        raise ValueError(
+            f"costs, distances and reached must be (S, N) alike: {c.shape}, {d.shape}, {g.shape}"
+        )
     rho, rem, regret, overlap, goal = [], [], [], [], []
     for cs, ds, gs in zip(c, d, g, strict=True):
         r = spearman(cs, ds)

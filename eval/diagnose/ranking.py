@@ -56,7 +56,9 @@ def execute_planar(
             move = np.where(done[:, None], 0.0, d)
             full, only_x, only_z = pos + move, pos + move * [1.0, 0.0], pos + move * [0.0, 1.0]
             ok, ok_x, ok_z = free(full), free(only_x), free(only_z)
-            pos = np.where(ok[:, None], full, np.where(ok_x[:, None], only_x, np.where(ok_z[:, None], only_z, pos)))
+            pos = np.where(
+                ok[:, None], full, np.where(ok_x[:, None], only_x, np.where(ok_z[:, None], only_z, pos))
+            )
         done |= np.linalg.norm(pos - goal, axis=1) <= success_radius
     return pos, done
 

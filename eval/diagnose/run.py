@@ -85,7 +85,9 @@ def _clip_source(root: Path, wm, clip_len: int, cache_root):
     from goinav_data.dataset import ClipDataset, DatasetError, mix_views
 
     try:
-        views = sorted(set(mix_views(root, "aligned", "val")) | set(mix_views(root, "variational-90-10", "val")))
+        views = sorted(
+            set(mix_views(root, "aligned", "val")) | set(mix_views(root, "variational-90-10", "val"))
+        )
     except DatasetError as exc:
         raise DiagnoseError(str(exc)) from None
     if not views:
@@ -100,7 +102,9 @@ def _clip_source(root: Path, wm, clip_len: int, cache_root):
         enc = FrozenDinoV2(vision)
     try:
         try:
-            return ClipDataset(root, "val", clip_len=clip_len, views=views, features=enc, cache_root=cache_root), "cache"
+            return ClipDataset(
+                root, "val", clip_len=clip_len, views=views, features=enc, cache_root=cache_root
+            ), "cache"
         except FeatureCacheError as exc:  # no cache of these views: encode RGB with the model's encoder
             reason = " ".join(str(exc).split())[:120]
             return ClipDataset(root, "val", clip_len=clip_len, views=views), f"rgb ({reason})"
@@ -168,13 +172,24 @@ def diagnose(checkpoint: Path, dataset: Path, cfg: DiagnoseConfig | None = None,
     zg_rms = None if clips.zg_tokens is None else float(np.sqrt(np.mean(np.square(clips.zg_tokens))))
     doc = {
         "format_version": FORMAT_VERSION,
-        "model": {"name": wm.cfg.model, "class": type(wm).__qualname__, "preset": wm.cfg.name,
-                  "checkpoint": str(ckpt), "parameters": wm.parameter_counts()},  # fmt: skip
+        "model": {
+            "name": wm.cfg.model,
+            "class": type(wm).__qualname__,
+            "preset": wm.cfg.name,
+            "checkpoint": str(ckpt),
+            "parameters": wm.parameter_counts(),
+        },  # fmt: skip
         "checkpoint_sha256": file_sha256(ckpt),
         "dataset_sha256": dataset_sha,
-        "clips": {"n": len(idx), "split": "val", "frames": int(clips.zo.shape[1]), "tokens": source,
-                  "conditions": len(set(clips.conditions)), "windows": 0 if windows is None else len(windows.layout),
-                  "seed": cfg.seed},  # fmt: skip
+        "clips": {
+            "n": len(idx),
+            "split": "val",
+            "frames": int(clips.zo.shape[1]),
+            "tokens": source,
+            "conditions": len(set(clips.conditions)),
+            "windows": 0 if windows is None else len(windows.layout),
+            "seed": cfg.seed,
+        },  # fmt: skip
         "stats": stats,
         "probes": A.probes(clips, windows, w_reason),
         "perturbation": pert,
@@ -194,7 +209,10 @@ def _ranking(wm, dataset: Path, cfg: DiagnoseConfig, env_factory, log) -> dict:
     if cfg.starts == 0:
         from eval.diagnose.metrics import RANKING_KEYS
 
-        return {t: {k: A.Missing("--starts 0: the ranking study was skipped") for k in RANKING_KEYS} for t in TARGETS}
+        return {
+            t: {k: A.Missing("--starts 0: the ranking study was skipped") for k in RANKING_KEYS}
+            for t in TARGETS
+        }
     from eval.cem import get_preset
     from eval.closed_loop import dataset_suite_path, load_suite
 
