@@ -136,3 +136,20 @@ def tiny_feature_cache(tiny_dataset, tmp_path_factory) -> Path:  # noqa: F811
     root = tmp_path_factory.mktemp("features")
     build_feature_cache(tiny_dataset, TINY_ENCODER, cache_root=root)
     return root
+
+
+def rehash_manifest(root: Path, rel: str) -> None:
+    """Update a root's manifest for a changed file, as a careful forger would (only the CRCs can catch
+    the change then)."""
+    import hashlib
+    import json
+
+    from goinav_data.manifest import dataset_sha256
+
+    m = json.loads((root / "dataset.json").read_text())
+    for f in m["files"]:
+        if f["path"] == rel:
+            data = (root / rel).read_bytes()
+            f["sha256"], f["bytes"] = hashlib.sha256(data).hexdigest(), len(data)
+    m["dataset_sha256"] = dataset_sha256([(f["path"], f["sha256"]) for f in m["files"]])
+    (root / "dataset.json").write_text(json.dumps(m))

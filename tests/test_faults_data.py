@@ -12,7 +12,6 @@ caught (flips, truncations, index faults, symlinks, 2^40 record lengths), kept s
 from __future__ import annotations
 
 import errno
-import hashlib
 import json
 import os
 import shutil
@@ -27,9 +26,9 @@ from typer.testing import CliRunner
 
 from goinav_data import integrity
 from goinav_data.dataset import ClipDataset, DatasetError, DatasetTables, IntegrityError
-from goinav_data.manifest import dataset_sha256
 from goinav_data.validate import INFO_COUNTS, INFO_FIELDS, INFO_TALLIES, info, validate
 from goinav_sim.files import WriteError
+from tests.data_factories import rehash_manifest as _rehash
 from tests.data_factories import synthetic_dataset, synthetic_episode, tiny_recipe  # noqa: F401
 
 ENCODER = "pixelpool-384"
@@ -52,17 +51,6 @@ def root(synthetic_dataset, tmp_path) -> Path:
 
 def _episode(root: Path) -> dict:
     return pl.read_parquet(root / "episodes.parquet").sort("episode_id").row(0, named=True)
-
-
-def _rehash(root: Path, rel: str) -> None:
-    """Update the manifest for a changed file (a forger's move: only the CRCs can catch it then)."""
-    m = json.loads((root / "dataset.json").read_text())
-    for f in m["files"]:
-        if f["path"] == rel:
-            data = (root / rel).read_bytes()
-            f["sha256"], f["bytes"] = hashlib.sha256(data).hexdigest(), len(data)
-    m["dataset_sha256"] = dataset_sha256([(f["path"], f["sha256"]) for f in m["files"]])
-    (root / "dataset.json").write_text(json.dumps(m))
 
 
 def _flip(path: Path, offset: int, mask: int = 0x01) -> None:

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 import subprocess
@@ -13,8 +12,8 @@ from pathlib import Path
 import polars as pl
 import pytest
 
-from goinav_data.manifest import dataset_sha256
 from goinav_data.validate import info, safe_path, validate
+from tests.data_factories import rehash_manifest as _rehash
 from tests.data_factories import synthetic_dataset  # noqa: F401  (fixture)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,17 +29,6 @@ def root(synthetic_dataset, tmp_path) -> Path:
 
 def _episode(root: Path) -> Path:
     return sorted((root / "episodes").rglob("*.mcap"))[0]
-
-
-def _rehash(root: Path, rel: str) -> None:
-    """Update the manifest for a changed file (what a careful forger would do)."""
-    m = json.loads((root / "dataset.json").read_text())
-    for f in m["files"]:
-        if f["path"] == rel:
-            data = (root / rel).read_bytes()
-            f["sha256"], f["bytes"] = hashlib.sha256(data).hexdigest(), len(data)
-    m["dataset_sha256"] = dataset_sha256([(f["path"], f["sha256"]) for f in m["files"]])
-    (root / "dataset.json").write_text(json.dumps(m))
 
 
 def _one_line_each(problems: list[str], name: str) -> None:
