@@ -51,7 +51,7 @@ def score(
         False, "--wide", help="Show every column (all marginals, costs), however wide the terminal."
     ),
 ) -> None:
-    """Score stored rollouts: SR and SoftSPL per group, mean ± sd over seeds (paper A.1.7, docs/contracts.md).
+    """Score stored rollouts: SR, SoftSPL and the barrier crossing rate per group, mean ± sd over seeds (paper A.1.7, Table 3, docs/contracts.md).
 
     Writes DIR/scores.md, DIR/scores.csv and DIR/scores.json (and scores_by_condition.csv, plots/).
 
@@ -60,6 +60,8 @@ def score(
     The terminal table fits the terminal and names what it leaves out; --wide shows everything.
 
     A rollout that starts in the goal's cell (d0 = 0) scores SoftSPL 1 if it ends there, else 0; infinite geodesic distances are null in the JSON.
+
+    The crossing rate is over the deformable jobs: a rollout crosses when its path passes through the curtain's footprint from one long face to the other (docs/contracts.md, "Barrier crossing").
     """
     from eval.report import score_command
 

@@ -2,15 +2,16 @@
 
 Table 1 (paper section 6): one row per method; Aligned, Inconsistent and the Geometry, Deformation,
 Noise (and A.1.6's Multi-factor) marginals, SR and SoftSPL in percent as mean +- sd over the seeds
-(as the appendix tables, e.g. Table 12, give them); run.json ``costs`` become extra columns.
-Files written next to the scored runs (``DIR`` of ``goinav score DIR``): ``scores.json`` (exactly the
-score JSON of docs/contracts.md, :func:`eval.score.contract_json`); ``scores.csv`` (per run
-``<group>_sr``, ``_sr_std``, ``_softspl``, ``_softspl_std``, ``_jobs`` for the six groups, coverage,
-costs); ``scores.md`` (the same in Markdown, with ``--by condition`` the per-condition tables); and
-with ``--by condition`` ``scores_by_condition.csv`` (one row per run and condition). They are written
-all or none; a failed write is one line (:func:`score_command`). The terminal table fits the
-terminal: Aligned and Inconsistent always, more columns while whole ones fit, the rest named with
-how to see them (:func:`print_rich`).
+(as the appendix tables, e.g. Table 12, give them); then Table 3's crossing rate (over every
+deformable job); run.json ``costs`` become extra columns. Files written next to the scored runs
+(``DIR`` of ``goinav score DIR``): ``scores.json`` (the score JSON of docs/contracts.md,
+:func:`eval.score.contract_json`); ``scores.csv`` (per run ``<group>_sr``, ``_sr_std``, ``_softspl``,
+``_softspl_std``, ``_jobs``, ``_crossing``, ``_crossing_std``, ``_crossing_jobs``, coverage, costs);
+``scores.md`` (the same in Markdown, with ``--by condition`` the per-condition tables); with ``--by
+condition`` ``scores_by_condition.csv``. All or none is written; a failed write is one line
+(:func:`score_command`). The terminal table fits the terminal: Aligned and Inconsistent always, more
+columns while whole ones fit, the rest named with how to see them; the crossing rate and the costs
+are tables of their own (:func:`print_rich`).
 """
 
 from __future__ import annotations
@@ -47,6 +48,10 @@ GROUP_LABELS = {
     "noise": "Noise Marginal",
     "multi_factor": "Multi-factor Marginal",
 }
+CROSSING_LABEL = "Crossing rate"
+"""Table 3's column: the barrier crossing rate over every deformable job."""
+RUN_COLUMNS = 3
+"""A run's columns in the conditions table: SR, SoftSPL, crossing rate."""
 COST_LABELS = {
     "latency_ms_median": "Median latency (ms)",
     "latency_ms_p95": "P95 latency (ms)",
@@ -83,10 +88,12 @@ def _partial(report: ScoreReport) -> bool:
 
 
 def table_rows(report: ScoreReport) -> tuple[list[str], list[list[str]]]:
-    """Header and formatted rows of the Table 1 layout (one row per run)."""
+    """Header and formatted rows of the Table 1 layout (one row per run), then Table 3's crossing
+    rate (over every deformable job: the deformation group's)."""
     header = ["Method"]
     for g in GROUPS:
         header += [f"{GROUP_LABELS[g]} SR", f"{GROUP_LABELS[g]} SoftSPL"]
+    header.append(CROSSING_LABEL)
     partial = _partial(report)
     if partial:
         header.append("Jobs scored")
@@ -98,6 +105,8 @@ def table_rows(report: ScoreReport) -> tuple[list[str], list[list[str]]]:
         for g in GROUPS:
             s = run.groups[g]
             row += [fmt_pm(s.sr, s.sr_std), fmt_pm(s.softspl, s.softspl_std)]
+        crossing = run.groups["deformation"]
+        row.append(fmt_pm(crossing.crossing, crossing.crossing_std))
         if partial:
             row.append(f"{run.jobs_covered}/{run.jobs_in_suite}")
         row += [fmt_cost(k, run.costs.get(k)) for k in costs]
@@ -112,6 +121,17 @@ def _score_cols(prefix: str, s: GroupScore) -> dict:
         f"{prefix}softspl": s.softspl,
         f"{prefix}softspl_std": s.softspl_std,
         f"{prefix}jobs": s.jobs,
+        f"{prefix}crossing": s.crossing,
+        f"{prefix}crossing_std": s.crossing_std,
+        f"{prefix}crossing_jobs": s.crossing_jobs,
+    }
+
+
+def _crossing_schema(prefix: str) -> dict:
+    return {
+        f"{prefix}crossing": pl.Float64,
+        f"{prefix}crossing_std": pl.Float64,
+        f"{prefix}crossing_jobs": pl.Int64,
     }
 
 
@@ -146,7 +166,7 @@ def scores_frame(report: ScoreReport) -> pl.DataFrame:
             f"{g}_softspl": pl.Float64,
             f"{g}_softspl_std": pl.Float64,
             f"{g}_jobs": pl.Int64,
-        }
+        } | _crossing_schema(f"{g}_")
     schema |= {k: pl.Float64 for k in COST_KEYS}
     return pl.DataFrame(rows, schema=schema, orient="row")
 
@@ -177,15 +197,16 @@ def conditions_frame(report: ScoreReport) -> pl.DataFrame:
         "sr_std": pl.Float64,
         "softspl": pl.Float64,
         "softspl_std": pl.Float64,
-    }
+    } | _crossing_schema("")
     return pl.DataFrame(rows, schema=schema, orient="row")
 
 
 def condition_table(report: ScoreReport) -> tuple[list[str], list[list[str]]]:
-    """Rows = conditions (aligned variants, then the 47 inconsistent ones), column pairs = runs."""
+    """Rows = conditions (aligned variants, then the 47 inconsistent ones), column triples = runs
+    (SR, SoftSPL, crossing rate: ``-`` where the condition has no curtain)."""
     header = ["Condition", "Jobs"]
     for run in report.runs:
-        header += [f"{run.name} SR", f"{run.name} SoftSPL"]
+        header += [f"{run.name} SR", f"{run.name} SoftSPL", f"{run.name} Crossing"]
     names: list[str] = []
     for run in report.runs:
         names += [c for c in run.conditions if c not in names]
@@ -195,7 +216,15 @@ def condition_table(report: ScoreReport) -> tuple[list[str], list[list[str]]]:
         row = [cond, str(jobs)]
         for run in report.runs:
             s = run.conditions.get(cond)
-            row += ["-", "-"] if s is None else [fmt_pm(s.sr, s.sr_std), fmt_pm(s.softspl, s.softspl_std)]
+            row += (
+                ["-"] * RUN_COLUMNS
+                if s is None
+                else [
+                    fmt_pm(s.sr, s.sr_std),
+                    fmt_pm(s.softspl, s.softspl_std),
+                    fmt_pm(s.crossing, s.crossing_std),
+                ]
+            )
         rows.append(row)
     return header, rows
 
@@ -221,7 +250,8 @@ def markdown(report: ScoreReport, by_condition: bool = False) -> str:
         "# GOI-NAV scores",
         "",
         f"SR and SoftSPL in percent, mean ± sample sd over evaluation seeds ({seeds_text(report)}); "
-        "scored by `goinav score` (paper A.1.7, docs/contracts.md).",
+        "scored by `goinav score` (paper A.1.7, docs/contracts.md). Crossing rate (Table 3): percent of "
+        "the deformable jobs whose path passes through the curtain, mean ± sd over the seeds too.",
         "",
         _md_table(header, rows),
         "",
@@ -312,7 +342,10 @@ def _fit(fixed: list[_Column], blocks: list[list[_Column]], width: int) -> int:
 
 
 def _label(h: str) -> str:
-    return h.replace(" Marginal", "\nmarginal").replace(" SoftSPL", "\nSoftSPL").replace(" SR", "\nSR")
+    for word in (" SoftSPL", " SR", " Crossing"):
+        if h.endswith(word):  # the figure's name on a line of its own, under its group or run
+            h = h.removesuffix(word) + "\n" + word[1:]
+    return h.replace(" Marginal", "\nmarginal")
 
 
 def _rich_table(title: str, cols: Sequence[_Column]):
@@ -331,8 +364,9 @@ def _columns(header: list[str], rows: list[list[str]], label=_label) -> list[_Co
     return [_Column(label(h), [r[k] for r in rows], first=k == 0) for k, h in enumerate(header)]
 
 
-def _pairs(cols: list[_Column], start: int) -> list[list[_Column]]:
-    return [cols[k : k + 2] for k in range(start, len(cols) - 1, 2)]
+def _blocks(cols: list[_Column], start: int, n: int = 2) -> list[list[_Column]]:
+    """Blocks of ``n`` columns from ``start`` on (a run's or a group's figures, shown or left out whole)."""
+    return [cols[k : k + n] for k in range(start, len(cols) - n + 1, n)]
 
 
 def _two_lines(h: str) -> str:
@@ -359,27 +393,51 @@ def _condition_tables(report: ScoreReport, width: int | None) -> list[_TermTable
     table per run, so no run is left out."""
     cond = _columns(*condition_table(report))
     if width is None or _table_width(cond, True) <= width or len(report.runs) == 1:
-        return [_TermTable("By condition", cond[:2], _pairs(cond, 2), len(report.runs))]
+        return [_TermTable("By condition", cond[:2], _blocks(cond, 2, RUN_COLUMNS), len(report.runs))]
     return [
         _TermTable(
             f"By condition: {run.name}",
             cond[:2],
-            [[_Column(c.label.rsplit("\n", 1)[1], c.cells) for c in pair]],
+            [[_Column(c.label.rsplit("\n", 1)[1], c.cells) for c in block]],
             1,
         )
-        for run, pair in zip(report.runs, _pairs(cond, 2), strict=True)
+        for run, block in zip(report.runs, _blocks(cond, 2, RUN_COLUMNS), strict=True)
     ]
 
 
+def _crossing_table(report: ScoreReport) -> _TermTable | None:
+    """Table 3 (the crossing rate over every deformable job) as its own small table, so that it shows
+    at any width beside the headline; None when no run has a deformable job."""
+    if not any(r.groups["deformation"].crossing_jobs for r in report.runs):
+        return None
+    cols = [
+        _Column("Method", [r.name for r in report.runs], first=True),
+        _Column(
+            "Crossing\nrate",
+            [
+                fmt_pm(r.groups["deformation"].crossing, r.groups["deformation"].crossing_std)
+                for r in report.runs
+            ],
+        ),
+        _Column("Deformable\njobs", [str(r.groups["deformation"].crossing_jobs) for r in report.runs]),
+    ]
+    return _TermTable("Barrier crossing (Table 3, %)", cols[:1], [cols[1:]], 1)
+
+
 def _terminal_tables(report: ScoreReport, by_condition: bool, width: int | None) -> list[_TermTable]:
-    """The scores (Aligned and Inconsistent always), the costs and the conditions (every run)."""
+    """The scores (Aligned and Inconsistent always), the crossing rate, the costs and the conditions
+    (every run)."""
     header, rows = table_rows(report)
-    n_cost = len(cost_keys_present(report))
-    cut = len(header) - n_cost
-    cols = _columns(header[:cut], [r[:cut] for r in rows])
-    blocks = _pairs(cols, 1) + ([[cols[-1]]] if _partial(report) else [])
+    n_groups = 1 + 2 * len(GROUPS)  # Method and the group pairs; the crossing rate follows them
+    cut = len(header) - len(cost_keys_present(report))
+    cols = _columns(
+        header[:n_groups] + header[n_groups + 1 : cut], [r[:n_groups] + r[n_groups + 1 : cut] for r in rows]
+    )
+    blocks = _blocks(cols[:n_groups], 1) + [[c] for c in cols[n_groups:]]  # the coverage, if partial
     out = [_TermTable(f"GOI-NAV scores (%, mean ± sd over seeds {seeds_text(report)})", cols[:1], blocks, 2)]
-    if n_cost:
+    crossing = _crossing_table(report)
+    out += [crossing] if crossing else []
+    if cut < len(header):
         costs = _columns(["Method", *header[cut:]], [[r[0], *r[cut:]] for r in rows], _two_lines)
         out.append(_TermTable("Costs per action (run.json)", costs[:1], [[c] for c in costs[1:]], 0))
     if by_condition:
@@ -390,9 +448,9 @@ def _terminal_tables(report: ScoreReport, by_condition: bool, width: int | None)
 def print_rich(
     report: ScoreReport, by_condition: bool, file: TextIO, width: int | None = None, wide: bool = False
 ) -> None:
-    """The Table 1 layout, the costs (own table) and the conditions, fitted to ``width`` (default:
-    the terminal's; 240 in a file or a pipe): columns that do not fit are left out whole and named,
-    with how to see them. ``wide``: every column, the console widened to hold them."""
+    """The Table 1 layout, the crossing rate and the costs (own tables) and the conditions, fitted to
+    ``width`` (default: the terminal's; 240 in a file or a pipe): columns that do not fit are left out
+    whole and named, with how to see them. ``wide``: every column, the console widened to hold them."""
     from rich.console import Console
 
     width = width or (shutil.get_terminal_size().columns if file.isatty() else 240)

@@ -1,16 +1,17 @@
-"""The GOI-NAV score: SR and SoftSPL from stored rollouts (paper A.1.6, A.1.7).
+"""The GOI-NAV score: SR, SoftSPL and the barrier crossing rate from stored rollouts (paper A.1.6,
+A.1.7, Table 3).
 
-Implements docs/contracts.md, sections "Scoring", "Groups" and "Score JSON": success within
-``success_radius`` ends a rollout, SoftSPL = P * E against the physical-scene geodesic oracle
-(:mod:`eval.geodesic`), per-seed means over a group's jobs in percent, mean and sample sd over seeds.
-The contract's decisions for d0 = 0, an unreachable start and infinite distances (``null`` in JSON)
-are taken here. :func:`score_directory` reads and checks every run below a folder before scoring any (format tags,
-seeds, starts, files inside the folder, the suite by sha256: contracts.md lists them);
-:func:`contract_json` is the JSON.
+Implements docs/contracts.md, sections "Scoring", "Barrier crossing", "Groups" and "Score JSON":
+success within ``success_radius`` ends a rollout, SoftSPL = P * E against the physical-scene geodesic
+oracle (:mod:`eval.geodesic`), ``crossed`` for deformable jobs (:mod:`eval.crossing`), per-seed means
+over a group's jobs in percent, mean and sample sd over seeds. The contract's decisions for d0 = 0,
+an unreachable start and infinite distances (``null`` in JSON) are taken here. :func:`score_directory`
+reads and checks every run below a folder before scoring any (format tags, seeds, starts, files
+inside the folder, the suite by sha256: contracts.md lists them); :func:`contract_json` is the JSON.
 
-This module imports only numpy, pyarrow and polars (and :mod:`eval.geodesic`, numpy only, and
-:mod:`eval.rollouts`, the rollout columns, pyarrow only), so
-another lab can score its rollouts without SAPIEN or torch; a subprocess test keeps it so.
+This module imports only numpy, pyarrow and polars (and the numpy-only :mod:`eval.geodesic` and
+:mod:`eval.crossing`, and :mod:`eval.rollouts`, pyarrow only), so another lab can score its
+rollouts without SAPIEN or torch; a subprocess test keeps it so.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from eval.crossing import rollout_crosses
 from eval.geodesic import ROOM_HALF, GeodesicOracle
 from eval.rollouts import SCORED_COLUMNS, format_problem
 
@@ -316,6 +318,22 @@ def _boxes_problems(boxes: list, name: str, column: str, job_ids: list) -> list[
     return problems
 
 
+def _curtain_problems(physical: list, deformable: list, job_ids: list, name: str) -> list[str]:
+    """The ``deformable`` flag must say whether the physical scene holds the curtain (a ``deformable``
+    box): the crossing rate is over the flagged jobs and measured on that box."""
+    off = [
+        j
+        for j, bl, d in zip(job_ids, physical, deformable, strict=True)
+        if bool(d) != any(b["kind"] == "deformable" for b in bl)
+    ]
+    if not off:
+        return []
+    return [
+        f"{name}: 'deformable' disagrees with physical_boxes (a deformable job has a box of kind "
+        f"'deformable', no other job has one) in jobs {_examples(off)}"
+    ]
+
+
 def validate_suite_table(table: pa.Table, name: str) -> list[str]:
     """Problems with a suite table (columns, types, values), one line each, naming ``name``."""
     problems = _check_columns(table, SUITE_COLUMNS, name)
@@ -370,8 +388,10 @@ def validate_suite_table(table: pa.Table, name: str) -> list[str]:
     sr = df["success_radius"].to_numpy()
     if not np.all(np.isfinite(sr) & (sr > 0)):
         problems.append(f"{name}: success_radius must be finite and > 0")
+    box_problems = []
     for col in ("physical_boxes", "map_boxes"):
-        problems += _boxes_problems(table.column(col).to_pylist(), name, col, ids)
+        box_problems += _boxes_problems(table.column(col).to_pylist(), name, col, ids)
+    problems += box_problems or _curtain_problems(table.column("physical_boxes").to_pylist(), dfm, ids, name)
     if "condition" in table.column_names and _is_str(table.schema.field("condition").type):
         # goinav's suites also store the condition name; it must agree with the factor columns.
         stored = table.column("condition").to_pylist()
@@ -573,7 +593,7 @@ def validate_rollouts(
 
 def score_rollouts(suite: Suite, ro: Rollouts, oracle: GeodesicOracle | None = None) -> pl.DataFrame:
     """Per-rollout metrics (one row per rollout, input order): job_id, seed, success, softspl, d0, dT,
-    L, K, P, E. Vectorised over all rollouts; the oracle's fields are computed in one batch."""
+    L, K, P, E, crossed. Vectorised over all rollouts; the oracle's fields are computed in one batch."""
     oracle = oracle if oracle is not None else GeodesicOracle()
     n = len(ro)
     jobs = suite.jobs
@@ -632,10 +652,23 @@ def score_rollouts(suite: Suite, ro: Rollouts, oracle: GeodesicOracle | None = N
             "K": K,
             "P": P,
             "E": E,
+            "crossed": _crossed(suite, ro, rows, K),
             "reported_success": ro.reported_success,
         },
-        schema_overrides={"job_id": pl.String},
+        schema_overrides={"job_id": pl.String, "crossed": pl.Boolean},
     )
+
+
+def _crossed(suite: Suite, ro: Rollouts, rows: np.ndarray, K: np.ndarray) -> list[bool | None]:
+    """Per rollout: whether positions[0..K] cross a deformable physical box of its job
+    (:mod:`eval.crossing`); None for a job that is not deformable (docs/contracts.md, "Barrier crossing")."""
+    deformable = suite.jobs["deformable"].to_list()
+    return [
+        rollout_crosses(ro.positions(r)[: K[r] + 1], suite.physical_boxes[rows[r]])
+        if deformable[rows[r]]
+        else None
+        for r in range(len(ro))
+    ]
 
 
 @dataclass(frozen=True)
@@ -650,6 +683,13 @@ class GroupScore:
     seeds: tuple[int, ...] = ()
     sr_per_seed: tuple[float, ...] = ()
     softspl_per_seed: tuple[float, ...] = ()
+    crossing: float | None = None
+    """Percent of the group's deformable jobs whose rollout crossed the curtain (Table 3), mean over
+    seeds; None when the group has no deformable job."""
+    crossing_std: float | None = None
+    crossing_jobs: int = 0
+    """The group's deformable jobs (those the crossing rate is over)."""
+    crossing_per_seed: tuple[float, ...] = ()
 
 
 def mean_sd(values: Sequence[float]) -> tuple[float, float]:
@@ -661,7 +701,8 @@ def mean_sd(values: Sequence[float]) -> tuple[float, float]:
 
 
 def group_score(per_rollout: pl.DataFrame, job_ids: Iterable[str]) -> GroupScore:
-    """SR and SoftSPL of the rollouts of ``job_ids``: per-seed means over jobs, then mean/sd over seeds."""
+    """SR, SoftSPL and the crossing rate of the rollouts of ``job_ids``: per-seed means over jobs
+    (the crossing rate over the deformable ones), then mean/sd over seeds."""
     ids = pl.Series("job_id", list(job_ids), dtype=pl.String)
     sel = per_rollout.filter(pl.col("job_id").is_in(ids.implode()))
     jobs = sel["job_id"].n_unique()
@@ -677,6 +718,20 @@ def group_score(per_rollout: pl.DataFrame, job_ids: Iterable[str]) -> GroupScore
     )
     sr, sr_sd = mean_sd(per_seed["sr"].to_list())
     sp, sp_sd = mean_sd(per_seed["softspl"].to_list())
+    # The crossing rate is over the deformable jobs only (crossed is null elsewhere), per seed like SR:
+    # every job has the same seeds, so the mean over seeds is also the pooled rate.
+    deformable = sel.filter(pl.col("crossed").is_not_null())
+    crossing_jobs = deformable["job_id"].n_unique()
+    crossing, crossing_sd, crossing_per_seed = None, None, ()
+    if crossing_jobs:
+        rates = (
+            deformable.group_by("seed")
+            .agg((pl.col("crossed").cast(pl.Float64).mean() * 100.0).alias("crossing"))
+            .sort("seed")["crossing"]
+            .to_list()
+        )
+        crossing, crossing_sd = mean_sd(rates)
+        crossing_per_seed = tuple(rates)
     return GroupScore(
         sr,
         sr_sd,
@@ -686,6 +741,10 @@ def group_score(per_rollout: pl.DataFrame, job_ids: Iterable[str]) -> GroupScore
         tuple(int(s) for s in per_seed["seed"]),
         tuple(per_seed["sr"].to_list()),
         tuple(per_seed["softspl"].to_list()),
+        crossing,
+        crossing_sd,
+        crossing_jobs,
+        crossing_per_seed,
     )
 
 
@@ -1040,7 +1099,9 @@ def contract_json(report: ScoreReport) -> dict:
     {"runs": {name: {"groups": {...}, "jobs": {job_id: {seed: {...}}}}}}.
 
     Group figures are percent; per-rollout ``softspl`` is P * E in [0, 1]; ``d0``, ``dT`` and ``L``
-    are metres (``null`` when infinite). Empty groups have null figures and ``jobs`` 0.
+    are metres (``null`` when infinite). Empty groups have null figures and ``jobs`` 0; a group
+    without deformable jobs has a null ``crossing`` and ``crossing_jobs`` 0, a rollout of a job
+    that is not deformable a null ``crossed``.
     """
     runs = {}
     for run in report.runs:
@@ -1051,13 +1112,16 @@ def contract_json(report: ScoreReport) -> dict:
                 "softspl": s.softspl,
                 "softspl_std": s.softspl_std,
                 "jobs": s.jobs,
+                "crossing": s.crossing,
+                "crossing_std": s.crossing_std,
+                "crossing_jobs": s.crossing_jobs,
             }
             for g, s in run.groups.items()
         }
         jobs: dict[str, dict[str, dict]] = {}
         per = run.per_rollout.sort(["job_id", "seed"])
-        for job_id, seed, success, softspl, d0, dT, L in per.select(
-            ["job_id", "seed", "success", "softspl", "d0", "dT", "L"]
+        for job_id, seed, success, softspl, d0, dT, L, crossed in per.select(
+            ["job_id", "seed", "success", "softspl", "d0", "dT", "L", "crossed"]
         ).iter_rows():
             jobs.setdefault(job_id, {})[str(seed)] = {
                 "success": bool(success),
@@ -1065,6 +1129,7 @@ def contract_json(report: ScoreReport) -> dict:
                 "d0": _num(d0),
                 "dT": _num(dT),
                 "L": float(L),
+                "crossed": crossed,
             }
         runs[run.name] = {"groups": groups, "jobs": jobs}
     return {"runs": runs}

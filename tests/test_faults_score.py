@@ -467,6 +467,19 @@ def _(t):
     return f"{p}: a broken symlink"
 
 
+# Added with the crossing rate (issue 16): accepted before it -------------------------------------
+
+
+@fault("suite deformable job without a curtain", new=True, args=("--suite", "SUITE"))
+def _(t):
+    tab = pq.read_table(t.suite)
+    boxes = tab.column("physical_boxes").to_pylist()
+    boxes[3] = [dict(b, kind="rigid") for b in boxes[3]]  # job 93 is deformable+gaussian
+    i = tab.schema.get_field_index("physical_boxes")
+    pq.write_table(tab.set_column(i, "physical_boxes", pa.array(boxes, tab.schema.field(i).type)), t.suite)
+    return f"{t.suite}: 'deformable' disagrees with physical_boxes", _jobs()[3]["job_id"]
+
+
 def _args(f: Fault, t: Tree) -> list[str]:
     return [a.replace("SUITE", str(t.suite)).replace("OUTSIDE", str(t.outside)) for a in f.args]
 

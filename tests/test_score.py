@@ -251,7 +251,7 @@ def test_import_is_pure():
     # goinav_sim module outside that numpy-only closure (condition, registry, the entry packages and
     # what their entries import, files).
     code = (
-        "import sys, eval.score, eval.geodesic\n"
+        "import sys, eval.score, eval.geodesic, eval.crossing\n"
         "eval.score.condition_order()\n"
         "bad = [m for m in ('torch', 'sapien', 'open3d', 'geomamba', 'goinav_data', 'scipy', 'matplotlib') if m in sys.modules]\n"
         "light = ('goinav_sim', 'goinav_sim.condition', 'goinav_sim.registry', 'goinav_sim.constants', 'goinav_sim.layout',\n"
@@ -361,11 +361,27 @@ def test_contract_json_shape_and_determinism(tmp_path):
     assert set(doc) == {"runs"} and set(run) == {"groups", "jobs"}
     assert list(run["groups"]) == list(sc.GROUPS)
     for g in run["groups"].values():
-        assert set(g) == {"sr", "sr_std", "softspl", "softspl_std", "jobs"}
+        assert set(g) == {
+            "sr",
+            "sr_std",
+            "softspl",
+            "softspl_std",
+            "jobs",
+            "crossing",
+            "crossing_std",
+            "crossing_jobs",
+        }
     assert run["groups"]["aligned"]["jobs"] == 1 and run["groups"]["inconsistent"]["jobs"] == 1
     assert set(run["jobs"]["j1"]) == {"42", "43"}
-    assert set(run["jobs"]["j1"]["42"]) == {"success", "softspl", "d0", "dT", "L"}
+    assert set(run["jobs"]["j1"]["42"]) == {"success", "softspl", "d0", "dT", "L", "crossed"}
     assert run["jobs"]["j1"]["42"]["success"] is True
+    # j1's straight path goes through its curtain; j2 has no curtain: null, not false.
+    assert run["jobs"]["j1"]["42"]["crossed"] is True and run["jobs"]["j2"]["42"]["crossed"] is None
+    assert (
+        run["groups"]["deformation"]["crossing"] == 100.0
+        and run["groups"]["deformation"]["crossing_jobs"] == 1
+    )
+    assert run["groups"]["aligned"]["crossing"] is None and run["groups"]["aligned"]["crossing_jobs"] == 0
     assert run["jobs"]["j2"]["42"]["d0"] is None and run["jobs"]["j2"]["42"]["dT"] is None
     assert run["groups"]["aligned"]["sr"] == 0.0  # the unreachable job is the aligned one
     assert run["groups"]["deformation"]["sr"] == 100.0 and run["groups"]["deformation"]["sr_std"] == 0.0

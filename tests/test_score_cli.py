@@ -114,9 +114,15 @@ def test_by_condition(results):
     res = invoke(results, "--by", "condition")
     assert res.exit_code == 0, res.output
     rows = (results / "scores_by_condition.csv").read_text().splitlines()
-    assert rows[0] == "run,condition,group,factors,jobs,sr,sr_std,softspl,softspl_std"
+    assert rows[0] == (
+        "run,condition,group,factors,jobs,sr,sr_std,softspl,softspl_std,crossing,crossing_std,crossing_jobs"
+    )
     assert len(rows) == 1 + 2 * 6
     assert rows[1].startswith("run-a,aligned-canonical,aligned,0,1,")
+    # The crossing rate is over a condition's deformable jobs: empty (null) for the others.
+    assert rows[1].endswith(",,,0")
+    curtain = next(r for r in rows if ",deformable+gaussian," in r)
+    assert curtain.endswith(",1") and not curtain.endswith(",,,1")
     assert "surprise_dynamic_obstacle+deformable+occlusion" in (results / "scores.md").read_text()
     assert invoke(results, "--by", "layout").exit_code == 2
 
