@@ -391,6 +391,8 @@ def evaluate_model(
         "model": model_name or (getattr(mcfg, "model", None) or type(wm).__name__),
         "checkpoint": str(checkpoint) if checkpoint is not None else None,
         "model_config": mcfg.to_dict() if hasattr(mcfg, "to_dict") else None,
+        # what the forward passes ran at (planning.precision bf16 runs fp32 where the CPU lacks bf16)
+        "precision": model.precision,
         **dict(kwargs.pop("meta", None) or {}),
     }
     pol = PlannerPolicy(model, cfg, planner=planner, naive=naive)

@@ -53,7 +53,9 @@ def resolve_checkpoint(path: Path) -> Path:
 
 
 # Config fields that change only how a trained model is used in the loop, never its weights.
-PLANNING_KEYS = ("odometry.infer_radius", "odometry.sigma", "corrector.reset_state", "planning.goal_fusion")
+PLANNING_KEYS = (
+    "odometry.infer_radius", "odometry.sigma", "corrector.reset_state", "planning.goal_fusion", "planning.precision",
+)  # fmt: skip
 
 
 def planning_overrides(sets: list[str]) -> list[str]:

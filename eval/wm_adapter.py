@@ -238,9 +238,14 @@ class WorldModelPlanning(PredictorPlanningModel):
     map at the true goal. "Ours + Noisy Inference" (Table 17) of an already trained model: set the
     drift on its config before planning, ``wm.cfg = apply_overrides(wm.cfg, ["odometry.infer_radius=0.1"])``
     (the run's ``model_config`` then records it).
+
+    Precision: the forward passes (encoders, corrector, fusion, predictor rollouts) run at
+    ``precision`` (default: the config's ``planning.precision``; ``geomamba.precision``: bfloat16
+    autocast where the device has it, else fp32 with one logged line); latents and SSM states leave
+    as float32 and :meth:`cost` is float64, so only the forward arithmetic changes.
     """
 
-    def __init__(self, wm: nn.Module) -> None:
+    def __init__(self, wm: nn.Module, precision: str | None = None) -> None:
         # no super().__init__: the rollouts go through wm.rollout, not through a bare predictor
         self.wm = wm.eval()
         p = next(wm.parameters())
@@ -248,6 +253,14 @@ class WorldModelPlanning(PredictorPlanningModel):
         self.action_dtype = p.dtype
         self._mem: dict[Any, dict] = {}
         cfg = getattr(wm, "cfg", None)
+        if precision is None:  # the config's planning.precision (a model without one: fp32)
+            precision = str(getattr(getattr(cfg, "planning", None), "precision", "fp32"))
+        # what the forward passes run at: the request where the device computes bfloat16, else fp32
+        self.precision = "fp32"
+        if precision != "fp32":
+            from geomamba.precision import resolve
+
+            self.precision = resolve(precision, self.device, what="planning.precision")
         geo = getattr(cfg, "geometry", None)
         odo = getattr(cfg, "odometry", None)
         self.geometry_input = str(getattr(geo, "input", "local"))
@@ -261,17 +274,34 @@ class WorldModelPlanning(PredictorPlanningModel):
     def modules(self) -> list[nn.Module]:
         return [self.wm]
 
+    def _autocast(self):
+        """The context of every forward pass: bfloat16 autocast at ``precision`` bf16, else none."""
+        if self.precision == "fp32":
+            import contextlib
+
+            return contextlib.nullcontext()
+        from geomamba.precision import autocast
+
+        return autocast(self.precision, self.device)
+
+    def _full(self, z: torch.Tensor) -> torch.Tensor:
+        """``z`` in the parameters' dtype: latents and SSM states leave the autocast region as fp32
+        (no-op at fp32), so everything kept between calls and the costs see full-width numbers."""
+        return z.to(self.action_dtype) if z.is_floating_point() else z
+
     @torch.no_grad()
     def rollout(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         e, n, h, _ = actions.shape
-        z = self.wm.rollout(self._repeat(state, n), actions.reshape(e * n, h, -1), use_cache=True)[:, -1]
-        return z.view(e, n, *z.shape[1:])
+        with self._autocast():
+            z = self.wm.rollout(self._repeat(state, n), actions.reshape(e * n, h, -1), use_cache=True)[:, -1]
+        return self._full(z).view(e, n, *z.shape[1:])
 
     @torch.no_grad()
     def rollout_naive(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         e, n, h, _ = actions.shape
-        z = self.wm.rollout(self._repeat(state, n), actions.reshape(e * n, h, -1), use_cache=False)[:, -1]
-        return z.view(e, n, *z.shape[1:])
+        with self._autocast():
+            z = self.wm.rollout(self._repeat(state, n), actions.reshape(e * n, h, -1), use_cache=False)[:, -1]
+        return self._full(z).view(e, n, *z.shape[1:])
 
     def cost(self, z_h: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
         """The model's planning cost of final latents (E, N, ...) against goals (E, ...): (E, N) in
@@ -309,10 +339,12 @@ class WorldModelPlanning(PredictorPlanningModel):
                 mems = [self._mem[keys[i]] for i in group]
                 state = {k: torch.cat([m["state"][k] for m in mems]) for k in mems[0]["state"]} or None
                 a_prev = torch.stack([m["a_prev"] for m in mems])
-            z, new_state = self.wm.encode_obs(rgb, prior=prior, state=state, a_prev=a_prev)
+            with self._autocast():
+                z, new_state = self.wm.encode_obs(rgb, prior=prior, state=state, a_prev=a_prev)
+            z = self._full(z)
             for j, i in enumerate(group):
                 mem = self._mem.setdefault(keys[i], {})
-                mem["state"] = {k: v[j : j + 1] for k, v in new_state.items()}
+                mem["state"] = {k: self._full(v[j : j + 1]) for k, v in new_state.items()}
                 out[i] = z[j]
         return out
 
@@ -353,7 +385,11 @@ class WorldModelPlanning(PredictorPlanningModel):
                 int(key[1]), job, steps, self.drift_radius, self.drift_sigma
             )
         goal_prior = goal_prior_query(job, self.geometry_input if self.builds_geometry else "local")
-        return self.wm.encode_goal(self._images([obs["goal_rgb"]]), goal_prior=self._floats([goal_prior]))[0]
+        with self._autocast():
+            z_goal = self.wm.encode_goal(
+                self._images([obs["goal_rgb"]]), goal_prior=self._floats([goal_prior])
+            )
+        return self._full(z_goal)[0]
 
     def end_episode(self, key: Any) -> None:
         self._mem.pop(key, None)

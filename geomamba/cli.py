@@ -157,7 +157,11 @@ def train_command(
     device_name: str = typer.Option(
         "auto", "--device", help="auto (CUDA when available, else CPU), cpu or cuda."
     ),
-    bf16: bool = typer.Option(False, "--bf16", help="bfloat16 autocast for the world model."),
+    bf16: bool = typer.Option(
+        False,
+        "--bf16",
+        help="Shorthand for --set train.precision=bf16 (bfloat16 autocast where the CPU has it).",
+    ),
     epoch_clips: int | None = typer.Option(
         None, "--epoch-clips", help="Clips per training epoch (default: the mix's clip count, A.2.5)."
     ),
@@ -290,7 +294,7 @@ def _config(dataset: Path, preset_name: str, overrides: list[str], ablation: str
     except ValueError as e:
         fail(str(e))
     try:  # the same config as preset(name, overrides, ablation), with errors that say they are --set's
-        cfg = apply_overrides(cfg, list(overrides) + (["train.bf16=true"] if bf16 else []))
+        cfg = apply_overrides(cfg, list(overrides) + (["train.precision=bf16"] if bf16 else []))
     except ValueError as e:
         fail(f"--set {e}")
     if not (dataset / "dataset.json").is_file():

@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 
 from goinav_sim import constants as C
 
+PRECISIONS = ("fp32", "bf16")  # train.precision, planning.precision (geomamba.precision runs them)
+
 VISION_DIM = 384  # DINOv2 ViT-S/14 token width (A.2.3); fixed by the pretrained weights
 VISION_TOKENS = 256  # 224 / 14 = 16 -> 16 x 16 patch tokens
 
@@ -191,6 +193,17 @@ class OdometryConfig:
 class TrainConfig:
     """Two-stage curriculum (5.1, A.2.4, A.2.5) and its ablations (A.10)."""
 
+    @staticmethod
+    def migrate(data: dict) -> dict:
+        """A train section of an older config.json in today's fields: the boolean ``bf16`` became
+        ``precision`` (true = "bf16")."""
+        if "bf16" not in data:
+            return data
+        data = dict(data)
+        bf16 = data.pop("bf16")
+        data.setdefault("precision", "bf16" if bf16 else "fp32")
+        return data
+
     curriculum: str = "two_stage"
     """Curriculum: "two_stage" (ours), "aligned_only", "direct_variational" or "ladder" (A.10)."""
     clip_frames: int = 4
@@ -221,8 +234,10 @@ class TrainConfig:
     """Teacher-loss weight on the SSM hidden state H (5.1)."""
     grad_clip: float = 0.0
     """Max gradient norm (0 = off, as in the paper)."""
-    bf16: bool = False
-    """Autocast to bfloat16."""
+    precision: str = "fp32"
+    """Forward passes of the world-model phases: "fp32" or "bf16" (bfloat16 autocast where the CPU has
+    AVX-512 BF16 / AMX or the GPU bf16, else fp32 with one logged line; losses, weights, optimizer
+    and EMA stay fp32). Stage 0 always runs fp32. Measured: docs/training.md, "Precision"."""
     seed: int = 0
     """Seed of initialisation, sampling and dropout (the run is a function of it)."""
 
@@ -247,6 +262,10 @@ class PlanningConfig:
     """Action bound a_max in metres (A.1.1): the predictor and corrector normalise actions by it."""
     goal_fusion: str = "online"
     """Fusion module that encodes the goal latent z_goal: "online" (A.2.6) or its "ema" copy."""
+    precision: str = "fp32"
+    """Forward passes while planning (observation and goal encoding, CEM rollouts): "fp32" or "bf16"
+    (bfloat16 autocast where the hardware has it, else fp32 with one logged line; the CEM cost stays
+    float64). A planning-time key of ``goinav eval --set``. Measured: docs/evaluation.md, "Precision"."""
 
 
 @dataclass
@@ -290,6 +309,8 @@ class GeoMambaConfig:
             ),
             "vision.resize": (self.vision.resize, ("bicubic", "bilinear")),
             "planning.goal_fusion": (self.planning.goal_fusion, ("online", "ema")),
+            "train.precision": (self.train.precision, PRECISIONS),
+            "planning.precision": (self.planning.precision, PRECISIONS),
         }
         for key, (value, allowed) in choices.items():
             if value not in allowed:
@@ -355,6 +376,7 @@ def strip_retired(data: dict, cls=None) -> dict:
     cls = GeoMambaConfig if cls is None else cls
     hints = typing.get_type_hints(cls)
     retired = set(getattr(cls, "RETIRED", ()))
+    data = _migrate(cls, data)
     out = {}
     for key, value in data.items():
         if key in retired:
@@ -365,7 +387,14 @@ def strip_retired(data: dict, cls=None) -> dict:
     return out
 
 
+def _migrate(cls, data: dict) -> dict:
+    """``data`` through the section's ``migrate`` (renamed fields of older builds), if it has one."""
+    migrate = getattr(cls, "migrate", None)
+    return migrate(data) if migrate is not None else data
+
+
 def _from_dict(cls, data: dict):
+    data = _migrate(cls, data)
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(data) - names - set(getattr(cls, "RETIRED", ()))

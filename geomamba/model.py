@@ -34,7 +34,8 @@ def masked_mean(per_sample: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 def _per_sample_mse(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return (a - b).pow(2).flatten(1).mean(1)
+    # float32 whatever autocast made of the latents (train.precision = bf16); a no-op for fp32
+    return (a.float() - b.float()).pow(2).flatten(1).mean(1)
 
 
 def teacher_loss(

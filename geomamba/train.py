@@ -24,6 +24,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
+from geomamba import precision
 from geomamba.config import GeoMambaConfig, strip_retired
 from geomamba.pointenc import LATENT_USE_FLOOR, PointAutoencoder, latent_probe
 from geomamba.world_model import build_model
@@ -268,13 +269,13 @@ def clean_run_dir(out: Path) -> list[Path]:
 
 
 def _validate(
-    model, val_batches: Batches | None, phase: dict, epoch: int, device, dist: _Dist
+    model, val_batches: Batches | None, phase: dict, epoch: int, device, dist: _Dist, prec: str = "fp32"
 ) -> float | None:
     if val_batches is None:
         return None
     model.eval()
     total, n = 0.0, 0
-    with torch.no_grad():
+    with torch.no_grad(), precision.autocast(prec, device):
         for batch in val_batches(phase, epoch):
             bs = _batch_size(batch)
             total += float(model.compute_losses(_to(batch, device))["wm"]) * bs
@@ -308,14 +309,17 @@ def train(
     if dist.main:
         clean_run_dir(out)
     dev = _device(device)
-    _start_run_dir(cfg, out, resume, run_info, vision, dist)
+    quiet = log if dist.main else (lambda _msg: None)  # the fallback line once, not once per rank
+    prec = precision.resolve(cfg.train.precision, dev, quiet, "train.precision")
+    # what ran (a bf16 request on a CPU without bf16 runs fp32): recorded beside the config
+    _start_run_dir(cfg, out, resume, dict(run_info or {}, precision=prec), vision, dist)
     torch.manual_seed(cfg.train.seed)
     model = build_model(cfg, vision).to(dev)
     geometry_source = _load_frozen_geometry(model, cfg, point_batches, out, dev, log, dist)
     dist.broadcast_module(model)
     model.train()
     phases = cfg.stages()
-    runner = _Curriculum(cfg, model, out, dev, dist, log, checkpoint_every, stop_after_steps)
+    runner = _Curriculum(cfg, model, out, dev, dist, log, checkpoint_every, stop_after_steps, prec)
     start = runner.resume() if resume else (None, None)
     summary: dict = {"phases": [], "geometry_encoder": geometry_source}
     for pi in range(runner.position["phase"], len(phases)):
@@ -378,7 +382,8 @@ class _Curriculum:
     """The phase loop's state: the model, its optimizer and the ``position`` (phase, epoch, batch,
     step, best validation loss) that every checkpoint records and a resume continues from."""
 
-    def __init__(self, cfg, model, out: Path, dev, dist: _Dist, log, checkpoint_every: int, stop_after_steps):
+    def __init__(self, cfg, model, out: Path, dev, dist: _Dist, log, checkpoint_every: int, stop_after_steps,
+                 prec: str = "fp32"):  # fmt: skip
         self.cfg, self.model, self.dev, self.dist, self.log = cfg, model, dev, dist, log
         self.ckpt_dir = out / "checkpoints"
         self.metrics = MetricsLog(out / "metrics.jsonl")
@@ -386,6 +391,7 @@ class _Curriculum:
         self.position = {"phase": 0, "epoch": 0, "batch": 0, "step": 0, "best_val": None}
         self.opt = None
         self.stopped = False
+        self.precision = prec  # what this device runs (precision.resolve of train.precision)
 
     def save(self, name: str) -> None:
         if self.dist.main:
@@ -455,7 +461,7 @@ class _Curriculum:
             if not self._updates(pi, source_phase, epoch, skip, best, teacher, batches[0]):
                 return None
             skip = 0
-            val = _validate(self.model, batches[1], source_phase, epoch, self.dev, self.dist)
+            val = _validate(self.model, batches[1], source_phase, epoch, self.dev, self.dist, self.precision)
             self.write_metrics(
                 {
                     "stage": phase["name"],
@@ -484,7 +490,7 @@ class _Curriculum:
             if bi < skip:
                 continue  # resume inside an epoch: the source is deterministic, replay to the same batch
             batch = _to(batch, self.dev)
-            with torch.autocast(self.dev.type, dtype=torch.bfloat16, enabled=cfg.train.bf16):
+            with precision.autocast(self.precision, self.dev):
                 losses = model.compute_losses(batch, teacher=teacher)
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()

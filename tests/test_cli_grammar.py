@@ -155,12 +155,12 @@ def test_the_real_entry_point_words_errors_the_same(tmp_path):
         "-o",
         str(tmp_path / "o"),
         "--set",
-        "train.bf16=maybe",
+        "train.teacher=maybe",
     ]
     res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert res.returncode == 2 and res.stdout == ""
     assert res.stderr.splitlines() == [
-        "goinav train: --set train.bf16='maybe': expected a boolean (true or false)"
+        "goinav train: --set train.teacher='maybe': expected a boolean (true or false)"
     ]
 
 
@@ -169,7 +169,7 @@ def test_the_real_entry_point_words_errors_the_same(tmp_path):
     [
         ("train.stage1_epochs=abc", "--set train.stage1_epochs='abc': expected an integer"),
         ("train.stage1_lr=fast", "--set train.stage1_lr='fast': expected a number"),
-        ("train.bf16=2", "--set train.bf16='2': expected a boolean (true or false)"),
+        ("train.teacher=2", "--set train.teacher='2': expected a boolean (true or false)"),
         ("train.ladder=5", "--set train.ladder='5': expected a tuple such as ((5, 0.0), (5, 0.1))"),
         ("train.nope=1", "--set train.nope: unknown config key"),
         ("stage1_epochs", "--set 'stage1_epochs': expected KEY=VALUE"),
@@ -195,6 +195,7 @@ def test_listings_need_nothing_else():
         "odometry.sigma",
         "corrector.reset_state",
         "planning.goal_fusion",
+        "planning.precision",
     ]
 
 
