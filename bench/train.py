@@ -46,7 +46,7 @@ def measure(dataset: Path, name: str, features: str, steps: int, warmup: int, de
         # Stage 0's output, as goinav train has it before stage 1: a frozen geometry encoder (random
         # weights: the timing does not depend on their values), so batches carry cached Z_g.
         torch.manual_seed(0)
-        enc = GeometryEncoder(cfg.dim, cfg.geometry.tokens, cfg.geometry.layers, cfg.geometry.heads)
+        enc = GeometryEncoder.from_config(cfg)
         save_file(enc.state_dict(), str(Path(out) / "geometry_encoder.safetensors"))
         data = TrainData(dataset, cfg, features=features, epoch_clips=b * (warmup + steps + 1), run_dir=out)
         t = time.perf_counter()

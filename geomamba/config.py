@@ -44,12 +44,30 @@ class VisionConfig:
 class GeometryConfig:
     """Point-cloud geometry encoder and its autoencoder (3.2, A.2.2, A.2.3, A.5.2, A.5.3, A.5.5)."""
 
+    ABSENT: typing.ClassVar[dict[str, object]] = {"embedding": "points", "queries": "learned"}
+    """What a config.json written before these keys existed meant: such a run's encoder is the
+    points reading, and it must load as one."""
+
     points: int = C.PRIOR_QUERY_POINTS
     """Points per prior query (1024, A.2.2)."""
     features: int = len(C.PRIOR_COLUMNS)
     """Columns per prior point: x, y, z, walkable, deformable."""
     tokens: int = 16
-    """Learned queries -> Z_g tokens (3.2)."""
+    """Query tokens -> Z_g tokens (3.2)."""
+    embedding: str = "groups"
+    """Point tokens of E_G (docs/model.md, "Geometry encoder"): "groups" (Point-MAE local groups:
+    FPS centres, a mini-PointNet per group, sinusoidal position embedding) or "points" (one token per
+    point from a point-wise MLP on the raw columns: the reading until 2026-12, whose decoder ignored
+    Z_g)."""
+    queries: str = "fps"
+    """E_G's query tokens: "fps" (learned + the position embedding of the first ``tokens`` FPS
+    centres, as 3DShape2VecSet seeds its queries) or "learned" (learned only: the earlier reading)."""
+    groups: int = 64
+    """Local groups (FPS centres) of the "groups" embedding; the transformer runs over them."""
+    group_size: int = 16
+    """Nearest points per group (groups x group_size = the points read, as in Point-MAE)."""
+    frequencies: int = 6
+    """Octaves of the sinusoidal position features (2^k pi x, k < frequencies; x in metres)."""
     layers: int = 2
     """Transformer layers over the points (A.2.3)."""
     heads: int = 4
@@ -60,6 +78,9 @@ class GeometryConfig:
     """Autoencoder reconstruction points (A.2.2)."""
     decoder_layers: int = 2
     """Decoder layers (self-attn, cross-attn, FFN each)."""
+    decoder_width: int = 0
+    """Width of the decoder's queries (0 = ``dim``, the paper's 384); the decoder is dropped after
+    stage 0, so a narrower one only makes pretraining cheaper."""
     lambda_walk: float = 0.1
     """BCE(walkable) weight (A.2.3)."""
     lambda_deform: float = 0.01
@@ -74,6 +95,9 @@ class GeometryConfig:
     """Point clouds per stage-0 update (the global batch; split across ranks)."""
     pretrain_clouds: int = 0
     """Distinct local queries per stage-0 epoch; 0 = all (the paper), else a fixed subset."""
+    pretrain_schedule: str = "constant"
+    """Stage-0 learning rate: "constant" (the paper states none) or "cosine" (linear warm-up over
+    the first 5 % of the updates, then cosine decay to 0)."""
     frozen: bool = True
     """False = jointly trained, randomly initialised encoder (A.5.2)."""
     input: str = "local"
@@ -303,6 +327,9 @@ class GeoMambaConfig:
         choices = {
             "fusion.kind": (self.fusion.kind, ("cross_attention", "adaln", "concat")),
             "geometry.input": (self.geometry.input, ("local", "full_world", "full_agent")),
+            "geometry.embedding": (self.geometry.embedding, ("groups", "points")),
+            "geometry.queries": (self.geometry.queries, ("fps", "learned")),
+            "geometry.pretrain_schedule": (self.geometry.pretrain_schedule, ("constant", "cosine")),
             "train.curriculum": (
                 self.train.curriculum,
                 ("two_stage", "aligned_only", "direct_variational", "ladder"),
@@ -315,6 +342,13 @@ class GeoMambaConfig:
         for key, (value, allowed) in choices.items():
             if value not in allowed:
                 raise ValueError(f"{key}={value!r}: expected one of {', '.join(allowed)}")
+        g = self.geometry
+        if g.embedding == "groups" and not (1 <= g.groups <= g.points and 1 <= g.group_size <= g.points):
+            raise ValueError(f"geometry.groups={g.groups} and geometry.group_size={g.group_size} must lie in "
+                             f"1..geometry.points={g.points}")  # fmt: skip
+        if g.queries == "fps" and g.tokens > (g.groups if g.embedding == "groups" else g.points):
+            raise ValueError(f"geometry.tokens={g.tokens} FPS-seeded queries need at least as many "
+                             "groups (or points)")  # fmt: skip
         if 16 % self.vision.patch_pool:
             raise ValueError(f"vision.patch_pool={self.vision.patch_pool} must divide the 16 x 16 patch grid")
         for key, width, heads in (
@@ -401,8 +435,11 @@ def _from_dict(cls, data: dict):
     if unknown:
         raise ValueError(f"unknown config keys for {cls.__name__}: {sorted(unknown)}")
     kwargs = {}
+    absent = getattr(cls, "ABSENT", {})
     for f in dataclasses.fields(cls):
         if f.name not in data:
+            if f.name in absent:
+                kwargs[f.name] = absent[f.name]
             continue
         value = data[f.name]
         if dataclasses.is_dataclass(hints[f.name]):
@@ -423,19 +460,22 @@ def cpu() -> GeoMambaConfig:
 
     What it reduces, and why: the patch grid is pooled 4 x 4 -> 16 visual tokens (fusion and the
     corrector's cross-attention cost scale with the token count); the geometry encoder reads a fixed
-    256 of the query's 1024 points (its cost is linear in the points and dominated them: at 1024
-    points one 64-cloud autoencoder step took 33.5 s on one core, and the one pass that caches Z_g
-    for goinav-v1 took 17 minutes); the autoencoder is pretrained for 3 epochs on 2048 of the stored
-    queries (the paper: 20 epochs on all); batch 32; stage 1 runs 6 epochs and stage 2 one. Widths,
-    depths, heads and every loss weight stay at the paper's values, so checkpoints keep the paper's
-    shapes and load into the paper preset's modules.
+    256 of the query's 1024 points in 32 local groups (the paper preset: 1024 in 64); the
+    autoencoder's decoder is 128 wide (it is dropped after stage 0) and is pretrained for 4 epochs
+    of batch 32 on all stored training queries (about 600 updates; the paper: 20 epochs) at 5e-4
+    with a cosine schedule; batch 32; stage 1 runs 6 epochs and stage 2 one. The world model's
+    widths, depths, heads and loss weights stay at the paper's values. Measured costs: docs/facts.md.
     """
     cfg = paper()
     cfg.name = "cpu"
     cfg.vision.patch_pool = 4
     cfg.geometry.points = 256
-    cfg.geometry.pretrain_epochs = 3
-    cfg.geometry.pretrain_clouds = 2048
+    cfg.geometry.groups = 32
+    cfg.geometry.decoder_width = 128
+    cfg.geometry.pretrain_epochs = 4
+    cfg.geometry.pretrain_batch = 32
+    cfg.geometry.pretrain_lr = 5e-4
+    cfg.geometry.pretrain_schedule = "cosine"
     cfg.train.batch_size = 32
     cfg.train.stage1_epochs = 6
     cfg.train.stage2_epochs = 1
@@ -450,6 +490,8 @@ def tiny() -> GeoMambaConfig:
     cfg.dim = 32
     cfg.vision.patch_pool = 4
     cfg.geometry.points = 64
+    cfg.geometry.groups = 16
+    cfg.geometry.group_size = 8
     cfg.geometry.tokens = 4
     cfg.geometry.layers = 1
     cfg.geometry.decoder_queries = 16

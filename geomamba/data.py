@@ -420,11 +420,9 @@ class TrainData:
 
         from geomamba.pointenc import GeometryEncoder
 
-        g, cfg = self.cfg.geometry, self.cfg
+        cfg = self.cfg
         with torch.random.fork_rng(devices=[]):  # its throw-away init must not shift the training RNG
-            enc = GeometryEncoder(
-                cfg.dim, g.tokens, g.layers, g.heads, g.mlp_ratio, g.features, g.deformable_label
-            )
+            enc = GeometryEncoder.from_config(cfg)
         with safe_open(str(path), framework="pt") as f:
             state = {
                 k.removeprefix("encoder."): f.get_tensor(k) for k in f.keys() if not k.startswith("decoder.")
@@ -537,6 +535,7 @@ class TrainData:
             jobs = [(epoch, mine[i : i + b]) for i in range(0, len(mine), b)]
             return _prefetch(load, jobs, self.stats, self.on_batch)
 
+        batches.per_epoch = -(-len(shard(np.arange(len(frames)), rank, world_size)) // b)  # type: ignore[attr-defined]
         return batches
 
     def close(self) -> None:

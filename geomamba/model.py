@@ -70,9 +70,7 @@ class GeoMambaWM(WorldModel):
     def __init__(self, cfg: GeoMambaConfig, vision: VisionEncoder | None = None) -> None:
         super().__init__(cfg, vision)  # the frozen visual path first: parameter order = RNG draw order
         d, g = cfg.dim, cfg.geometry
-        self.geometry = GeometryEncoder(
-            d, g.tokens, g.layers, g.heads, g.mlp_ratio, g.features, g.deformable_label
-        )
+        self.geometry = GeometryEncoder.from_config(cfg)
         if g.frozen:
             self.geometry.requires_grad_(False)
         self.null_geometry = None

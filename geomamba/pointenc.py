@@ -1,14 +1,16 @@
 """Point-cloud geometry encoder E_G and its autoencoder (paper 3.2, A.2.2, A.2.3, A.5.3, A.5.5).
 
-E_G: 1024 prior points (x, y, z, walkable, deformable) -> point-wise MLP -> two transformer layers ->
-16 learned queries cross-attending -> LayerNorm: Z_g (B, 16, 384). D_G decodes 100 points from the
-16 tokens; the stage-0 loss is symmetric Chamfer on xyz plus 0.1 and 0.01 BCE on the labels of the
-Chamfer pairs. ``select_points`` gives a frozen encoder the same fixed subset of a query in training
-and planning when ``geometry.points`` < 1024; ``deformable_label=False`` (A.5.5) zeroes the
-deformability column; ``full_map_input`` builds the A.5.3 full-map inputs.
-:func:`latent_probe` tells whether the decoder reads the latent at all.
+E_G: the prior query (x, y, z, walkable, deformable) -> point tokens -> two transformer layers -> 16
+query tokens cross-attending -> LayerNorm: Z_g (B, 16, 384). The point tokens and the queries have two
+readings (``geometry.embedding``, ``geometry.queries``): ``groups`` + ``fps`` (the default: Point-MAE
+local groups of farthest-point-sampled centres, each encoded by a mini-PointNet and given a sinusoidal
+position embedding; queries = learned + the embedding of the first 16 FPS centres) and ``points`` +
+``learned`` (one token per point from a point-wise MLP, learned queries: the reading until 2026-12,
+whose decoder ignored Z_g). D_G decodes 100 points with 100 learned queries (self-, then cross-
+attention to Z_g); the stage-0 loss is Chamfer plus 0.1 and 0.01 BCE on the labels of the Chamfer
+pairs. :func:`latent_probe` tells whether the decoder reads the latent at all.
 
-The architecture and the loss in detail: docs/model.md, section "Geometry encoder".
+Why, the architecture and the measurements: docs/model.md, section "Geometry encoder".
 """
 
 from __future__ import annotations
@@ -40,7 +42,77 @@ def select_points(points, n: int):
     return points[..., idx, :]
 
 
+def fourier_features(x: torch.Tensor, frequencies: int) -> torch.Tensor:
+    """x (..., c) in metres -> (..., 2 c F): sin and cos of 2^k pi x, k < F (NeRF / Perceiver's
+    features: an MLP on raw coordinates resolves positions poorly, its spectral bias)."""
+    f = (2.0 ** torch.arange(frequencies, dtype=x.dtype, device=x.device)) * torch.pi
+    a = x[..., None] * f
+    return torch.cat([a.sin(), a.cos()], -1).flatten(-2)
+
+
+def farthest_point_sample(xyz: torch.Tensor, m: int) -> torch.Tensor:
+    """Indices (B, m) of ``m`` farthest-point-sampled points of ``xyz`` (B, P, 3), starting from the
+    point nearest the query centre in the x-z plane. Deterministic (ties go to the lowest index),
+    and each prefix of the result is itself a farthest-point sample."""
+    b, p, _ = xyz.shape
+    idx = torch.empty(b, m, dtype=torch.long, device=xyz.device)
+    cur = (xyz[..., 0] ** 2 + xyz[..., 2] ** 2).argmin(1)
+    dist = torch.full((b, p), float("inf"), dtype=xyz.dtype, device=xyz.device)
+    rows = torch.arange(b, device=xyz.device)
+    for i in range(m):
+        idx[:, i] = cur
+        dist = torch.minimum(dist, ((xyz - xyz[rows, cur][:, None]) ** 2).sum(-1))
+        cur = dist.argmax(1)
+    return idx
+
+
+class PositionEmbedding(nn.Module):
+    """(..., 3) metres (+ optional extra columns) -> (..., d): an MLP on xyz and its Fourier features."""
+
+    def __init__(self, dim: int, frequencies: int, extra: int = 0) -> None:
+        super().__init__()
+        self.frequencies = frequencies
+        self.mlp = nn.Sequential(nn.Linear(3 + 6 * frequencies + extra, dim), nn.GELU(), nn.Linear(dim, dim))
+
+    def forward(self, xyz: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
+        parts = [xyz, fourier_features(xyz, self.frequencies)]
+        return self.mlp(torch.cat(parts if extra is None else [*parts, extra], -1))
+
+
+class GroupTokenizer(nn.Module):
+    """Point-MAE / Point-BERT local groups: ``groups`` FPS centres, the ``group_size`` nearest points
+    of each (offsets from the centre, their Fourier features and the two labels) through a two-stage
+    mini-PointNet (shared MLP, max-pool, concat, MLP, max-pool), plus the centre's position
+    embedding: tokens (B, G, d) and the centres (B, G, 3)."""
+
+    LOCAL_SCALE = 4.0
+    """Offsets are multiplied by this before their Fourier features: a group spans about 0.25 m."""
+
+    def __init__(self, dim: int, groups: int, group_size: int, frequencies: int) -> None:
+        super().__init__()
+        self.groups, self.group_size = groups, group_size
+        self.local = nn.Sequential(nn.Linear(3 + 6 * 3 + 2, 128), nn.GELU(), nn.Linear(128, 128))
+        self.merge = nn.Sequential(nn.Linear(256, 256), nn.GELU(), nn.Linear(256, 256))
+        self.out = nn.Linear(256, dim)
+        self.position = PositionEmbedding(dim, frequencies)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        xyz = x[..., :3]
+        b, p, c = x.shape
+        centres = torch.gather(xyz, 1, farthest_point_sample(xyz, self.groups)[..., None].expand(-1, -1, 3))
+        near = torch.cdist(centres, xyz).topk(min(self.group_size, p), largest=False).indices  # (B, G, k)
+        grp = torch.gather(
+            x[:, None].expand(-1, self.groups, -1, -1), 2, near[..., None].expand(-1, -1, -1, c)
+        )
+        rel = grp[..., :3] - centres[:, :, None]
+        f = self.local(torch.cat([rel, fourier_features(rel * self.LOCAL_SCALE, 3), grp[..., 3:5]], -1))
+        f = torch.cat([f, f.max(2, keepdim=True).values.expand_as(f)], -1)
+        return self.out(self.merge(f).max(2).values) + self.position(centres), centres
+
+
 class GeometryEncoder(nn.Module):
+    """E_G (module docstring). ``embedding`` "groups" | "points", ``queries`` "fps" | "learned"."""
+
     def __init__(
         self,
         dim: int = 384,
@@ -50,15 +122,37 @@ class GeometryEncoder(nn.Module):
         mlp_ratio: int = 4,
         features: int = 5,
         deformable_label: bool = True,
+        embedding: str = "points",
+        queries: str = "learned",
+        groups: int = 64,
+        group_size: int = 16,
+        frequencies: int = 6,
     ) -> None:
         super().__init__()
+        if embedding not in ("points", "groups") or queries not in ("learned", "fps"):
+            raise ValueError(f"unknown geometry encoder reading {embedding!r} / {queries!r}")
         self.features = features
         self.deformable_label = deformable_label
-        self.embed = nn.Sequential(nn.Linear(features, dim), nn.GELU(), nn.Linear(dim, dim))
+        self.embedding, self.query_kind, self.tokens = embedding, queries, tokens
+        if embedding == "points":  # keeps the attribute names of the points reading's checkpoints
+            self.embed = nn.Sequential(nn.Linear(features, dim), nn.GELU(), nn.Linear(dim, dim))
+        else:
+            self.group = GroupTokenizer(dim, groups, group_size, frequencies)
         self.layers = nn.ModuleList(SelfAttentionBlock(dim, heads, mlp_ratio, 0.0) for _ in range(layers))
         self.queries = nn.Parameter(torch.randn(tokens, dim) * 0.02)
+        if queries == "fps":
+            self.query_position = PositionEmbedding(dim, frequencies)
         self.pool = CrossAttentionBlock(dim, heads, mlp_ratio, 0.0)
         self.norm = nn.LayerNorm(dim)
+
+    @classmethod
+    def from_config(cls, cfg) -> GeometryEncoder:
+        """The encoder a ``GeoMambaConfig`` describes (its width ``cfg.dim``, its ``geometry`` section)."""
+        g = cfg.geometry
+        return cls(
+            cfg.dim, g.tokens, g.layers, g.heads, g.mlp_ratio, g.features, g.deformable_label,
+            g.embedding, g.queries, g.groups, g.group_size, g.frequencies,
+        )  # fmt: skip
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """points (..., P, 5) -> Z_g (..., K, d); leading dims are flattened and restored."""
@@ -68,11 +162,24 @@ class GeometryEncoder(nn.Module):
         x = points.reshape(-1, *points.shape[-2:]).float()
         if not self.deformable_label:
             x = torch.cat([x[..., :4], torch.zeros_like(x[..., 4:])], -1)
-        h = self.embed(x)
+        if self.embedding == "points":
+            h, centres = self.embed(x), x[..., :3]
+        else:
+            h, centres = self.group(x)
         for layer in self.layers:
             h = layer(h)
-        z = self.pool(self.queries.expand(h.shape[0], -1, -1), h)
-        z = self.norm(z)
+        q = self.queries.expand(h.shape[0], -1, -1)
+        if self.query_kind == "fps":
+            # group centres are already an FPS order: their prefix is an FPS sample of `tokens` points
+            seeds = (
+                centres
+                if self.embedding == "groups"
+                else torch.gather(
+                    centres, 1, farthest_point_sample(centres, self.tokens)[..., None].expand(-1, -1, 3)
+                )
+            )
+            q = q + self.query_position(seeds[:, : self.tokens])
+        z = self.norm(self.pool(q, h))
         return z.reshape(*lead, *z.shape[-2:])
 
 
@@ -93,17 +200,30 @@ class _DecoderLayer(nn.Module):
 
 
 class PointDecoder(nn.Module):
+    """D_G: ``queries`` learned queries of width ``width`` (0: ``dim``, the paper's 384) self-attend,
+    then cross-attend to Z_g (projected to ``width`` when narrower), per layer; a linear head."""
+
     def __init__(
-        self, dim: int = 384, queries: int = 100, layers: int = 2, heads: int = 4, mlp_ratio: int = 4
+        self,
+        dim: int = 384,
+        queries: int = 100,
+        layers: int = 2,
+        heads: int = 4,
+        mlp_ratio: int = 4,
+        width: int = 0,
     ) -> None:
         super().__init__()
-        self.queries = nn.Parameter(torch.randn(queries, dim) * 0.02)
-        self.layers = nn.ModuleList(_DecoderLayer(dim, heads, mlp_ratio) for _ in range(layers))
-        self.norm = nn.LayerNorm(dim)
-        self.head = nn.Linear(dim, 5)
+        width = width or dim
+        self.context = nn.Linear(dim, width) if width != dim else None
+        self.queries = nn.Parameter(torch.randn(queries, width) * 0.02)
+        self.layers = nn.ModuleList(_DecoderLayer(width, heads, mlp_ratio) for _ in range(layers))
+        self.norm = nn.LayerNorm(width)
+        self.head = nn.Linear(width, 5)
 
     def forward(self, z_g: torch.Tensor) -> torch.Tensor:
         """Z_g (B, K, d) -> (B, Q, 5): x, y, z, walkable logit, deformable logit."""
+        if self.context is not None:
+            z_g = self.context(z_g)
         q = self.queries.expand(z_g.shape[0], -1, -1)
         for layer in self.layers:
             q = layer(q, z_g)
@@ -141,21 +261,10 @@ class PointAutoencoder(nn.Module):
     def __init__(self, cfg) -> None:
         super().__init__()
         self.cfg = cfg
-        self.encoder = GeometryEncoder(
-            cfg.dim,
-            cfg.geometry.tokens,
-            cfg.geometry.layers,
-            cfg.geometry.heads,
-            cfg.geometry.mlp_ratio,
-            cfg.geometry.features,
-            cfg.geometry.deformable_label,
-        )
+        self.encoder = GeometryEncoder.from_config(cfg)
+        g = cfg.geometry
         self.decoder = PointDecoder(
-            cfg.dim,
-            cfg.geometry.decoder_queries,
-            cfg.geometry.decoder_layers,
-            cfg.geometry.heads,
-            cfg.geometry.mlp_ratio,
+            cfg.dim, g.decoder_queries, g.decoder_layers, g.heads, g.mlp_ratio, g.decoder_width
         )
 
     def target(self, points: torch.Tensor) -> torch.Tensor:

@@ -16,6 +16,7 @@ Curricula, the run directory and what exact resume guarantees: docs/training.md,
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -227,11 +228,14 @@ def pretrain_geometry(
     dist.broadcast_module(ae)
     g = cfg.geometry
     opt = torch.optim.AdamW(ae.parameters(), lr=g.pretrain_lr, weight_decay=g.pretrain_weight_decay)
+    lr_at = _pretrain_schedule(g, point_batches)
     metrics = MetricsLog(out / "metrics.jsonl")
     step = 0
     probe = None
     for epoch in range(g.pretrain_epochs):
         for pts in point_batches(epoch):
+            for group in opt.param_groups:
+                group["lr"] = lr_at(step)
             losses = ae(pts.to(dev))
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
@@ -254,12 +258,37 @@ def pretrain_geometry(
     if probe is not None and probe["latent_use"] < LATENT_USE_FLOOR:
         log(f"warning: the geometry decoder barely reads its latent (latent use {probe['latent_use']:+.2%} < "
             f"{LATENT_USE_FLOOR:.0%}): Z_g is close to constant and the world model gets no geometry from it; "
-            "pretrain longer (geometry.pretrain_epochs, geometry.pretrain_clouds)")  # fmt: skip
+            "pretrain longer (geometry.pretrain_epochs, geometry.pretrain_clouds) or use the groups + fps "
+            "reading (geometry.embedding, geometry.queries; docs/model.md)")  # fmt: skip
     state = {k: v.detach().cpu() for k, v in ae.encoder.state_dict().items()}
     if dist.main:
-        _atomic_save(state, path, {"format_version": FORMAT_VERSION, "config": cfg.to_json()})
+        meta = {"format_version": FORMAT_VERSION, "config": cfg.to_json()}
+        # the decoder too, so `goinav diagnose` can measure latent use on held-out layouts (A.2.9)
+        decoder = {k: v.detach().cpu().contiguous() for k, v in ae.decoder.state_dict().items()}
+        _atomic_save(decoder, out / DECODER_FILE, meta)
+        _atomic_save(state, path, meta)
     dist.barrier()
     return state
+
+
+DECODER_FILE = "geometry_decoder.safetensors"
+"""Stage 0's decoder D_G, kept beside ``geometry_encoder.safetensors`` for the diagnostics only."""
+
+
+def _pretrain_schedule(g, point_batches) -> Callable[[int], float]:
+    """Learning rate of stage-0 update ``step`` (``geometry.pretrain_schedule``). The cosine schedule
+    needs the number of updates: the source's ``per_epoch`` (``TrainData.point_source``), else
+    epoch 0's batches counted once."""
+    if g.pretrain_schedule == "constant":
+        return lambda step: g.pretrain_lr
+    per_epoch = getattr(point_batches, "per_epoch", None)
+    if per_epoch is None:
+        per_epoch = sum(1 for _ in point_batches(0))
+    total = max(1, int(per_epoch) * g.pretrain_epochs)
+    warm = max(1, round(0.05 * total))
+    return lambda step: (
+        g.pretrain_lr * min(1.0, (step + 1) / warm) * 0.5 * (1 + math.cos(math.pi * step / total))
+    )
 
 
 def clean_run_dir(out: Path) -> list[Path]:

@@ -105,6 +105,12 @@ def test_json_contract_for_the_three_models(runs, tmp_path):
               "probes.hidden.wall_x.r", "history.t3.cka", "probes.horizon.h8.mean_r2", "stats.geometry_latent_use"):  # fmt: skip
         assert isinstance(headline(g, p), float), p
     assert g["history"]["t0"]["cka"] == pytest.approx(1.0) and g["history"]["t0"]["mse"] == 0.0
+    # latent use on the held-out validation queries, through the stage-0 decoder kept beside the encoder
+    use = g["stats"]["geometry_latent_use_detail"]
+    assert use["source"] == "12 validation queries"
+    assert headline(g, "stats.geometry_latent_use") == pytest.approx(
+        use["chamfer_shuffled"] / use["chamfer_own"]
+    )
     assert g["clips"]["n"] == 12 and g["ranking"]["fused"]["starts"] == 2
     assert g["clips"]["tokens"] == "cache"  # the run's feature cache holds every mix view, val included
     # DINO-WM + Geometry: geometry, no SSM, no aux head

@@ -145,6 +145,8 @@ class ClipLatents:
     layout: np.ndarray
     """(n, T): the layout of each frame."""
     conditions: list[str]
+    prior0: np.ndarray | None = None
+    """(n, P, 5) float32: each clip's first local prior query (the stage-0 latent-use probe's input)."""
 
 
 @torch.no_grad()
@@ -214,6 +216,7 @@ def collect_clips(wm, batches: Iterable[ClipBatch], device="cpu") -> ClipLatents
             targets.setdefault(k, []).append(v)
         layouts.append(np.repeat(np.asarray(b.layout)[:, None], t, 1))
         conds.extend(b.condition or [""] * n)
+        add("prior0", np.asarray(b.prior[:, 0], np.float32))
     if not layouts:
         raise ValueError("no clips to collect")
 
@@ -225,7 +228,7 @@ def collect_clips(wm, batches: Iterable[ClipBatch], device="cpu") -> ClipLatents
         zg_hat=cat("zg_hat"), zg_hat_tokens=cat("zg_hat_tokens"), hidden=cat("hidden"),
         hidden_reset=cat("hidden_reset"), delta_fused=cat("delta_fused"), delta_pred=cat("delta_pred"),
         targets={k: np.concatenate(v) for k, v in targets.items()}, layout=np.concatenate(layouts),
-        conditions=conds,
+        conditions=conds, prior0=cat("prior0"),
     )  # fmt: skip
 
 

@@ -55,14 +55,31 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def stage0_latent_use(ckpt: Path, cfg) -> Any:
-    """Chamfer from a shuffled Z_g over Chamfer from the cloud's own, at the end of stage 0: the last
-    ``latent_probe`` record of the run's metrics.jsonl (the decoder is not kept, so the probe the
-    trainer ran is the only measure)."""
-    if not cfg.geometry.frozen or getattr(cfg, "model", "") != "geomamba":
-        return A.Missing("the model has no frozen stage-0 geometry encoder")
+def stage0_latent_use(ckpt: Path, wm, priors: np.ndarray | None) -> tuple[Any, dict]:
+    """Chamfer from a shuffled Z_g over Chamfer from the cloud's own (A.2.2's decoder): 1.0 means the
+    decoder ignores Z_g. Measured on ``priors`` (the validation clips' first queries, held-out layouts)
+    with the stage-0 decoder kept beside the encoder's weights (``geomamba.train.DECODER_FILE``);
+    a run older than that file falls back to the trainer's last probe on a training batch. Returns
+    the ratio and ``{"chamfer_own", "chamfer_shuffled", "source"}``."""
+    from geomamba.pointenc import GeometryEncoder
+
+    cfg = wm.cfg
+    encoder = getattr(wm, "geometry", None)
+    if not cfg.geometry.frozen or not isinstance(encoder, GeometryEncoder):
+        return A.Missing("the model has no frozen stage-0 geometry encoder"), {}
+    from geomamba.train import DECODER_FILE
+
+    home = Path(cfg.geometry.weights).parent if cfg.geometry.weights else ckpt.parent.parent
+    if (home / DECODER_FILE).is_file() and priors is not None and len(priors) >= 2:
+        own, shuffled = _heldout_chamfers(encoder, home / DECODER_FILE, cfg, priors)
+        detail = {
+            "chamfer_own": own,
+            "chamfer_shuffled": shuffled,
+            "source": f"{len(priors)} validation queries",
+        }
+        return shuffled / own, detail
     if cfg.geometry.weights:
-        return A.Missing(f"the geometry encoder came from {cfg.geometry.weights}, not this run's stage 0")
+        return A.Missing(f"no stage-0 decoder beside {cfg.geometry.weights}"), {}
     metrics = ckpt.parent.parent / "metrics.jsonl"
     last = None
     if metrics.is_file():
@@ -74,8 +91,43 @@ def stage0_latent_use(ckpt: Path, cfg) -> Any:
             if r.get("stage") == "geometry" and r.get("split") == "probe" and r.get("chamfer"):
                 last = r
     if last is None:
-        return A.Missing(f"no stage-0 latent probe in {metrics}")
-    return float(last["chamfer_shuffled"]) / float(last["chamfer"])
+        return A.Missing(f"no stage-0 decoder and no latent probe in {metrics}"), {}
+    detail = {"chamfer_own": float(last["chamfer"]), "chamfer_shuffled": float(last["chamfer_shuffled"]),
+              "source": "the trainer's last stage-0 training batch (no decoder kept)"}  # fmt: skip
+    return detail["chamfer_shuffled"] / detail["chamfer_own"], detail
+
+
+def _heldout_chamfers(
+    encoder, decoder_path: Path, cfg, priors: np.ndarray, batch: int = 64
+) -> tuple[float, float]:
+    """Mean Chamfer of each query decoded from its own Z_g and from the next query's (batches of
+    ``batch`` in clip order, rolled by one), on the points the frozen encoder reads."""
+    import torch
+    from safetensors.torch import load_file
+
+    from geomamba.pointenc import PointAutoencoder, reconstruction_loss, select_points
+
+    with torch.random.fork_rng(devices=[]):
+        decoder = PointAutoencoder(cfg).decoder
+    decoder.load_state_dict(load_file(str(decoder_path)), strict=True)
+    dev = next(encoder.parameters()).device
+    decoder = decoder.to(dev).eval()
+    own = shuffled = 0.0
+    n = 0
+    pts_all = select_points(np.asarray(priors, np.float32), cfg.geometry.points)
+    with torch.no_grad():
+        for i in range(0, len(pts_all) - 1, batch):
+            x = torch.from_numpy(np.ascontiguousarray(pts_all[i : i + batch])).to(dev)
+            if len(x) < 2:
+                break
+            target = x.clone()
+            if not encoder.deformable_label:
+                target[..., 4] = 0.0
+            z = encoder(x)
+            own += float(reconstruction_loss(decoder(z), target)["chamfer"]) * len(x)
+            shuffled += float(reconstruction_loss(decoder(z.roll(1, 0)), target)["chamfer"]) * len(x)
+            n += len(x)
+    return own / n, shuffled / n
 
 
 def _clip_source(root: Path, wm, clip_len: int, cache_root):
@@ -166,7 +218,9 @@ def diagnose(checkpoint: Path, dataset: Path, cfg: DiagnoseConfig | None = None,
         widx = C.balanced_indices(C.clip_conditions(wds), cfg.clips, cfg.seed)
         log(f"collecting {len(widx)} windows of {1 + C.HORIZON} frames")
         windows = C.collect_windows(wm, C.dataset_batches(wds, widx, cfg.batch_size), cfg.device)
-    stats = A.representation_stats(clips, windows, w_reason, stage0_latent_use(ckpt, wm.cfg))
+    use, use_detail = stage0_latent_use(ckpt, wm, clips.prior0)
+    stats = A.representation_stats(clips, windows, w_reason, use)
+    stats["geometry_latent_use_detail"] = use_detail or A.Missing("no geometry latent-use probe")
     pert = A.perturbation(clips)
     ranking = _ranking(wm, dataset, cfg, env_factory, log)
     zg_rms = None if clips.zg_tokens is None else float(np.sqrt(np.mean(np.square(clips.zg_tokens))))
