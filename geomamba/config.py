@@ -44,7 +44,11 @@ class VisionConfig:
 class GeometryConfig:
     """Point-cloud geometry encoder and its autoencoder (3.2, A.2.2, A.2.3, A.5.2, A.5.3, A.5.5)."""
 
-    ABSENT: typing.ClassVar[dict[str, object]] = {"embedding": "points", "queries": "learned"}
+    ABSENT: typing.ClassVar[dict[str, object]] = {
+        "embedding": "points",
+        "queries": "learned",
+        "occupancy_weight": 0.0,
+    }
     """What a config.json written before these keys existed meant: such a run's encoder is the
     points reading, and it must load as one."""
 
@@ -95,6 +99,12 @@ class GeometryConfig:
     """Point clouds per stage-0 update (the global batch; split across ranks)."""
     pretrain_clouds: int = 0
     """Distinct local queries per stage-0 epoch; 0 = all (the paper), else a fixed subset."""
+    obstacle_weight: float = 1.0
+    """Weight of the non-walkable input points in stage 0's input-to-prediction Chamfer term
+    (1 = the paper's plain Chamfer)."""
+    occupancy_weight: float = 1.0
+    """Weight of stage 0's auxiliary occupancy target: BCE of a linear read-out of the mean-pooled
+    Z_g against the query's 8 x 8 non-walkable occupancy (0 = off: the paper's loss alone)."""
     pretrain_schedule: str = "constant"
     """Stage-0 learning rate: "constant" (the paper states none) or "cosine" (linear warm-up over
     the first 5 % of the updates, then cosine decay to 0)."""
@@ -526,6 +536,12 @@ ABLATIONS: dict[str, list[str]] = {
     "geometry_full_world": ["geometry.input=full_world"],  # Table 16
     "geometry_full_agent": ["geometry.input=full_agent"],  # Table 16
     "no_deformability_label": ["geometry.deformable_label=false"],  # Table 18
+    # the geometry encoder as read until 2026-12 (docs/model.md "Geometry encoder"): its decoder ignored Z_g
+    "geometry_paper_reading": [
+        "geometry.embedding=points",
+        "geometry.queries=learned",
+        "geometry.occupancy_weight=0",
+    ],
     "noisy_inference_0.1": ["odometry.infer_radius=0.1"],  # Table 17
     "noisy_train_inference_0.1": ["odometry.train_radius=0.1", "odometry.infer_radius=0.1"],
     "noisy_inference_0.4": ["odometry.infer_radius=0.4"],

@@ -231,16 +231,26 @@ class PointDecoder(nn.Module):
 
 
 def reconstruction_loss(
-    pred: torch.Tensor, target: torch.Tensor, lambda_walk: float = 0.1, lambda_deform: float = 0.01
+    pred: torch.Tensor,
+    target: torch.Tensor,
+    lambda_walk: float = 0.1,
+    lambda_deform: float = 0.01,
+    obstacle_weight: float = 1.0,
 ) -> dict[str, torch.Tensor]:
     """Chamfer + lambda_walk BCE(walkable) + lambda_deform BCE(deformable) on Chamfer neighbours (A.2.2).
 
     pred (B, Q, 5) with logits in columns 3, 4; target (B, P, 5) with 0/1 labels in columns 3, 4.
+    ``obstacle_weight`` weighs the non-walkable input points in the input-to-prediction term of the
+    training loss (1: the paper's plain Chamfer); the reported ``chamfer`` is always the plain one.
     """
     d = torch.cdist(pred[..., :3].float(), target[..., :3].float()) ** 2  # (B, Q, P)
     d_pt, nn_pt = d.min(dim=2)  # each predicted point -> nearest input
     d_tp, nn_tp = d.min(dim=1)  # each input point -> nearest prediction
     chamfer = d_pt.mean() + d_tp.mean()
+    fit = chamfer
+    if obstacle_weight != 1.0:
+        w = 1.0 + (obstacle_weight - 1.0) * (target[..., 3] < 0.5).float()
+        fit = d_pt.mean() + (w * d_tp).sum() / w.sum()
     labels_for_pred = torch.gather(target[..., 3:5], 1, nn_pt.unsqueeze(-1).expand(-1, -1, 2))
     logits_for_target = torch.gather(pred[..., 3:5], 1, nn_tp.unsqueeze(-1).expand(-1, -1, 2))
     bce = 0.5 * (
@@ -251,8 +261,24 @@ def reconstruction_loss(
             logits_for_target, target[..., 3:5].float(), reduction="none"
         ).mean((0, 1))
     )
-    total = chamfer + lambda_walk * bce[0] + lambda_deform * bce[1]
+    total = fit + lambda_walk * bce[0] + lambda_deform * bce[1]
     return {"loss": total, "chamfer": chamfer, "bce_walk": bce[0], "bce_deform": bce[1]}
+
+
+OCCUPANCY_CELLS = 8
+"""Cells per side of the stage-0 occupancy target over the query's 2 m x 2 m square (0.25 m cells)."""
+
+
+def occupancy_grid(points: torch.Tensor, radius: float = 1.0) -> torch.Tensor:
+    """(B, P, 5) agent-centred query -> (B, 8, 8) float: 1 where a cell of the x-z square of side
+    2 ``radius`` holds a non-walkable point."""
+    n = OCCUPANCY_CELLS
+    ij = ((points[..., [0, 2]] + radius) / (2 * radius) * n).floor().long().clamp(0, n - 1)
+    flat = ij[..., 0] * n + ij[..., 1]
+    obstacle = (points[..., 3] < 0.5).float()
+    grid = torch.zeros(points.shape[0], n * n, device=points.device)
+    grid.scatter_reduce_(1, flat, obstacle, reduce="amax")
+    return grid.view(-1, n, n)
 
 
 class PointAutoencoder(nn.Module):
@@ -266,6 +292,8 @@ class PointAutoencoder(nn.Module):
         self.decoder = PointDecoder(
             cfg.dim, g.decoder_queries, g.decoder_layers, g.heads, g.mlp_ratio, g.decoder_width
         )
+        # a linear read-out of the mean-pooled Z_g, dropped with the decoder (docs/model.md)
+        self.occupancy = nn.Linear(cfg.dim, OCCUPANCY_CELLS**2) if g.occupancy_weight > 0 else None
 
     def target(self, points: torch.Tensor) -> torch.Tensor:
         """The reconstruction target: the input, its deformable label zeroed when the encoder is
@@ -276,11 +304,15 @@ class PointAutoencoder(nn.Module):
         return target
 
     def forward(self, points: torch.Tensor) -> dict[str, torch.Tensor]:
+        g = self.cfg.geometry
         target = self.target(points)
-        pred = self.decoder(self.encoder(points))
-        out = reconstruction_loss(
-            pred, target, self.cfg.geometry.lambda_walk, self.cfg.geometry.lambda_deform
-        )
+        z = self.encoder(points)
+        pred = self.decoder(z)
+        out = reconstruction_loss(pred, target, g.lambda_walk, g.lambda_deform, g.obstacle_weight)
+        if self.occupancy is not None:
+            logits = self.occupancy(z.mean(1)).view(-1, OCCUPANCY_CELLS, OCCUPANCY_CELLS)
+            out["occupancy"] = F.binary_cross_entropy_with_logits(logits, occupancy_grid(target))
+            out["loss"] = out["loss"] + g.occupancy_weight * out["occupancy"]
         out["pred"] = pred
         return out
 

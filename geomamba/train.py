@@ -231,7 +231,7 @@ def pretrain_geometry(
     lr_at = _pretrain_schedule(g, point_batches)
     metrics = MetricsLog(out / "metrics.jsonl")
     step = 0
-    probe = None
+    probe = probe_batch = None
     for epoch in range(g.pretrain_epochs):
         for pts in point_batches(epoch):
             for group in opt.param_groups:
@@ -242,12 +242,14 @@ def pretrain_geometry(
             dist.average_gradients(list(ae.parameters()))
             opt.step()
             step += 1
+            if pts.shape[0] >= 2:  # an epoch's last batch may hold a single cloud: probe the last full one
+                probe_batch = pts
             if dist.main:
                 metrics.write(
                     {"stage": "geometry", "epoch": epoch, "step": 0, "geometry_step": step}
                     | {k: float(v.detach()) for k, v in losses.items() if k != "pred"}
                 )
-        probe = latent_probe(ae, pts.to(dev)) if pts.shape[0] >= 2 else None
+        probe = latent_probe(ae, probe_batch.to(dev)) if probe_batch is not None else None
         text = f"geometry epoch {epoch}: loss {float(losses['loss'].detach()):.4f}"
         if probe is not None:
             if dist.main:

@@ -157,3 +157,34 @@ def test_overfit_uses_the_latent():
     after = latent_probe(ae, x)
     assert after["chamfer"] < 0.8 * before["chamfer"]
     assert after["chamfer_shuffled"] > 1.5 * after["chamfer"], after  # measured: 0.0533 vs 0.0314
+
+
+def test_obstacle_weighted_chamfer_golden():
+    """One predicted point at the origin; inputs: a walkable point 1 m away in x, an obstacle 2 m away
+    in z. Plain Chamfer: pred->input 1, input->pred (1 + 4) / 2; weight 3 on the obstacle: (1 + 3 * 4) / 4."""
+    from geomamba.pointenc import reconstruction_loss
+
+    pred = torch.zeros(1, 1, 5)
+    target = torch.tensor([[[1.0, 0, 0, 1, 0], [0, 0, 2.0, 0, 0]]])
+    plain = reconstruction_loss(pred, target, 0.0, 0.0)
+    heavy = reconstruction_loss(pred, target, 0.0, 0.0, obstacle_weight=3.0)
+    assert float(plain["chamfer"]) == pytest.approx(1.0 + 2.5) == float(plain["loss"])
+    assert float(heavy["chamfer"]) == pytest.approx(3.5)  # the reported Chamfer stays the plain one
+    assert float(heavy["loss"]) == pytest.approx(1.0 + 13.0 / 4.0)
+
+
+def test_occupancy_grid_golden():
+    from geomamba.pointenc import OCCUPANCY_CELLS, PointAutoencoder, occupancy_grid
+
+    pts = torch.tensor(
+        [[[-0.9, 0.0, -0.9, 0, 0], [0.9, 0.5, 0.1, 0, 0], [0.0, 0.0, 0.0, 1, 0], [0.99, 0, 0.99, 1, 0]]]
+    )
+    g = occupancy_grid(pts)
+    assert g.shape == (1, OCCUPANCY_CELLS, OCCUPANCY_CELLS) and float(g.sum()) == 2.0
+    assert g[0, 0, 0] == 1.0 and g[0, 7, 4] == 1.0  # x -> row, z -> column, 0.25 m cells; walkable ignored
+    cfg = preset("tiny", ["geometry.occupancy_weight=0.5"])
+    ae = PointAutoencoder(cfg)
+    out = ae(_clouds(2, cfg.geometry.points))
+    assert "occupancy" in out and float(out["loss"].detach()) > float(out["chamfer"].detach())
+    off = preset("tiny", ["geometry.occupancy_weight=0"])
+    assert "occupancy" not in PointAutoencoder(off)(_clouds(2, cfg.geometry.points))
