@@ -418,15 +418,13 @@ class TrainData:
             return False
         from safetensors import safe_open
 
-        from geomamba.pointenc import GeometryEncoder
+        from geomamba.pointenc import GeometryEncoder, encoder_state
 
         cfg = self.cfg
         with torch.random.fork_rng(devices=[]):  # its throw-away init must not shift the training RNG
             enc = GeometryEncoder.from_config(cfg)
         with safe_open(str(path), framework="pt") as f:
-            state = {
-                k.removeprefix("encoder."): f.get_tensor(k) for k in f.keys() if not k.startswith("decoder.")
-            }
+            state = encoder_state({k: f.get_tensor(k) for k in f.keys()})
         enc.load_state_dict(state, strict=True)
         self._geo = enc.to(self.device).eval().requires_grad_(False)
         pairs = sorted(

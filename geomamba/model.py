@@ -21,7 +21,7 @@ from geomamba.config import GeoMambaConfig
 from geomamba.corrector import GeometryCorrector
 from geomamba.ema import EMA
 from geomamba.fusion import build_fusion, pool
-from geomamba.pointenc import GeometryEncoder, select_points
+from geomamba.pointenc import GeometryEncoder, encoder_state, select_points
 from geomamba.predictor import KVCache, Predictor
 from geomamba.vit import VisionEncoder
 from geomamba.world_model import WorldModel, register_model
@@ -119,8 +119,7 @@ class GeoMambaWM(WorldModel):
 
     def load_geometry_encoder(self, state: dict[str, torch.Tensor]) -> None:
         """Load stage-0 encoder weights (keys of ``GeometryEncoder``, or ``encoder.*`` of the autoencoder)."""
-        state = {k.removeprefix("encoder."): v for k, v in state.items() if not k.startswith("decoder.")}
-        self.geometry.load_state_dict(state, strict=True)
+        self.geometry.load_state_dict(encoder_state(state), strict=True)
 
     # --- inputs ----------------------------------------------------------------------------------
     def _geometry(

@@ -110,6 +110,16 @@ class GroupTokenizer(nn.Module):
         return self.out(self.merge(f).max(2).values) + self.position(centres), centres
 
 
+def encoder_state(state: dict) -> dict:
+    """The ``GeometryEncoder`` keys of a stage-0 state: an encoder's own, or the autoencoder's
+    ``encoder.*`` without its decoder and occupancy read-out (both dropped after stage 0)."""
+    return {
+        k.removeprefix("encoder."): v
+        for k, v in state.items()
+        if not k.startswith(("decoder.", "occupancy."))
+    }
+
+
 class GeometryEncoder(nn.Module):
     """E_G (module docstring). ``embedding`` "groups" | "points", ``queries`` "fps" | "learned"."""
 
