@@ -260,8 +260,9 @@ def pretrain_geometry(
     if probe is not None and probe["latent_use"] < LATENT_USE_FLOOR:
         log(f"warning: the geometry decoder barely reads its latent (latent use {probe['latent_use']:+.2%} < "
             f"{LATENT_USE_FLOOR:.0%}): Z_g is close to constant and the world model gets no geometry from it; "
-            "pretrain longer (geometry.pretrain_epochs, geometry.pretrain_clouds) or use the groups + fps "
-            "reading (geometry.embedding, geometry.queries; docs/model.md)")  # fmt: skip
+            "pretrain longer (geometry.pretrain_epochs, geometry.pretrain_clouds)"
+            + ("" if g.embedding == "groups" and g.occupancy_weight > 0 else
+               ", with the default encoder reading and occupancy read-out (docs/model.md)"))  # fmt: skip
     state = {k: v.detach().cpu() for k, v in ae.encoder.state_dict().items()}
     if dist.main:
         meta = {"format_version": FORMAT_VERSION, "config": cfg.to_json()}
