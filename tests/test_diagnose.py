@@ -163,6 +163,35 @@ def test_errors_exit_2_with_one_line(runs, synthetic_dataset, tmp_path):  # noqa
     _one_line_error(_diagnose("--checkpoint", paths["geomamba"], "--dataset", ds, "--clips", 1), "--clips")
 
 
+def test_damaged_episode_is_a_failed_check(runs, tmp_path):
+    """A flipped byte in a validation episode: one line naming the file, exit 1 (a failed check), no
+    diagnostics written."""
+    import shutil
+
+    import polars as pl
+
+    ds, paths = runs
+    copy = tmp_path / "ds"
+    shutil.copytree(ds, copy)
+    ep = (
+        pl.read_parquet(copy / "episodes.parquet")
+        .filter(pl.col("split") == "val")
+        .sort("episode_id")
+        .row(0, named=True)
+    )
+    f = copy / ep["file"]
+    data = bytearray(f.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    f.write_bytes(bytes(data))
+    out = tmp_path / "out"
+    res = _diagnose("--checkpoint", paths["geomamba"], "--dataset", copy, "--clips", 4, "--starts", 0, "--out", out,
+                    "--cache-root", ds.parent / "features")  # fmt: skip
+    assert res.exit_code == 1, res.output
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert lines[-1].startswith("goinav diagnose: ") and ep["file"].split("/")[-1] in lines[-1], res.output
+    assert "Traceback" not in res.output and not out.exists()
+
+
 def test_dataset_without_validation_split(synthetic_dataset, tmp_path):  # noqa: F811
     from eval.diagnose.run import DiagnoseError, _clip_source
 

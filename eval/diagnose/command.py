@@ -49,10 +49,14 @@ def diagnose_command(
     cfg = DiagnoseConfig(
         clips=clips, starts=starts, cache_root=None if cache_root is None else str(cache_root)
     )
+    from goinav_data.dataset import DatasetError, IntegrityError
+
     try:
         doc = diagnose(checkpoint, dataset, cfg, log=lambda m: typer.echo(m, err=True))
-    except (DiagnoseError, FileNotFoundError) as exc:
-        fail(str(exc))
+    except IntegrityError as exc:  # a damaged file of the dataset: a failed check, exit 1
+        fail(" ".join(str(exc).split()), FAILED)
+    except (DiagnoseError, FileNotFoundError, DatasetError) as exc:
+        fail(" ".join(str(exc).split()))
     run_dir = checkpoint if checkpoint.is_dir() else checkpoint.parent.parent
     target = out if out is not None else run_dir / "diagnostics"
     try:

@@ -134,7 +134,7 @@ def _clip_source(root: Path, wm, clip_len: int, cache_root):
     """A ClipDataset over the validation views of both mixes (the views training validates on and
     a default feature cache holds), reading the run's feature cache when it has them, else RGB."""
     from goinav_data.cache import FeatureCacheError
-    from goinav_data.dataset import ClipDataset, DatasetError, mix_views
+    from goinav_data.dataset import ClipDataset, DatasetError, IntegrityError, mix_views
 
     try:
         views = sorted(
@@ -160,6 +160,8 @@ def _clip_source(root: Path, wm, clip_len: int, cache_root):
         except FeatureCacheError as exc:  # no cache of these views: encode RGB with the model's encoder
             reason = " ".join(str(exc).split())[:120]
             return ClipDataset(root, "val", clip_len=clip_len, views=views), f"rgb ({reason})"
+    except IntegrityError:
+        raise  # keeps its type: the command reports a damaged file as a failed check (exit 1)
     except DatasetError as exc:
         raise DiagnoseError(str(exc)) from None
 
