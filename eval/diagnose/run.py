@@ -100,33 +100,30 @@ def stage0_latent_use(ckpt: Path, wm, priors: np.ndarray | None) -> tuple[Any, d
 def _heldout_chamfers(
     encoder, decoder_path: Path, cfg, priors: np.ndarray, batch: int = 64
 ) -> tuple[float, float]:
-    """Mean Chamfer of each query decoded from its own Z_g and from the next query's (batches of
-    ``batch`` in clip order, rolled by one), on the points the frozen encoder reads."""
+    """Mean Chamfer of each query decoded from its own Z_g and from the next query's: stage 0's
+    ``latent_probe`` over batches of ``batch`` in clip order, on the points the frozen encoder reads."""
     import torch
     from safetensors.torch import load_file
 
-    from geomamba.pointenc import PointAutoencoder, reconstruction_loss, select_points
+    from geomamba.pointenc import PointAutoencoder, latent_probe, select_points
 
-    with torch.random.fork_rng(devices=[]):
-        decoder = PointAutoencoder(cfg).decoder
-    decoder.load_state_dict(load_file(str(decoder_path)), strict=True)
+    with torch.random.fork_rng(devices=[]):  # throw-away init: the model's encoder replaces it
+        ae = PointAutoencoder(cfg)
+    ae.encoder = encoder
+    ae.decoder.load_state_dict(load_file(str(decoder_path)), strict=True)
     dev = next(encoder.parameters()).device
-    decoder = decoder.to(dev).eval()
+    ae = ae.to(dev).eval()
     own = shuffled = 0.0
     n = 0
     pts_all = select_points(np.asarray(priors, np.float32), cfg.geometry.points)
-    with torch.no_grad():
-        for i in range(0, len(pts_all) - 1, batch):
-            x = torch.from_numpy(np.ascontiguousarray(pts_all[i : i + batch])).to(dev)
-            if len(x) < 2:
-                break
-            target = x.clone()
-            if not encoder.deformable_label:
-                target[..., 4] = 0.0
-            z = encoder(x)
-            own += float(reconstruction_loss(decoder(z), target)["chamfer"]) * len(x)
-            shuffled += float(reconstruction_loss(decoder(z.roll(1, 0)), target)["chamfer"]) * len(x)
-            n += len(x)
+    for i in range(0, len(pts_all) - 1, batch):
+        x = torch.from_numpy(np.ascontiguousarray(pts_all[i : i + batch])).to(dev)
+        if len(x) < 2:
+            break
+        probe = latent_probe(ae, x)
+        own += probe["chamfer"] * len(x)
+        shuffled += probe["chamfer_shuffled"] * len(x)
+        n += len(x)
     return own / n, shuffled / n
 
 
