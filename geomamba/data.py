@@ -533,7 +533,8 @@ class TrainData:
             jobs = [(epoch, mine[i : i + b]) for i in range(0, len(mine), b)]
             return _prefetch(load, jobs, self.stats, self.on_batch)
 
-        batches.per_epoch = -(-len(shard(np.arange(len(frames)), rank, world_size)) // b)  # type: ignore[attr-defined]
+        # the cosine schedule's length: rank 0's count, so that every rank follows the same schedule
+        batches.per_epoch = self.point_batches_per_epoch(world_size)  # type: ignore[attr-defined]
         return batches
 
     def close(self) -> None:
