@@ -19,7 +19,7 @@ import torch.nn.functional as F
 
 from geomamba.config import ABLATIONS, GeoMambaConfig, apply_overrides
 from geomamba.model import teacher_loss
-from geomamba.predictor import Predictor
+from geomamba.predictor import Predictor, open_loop_loss
 from geomamba.vit import VisionEncoder, pool_patch_tokens
 from geomamba.world_model import WorldModel, build_model, register_model
 
@@ -67,8 +67,14 @@ class DinoWM(WorldModel):
     ) -> dict[str, torch.Tensor]:
         out = self(batch)
         pred = F.mse_loss(out["z_hat"], out["z_o"][:, 1:])
-        losses = {"pred": pred, "wm": pred}
-        total = pred
+        wm = pred
+        losses = {"pred": pred}
+        if self.cfg.predictor.rollout_weight > 0:
+            rollout = open_loop_loss(self.predictor, out["z_o"], out["actions"], out["z_o"])
+            wm = wm + self.cfg.predictor.rollout_weight * rollout
+            losses["rollout"] = rollout
+        losses["wm"] = wm
+        total = wm
         if teacher is not None:
             with torch.no_grad():
                 t_out = teacher(batch)

@@ -171,6 +171,11 @@ class PredictorConfig:
     """Dropout in attention and feed-forward parts (A.2.3)."""
     window: int = 3
     """Frames of context (4-frame clips = 3 transitions, A.2.3); older frames drop out of the KV cache."""
+    rollout_weight: float = 0.0
+    """Weight of the open-loop term: the predictor also predicts frames 2..T-1 of each clip from its own
+    earlier predictions (gradients through the chain), against the same targets as the teacher-forced
+    L2 (``predictor.open_loop_loss``); it enters ``wm``. 0 = teacher forcing only, the paper's reading
+    (3.1, A.2.3). Why: docs/model.md, "Predictor"."""
 
 
 @dataclass
@@ -373,6 +378,8 @@ class GeoMambaConfig:
             raise ValueError("aux.enabled needs corrector.enabled (the aux target is the SSM hidden state)")
         if self.predictor.window < 1 or self.train.clip_frames < 2:
             raise ValueError("predictor.window must be >= 1 and train.clip_frames >= 2")
+        if self.predictor.rollout_weight < 0:
+            raise ValueError("predictor.rollout_weight must be >= 0")
         return self
 
     def stages(self) -> list[dict]:

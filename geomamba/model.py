@@ -22,7 +22,7 @@ from geomamba.corrector import GeometryCorrector
 from geomamba.ema import EMA
 from geomamba.fusion import build_fusion, pool
 from geomamba.pointenc import GeometryEncoder, encoder_state, select_points
-from geomamba.predictor import KVCache, Predictor
+from geomamba.predictor import KVCache, Predictor, open_loop_loss
 from geomamba.vit import VisionEncoder
 from geomamba.world_model import WorldModel, register_model
 
@@ -195,6 +195,10 @@ class GeoMambaWM(WorldModel):
         pred = F.mse_loss(out["z_hat"], tgt["z_target"][:, 1:])
         losses = {"pred": pred}
         wm = pred
+        if self.cfg.predictor.rollout_weight > 0:
+            rollout = open_loop_loss(self.predictor, out["z_f"], out["actions"], tgt["z_target"])
+            wm = wm + self.cfg.predictor.rollout_weight * rollout
+            losses["rollout"] = rollout
         total_extra = pred.new_zeros(())
         if self.aux_head is not None:
             hbar = hidden_target(tgt["h_ema"])

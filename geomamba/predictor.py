@@ -264,3 +264,16 @@ class Predictor(nn.Module):
             preds.append(nxt)
             zs = torch.cat([zs, nxt.unsqueeze(1)], 1)
         return torch.stack(preds, 1)
+
+
+def open_loop_loss(
+    predictor: Predictor, z_seq: torch.Tensor, actions: torch.Tensor, targets: torch.Tensor
+) -> torch.Tensor:
+    """Open-loop L2 over a clip: the predictor starts from frame 0 of ``z_seq`` (B, T, ...) and predicts
+    frames 2..T-1 from its own earlier predictions under ``actions`` (B, T-1, 2), against ``targets``
+    (B, T, ...) frames 2..T-1. Frame 1 is left out: it is the teacher-forced prediction itself.
+    Gradients flow through the chain. Zero for clips shorter than 3 frames. Why: docs/model.md."""
+    if z_seq.shape[1] < 3:
+        return z_seq.new_zeros(())
+    roll = predictor.rollout(z_seq[:, :1], actions, use_cache=False)  # (B, T-1, ...), with grad
+    return F.mse_loss(roll[:, 1:], targets[:, 2:])

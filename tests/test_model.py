@@ -15,7 +15,7 @@ from geomamba.ema import EMA
 from geomamba.fusion import build_fusion
 from geomamba.model import GeoMambaWM, teacher_loss
 from geomamba.pointenc import PointAutoencoder, latent_probe, reconstruction_loss
-from geomamba.predictor import Predictor
+from geomamba.predictor import Predictor, open_loop_loss
 
 torch.set_num_threads(1)
 
@@ -255,6 +255,60 @@ def test_rollout_cache_equals_recompute_and_broadcasts_candidates():
     torch.testing.assert_close(fast, slow, atol=1e-5, rtol=1e-5)
     one = m.rollout(z0.expand(5, -1, -1), acts, ctx_a.expand(5, -1, -1))
     torch.testing.assert_close(fast, one, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("tokens", [1, 4])
+def test_open_loop_loss_feeds_back_its_own_predictions(tokens):
+    torch.manual_seed(0)
+    p = Predictor(in_dim=16, dim=16, layers=2, heads=2, window=3, tokens_per_frame=tokens).eval()
+    for prm in p.parameters():  # AdaLN-Zero starts as the identity: give the blocks something to do
+        torch.nn.init.normal_(prm, std=0.2)
+    shape = (3, 5, 16) if tokens == 1 else (3, 5, tokens, 16)
+    z, tgt = torch.randn(shape), torch.randn(shape)
+    a = torch.rand(3, 4, 2) * 0.8 - 0.4
+    # reference: one frame at a time, each prediction appended to the input sequence
+    seq, preds = z[:, :1], []
+    for k in range(4):
+        nxt = p(seq, a[:, : k + 1])[:, -1]
+        preds.append(nxt)
+        seq = torch.cat([seq, nxt.unsqueeze(1)], 1)
+    want = torch.nn.functional.mse_loss(torch.stack(preds, 1)[:, 1:], tgt[:, 2:])
+    got = open_loop_loss(p, z, a, tgt)
+    torch.testing.assert_close(got, want)
+    # it is not the teacher-forced loss: frames 2.. are predicted from predictions, not from z
+    forced = torch.nn.functional.mse_loss(p(z[:, :-1], a)[:, 1:], tgt[:, 2:])
+    assert abs(float((forced - got).detach())) > 1e-4
+    # only frame 0 of the input matters, and gradients reach it through the whole chain
+    z2 = z.clone()
+    z2[:, 1:] = 0
+    torch.testing.assert_close(open_loop_loss(p, z2, a, tgt), got)
+    zg = z.clone().requires_grad_(True)
+    open_loop_loss(p, zg, a, tgt).backward()
+    assert float(zg.grad[:, 0].abs().sum()) > 0 and float(zg.grad[:, 1:].abs().sum()) == 0
+    assert float(open_loop_loss(p, z[:, :2], a[:, :1], tgt[:, :2])) == 0.0
+
+
+def test_rollout_weight_zero_is_the_paper_loss_and_positive_adds_the_open_loop_term():
+    cfg = preset("tiny")
+    batch = make_batch(cfg, b=3, t=4)
+    base = tiny_model(seed=1).eval().compute_losses(batch)
+    assert "rollout" not in base
+    m = tiny_model("predictor.rollout_weight=0.5", seed=1).eval()
+    with_ol = m.compute_losses(batch)
+    torch.testing.assert_close(with_ol["pred"], base["pred"])
+    torch.testing.assert_close(with_ol["wm"], base["wm"] + 0.5 * with_ol["rollout"])
+    torch.testing.assert_close(with_ol["loss"], base["loss"] + 0.5 * with_ol["rollout"])
+    out = m(batch)
+    tgt = m.targets(out)
+    torch.testing.assert_close(
+        with_ol["rollout"], open_loop_loss(m.predictor, out["z_f"], out["actions"], tgt["z_target"])
+    )
+    with pytest.raises(ValueError, match="rollout_weight"):
+        preset("tiny", ["predictor.rollout_weight=-1"])
+    d = DinoWM(dino_wm_config(preset("tiny", ["predictor.rollout_weight=1"])))
+    dl = d.compute_losses(make_batch(d.cfg, b=2))
+    torch.testing.assert_close(dl["wm"], dl["pred"] + dl["rollout"])
+    dl["loss"].backward()
 
 
 def test_planning_interface_consistent_with_clip_encoding():
