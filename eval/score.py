@@ -999,20 +999,14 @@ def _load_run(
     override: Path | None,
     partial: bool,
     suites: dict[Path, Suite | None],
-    names: dict[str, Path],
     hashes: dict[Path, str | None],
 ) -> tuple[tuple | None, list[str]]:
     """(run_dir, meta, suite, rollouts, jobs covered) of one run folder, or None, and its problems.
-    ``suites`` caches the suites read so far (None: unreadable), ``names`` the run names taken,
-    ``hashes`` the suite candidates' sha256."""
+    ``suites`` caches the suites read so far (None: unreadable), ``hashes`` the suite candidates'
+    sha256."""
     meta, problems = read_run_json(run_dir / "run.json")
     if problems:
         return None, problems
-    if meta["name"] in names:
-        return None, [
-            f"{run_dir / 'run.json'}: run name {meta['name']!r} is also used by {names[meta['name']] / 'run.json'}"
-        ]
-    names[meta["name"]] = run_dir
     spath, err = resolve_suite_path(run_dir, meta, override, hashes)
     if err:
         return None, [err]
@@ -1042,6 +1036,95 @@ def _load_run(
     return (run_dir, meta, st, ro, covered), problems
 
 
+# run.json keys that may differ between the parts of one run: which jobs each played, where from, how
+# fast. Everything else (suite hash, seeds, policy, model, checkpoint, planner, precision) must agree.
+PART_KEYS = frozenset(
+    {
+        "suite_group",
+        "limit",
+        "per_condition",
+        "suite",
+        "suite_from_run",
+        "dataset",
+        "runtime",
+        "costs",
+        "summary",
+    }
+)
+
+
+def _concat_rollouts(parts: Sequence[Rollouts]) -> Rollouts:
+    starts = np.cumsum([0] + [len(p.points) for p in parts[:-1]])
+    return Rollouts(
+        [j for p in parts for j in p.job_id],
+        np.concatenate([p.seed for p in parts]),
+        np.concatenate([[0]] + [p.offsets[1:] + o for p, o in zip(parts, starts, strict=True)]).astype(
+            np.int64
+        ),
+        np.concatenate([p.points for p in parts]).reshape(-1, 2),
+        np.concatenate([p.reported_success for p in parts]),
+    )
+
+
+def merge_parts(loaded: list[tuple], partial: bool) -> tuple[list[tuple], list[str]]:
+    """Runs that share a name are parts of one run played in several folders (say, the aligned group
+    in one and the stratified inconsistent sample in another, ``goinav eval --name``): one row, their
+    rollouts together. Parts must agree on everything but their jobs (:data:`PART_KEYS` may differ)
+    and play disjoint jobs; the coverage rule (``--partial``) applies to the union."""
+    by_name: dict[str, list[tuple]] = {}
+    for run in loaded:
+        by_name.setdefault(run[1]["name"], []).append(run)
+    merged, problems = [], []
+    for name, parts in by_name.items():
+        if len(parts) == 1:
+            d, _, st, ro, _ = parts[0]
+            have = set(ro.job_id)
+            missing = [j for j in st.job_ids if j not in have]
+            if missing and not partial and len(ro):
+                problems.append(
+                    f"{d / 'rollouts.parquet'}: {len(missing)} of {len(st.job_ids)} suite jobs have no rollouts "
+                    f"(score with --partial to accept): {_examples(missing)}"
+                )
+            else:
+                merged.append(parts[0])
+            continue
+        (d0, m0, st0, _, _) = parts[0]
+        ident = {k: v for k, v in m0.items() if k not in PART_KEYS}
+        seen: dict[str, Path] = {}
+        bad = False
+        for d, m, st, ro, _ in parts:
+            other = {k: v for k, v in m.items() if k not in PART_KEYS}
+            if other != ident or st.sha256 != st0.sha256:
+                keys = sorted(k for k in set(ident) | set(other) if ident.get(k) != other.get(k))
+                problems.append(
+                    f"{d / 'run.json'}: run name {name!r} is also used by {d0 / 'run.json'}, and the two differ "
+                    f"in {', '.join(keys) or 'their suite'} (parts of one run differ only in their jobs)"
+                )
+                bad = True
+                continue
+            for j in dict.fromkeys(ro.job_id):
+                if j in seen and seen[j] != d:
+                    problems.append(
+                        f"{d / 'run.json'}: run name {name!r} is also used by {seen[j] / 'run.json'}, and both "
+                        f"play job {j} (parts of one run play disjoint jobs)"
+                    )
+                    bad = True
+                    break
+                seen[j] = d
+        if bad:
+            continue
+        ro = _concat_rollouts([p[3] for p in parts])
+        missing = [j for j in st0.job_ids if j not in seen]
+        if missing and not partial:
+            problems.append(
+                f"run {name!r} ({', '.join(str(p[0]) for p in parts)}): {len(missing)} of {len(st0.job_ids)} "
+                f"suite jobs have no rollouts (score with --partial to accept): {_examples(missing)}"
+            )
+            continue
+        merged.append((d0, m0, st0, ro, len(seen)))
+    return merged, problems
+
+
 def score_directory(root: str | Path, suite: str | Path | None = None, partial: bool = False) -> ScoreReport:
     """Score every run at or below ``root`` (docs/contracts.md, sections "Rollouts and results", "Scoring").
 
@@ -1054,12 +1137,14 @@ def score_directory(root: str | Path, suite: str | Path | None = None, partial: 
     suites: dict[Path, Suite | None] = {}
     hashes: dict[Path, str | None] = {}
     loaded = []
-    names: dict[str, Path] = {}
     for run_dir in run_dirs:
-        run, run_problems = _load_run(run_dir, override, partial, suites, names, hashes)
+        # coverage is judged after parts of one run are merged (merge_parts)
+        run, run_problems = _load_run(run_dir, override, True, suites, hashes)
         problems += run_problems
         if run is not None:
             loaded.append(run)
+    loaded, merge_problems = merge_parts(loaded, partial)
+    problems += merge_problems
     if problems:
         raise ScoreInputError(list(dict.fromkeys(problems)))  # one --suite's problem, once for all runs
     oracle = GeodesicOracle()

@@ -691,3 +691,51 @@ def test_a_side_car_line_cut_by_a_full_disk_does_not_hide_later_rows(tmp_path):
         run(fail_on_reset=3, resume=True)  # two more rollouts, then cut again
     res = run(resume=True)
     assert (res.skipped, res.ran) == (4, 2)
+
+
+def _split_run(t: Tree, parts: dict[str, list[str]], name: str = "model-x") -> None:
+    """run-a's rollouts cut into folders by job, every part named ``name`` (goinav eval --name)."""
+    table = t.table()
+    jobs = table.column("job_id").to_pylist()
+    for folder, keep in parts.items():
+        rows = table.take([i for i, j in enumerate(jobs) if j in keep])
+        make_run(t.results / "parts" / folder, name, t.suite, rows, SEEDS)
+
+
+def test_parts_of_one_run_score_as_that_run(tree):
+    """A run played in two folders (say the aligned group, then the inconsistent sample) under one
+    --name scores as one row, with exactly the numbers of the same rollouts in one folder."""
+    from eval.score import contract_json, score_directory
+
+    ids = [j["job_id"] for j in _jobs()]
+    _split_run(tree, {"aligned": ids[:2], "inconsistent": ids[2:]})
+    make_run(tree.results / "parts" / "whole", "whole", tree.suite, tree.table(), SEEDS)
+    doc = contract_json(score_directory(tree.results / "parts"))["runs"]
+    assert sorted(doc) == ["model-x", "whole"]
+    assert doc["model-x"] == doc["whole"]
+    assert invoke(tree.results / "parts").exit_code == 0
+    # the coverage rule applies to the union: two parts that leave a job out need --partial
+    _split_run(tree, {"aligned": ids[:2], "inconsistent": ids[2:4]}, name="short")
+    res = invoke(tree.results / "parts")
+    assert (
+        res.exit_code == 2
+        and "run 'short'" in res.stderr
+        and "1 of 5 suite jobs have no rollouts" in res.stderr
+    )
+    assert invoke(tree.results / "parts", "--partial").exit_code == 0
+
+
+def test_parts_that_differ_in_more_than_their_jobs_are_refused(tree):
+    ids = [j["job_id"] for j in _jobs()]
+    _split_run(tree, {"aligned": ids[:2], "inconsistent": ids[2:]})
+    meta_path = tree.results / "parts" / "inconsistent" / "run.json"
+    meta = json.loads(meta_path.read_text())
+    meta_path.write_text(json.dumps({**meta, "model": "another", "suite_group": "inconsistent"}))
+    res = invoke(tree.results / "parts")
+    assert res.exit_code == 2
+    assert res.stderr.strip().splitlines() == [
+        f"goinav score: {meta_path}: run name 'model-x' is also used by "
+        f"{tree.results / 'parts' / 'aligned' / 'run.json'}, and the two differ in model "
+        "(parts of one run differ only in their jobs)"
+    ]
+    assert leftovers(tree.results) == []
