@@ -221,3 +221,32 @@ def test_a_model_without_diagnostic_parts_is_refused_in_one_line():
     wm.diagnostic_parts = lambda *a, **k: WorldModel.diagnostic_parts(wm, *a, **k)  # the base default: None
     with pytest.raises(NoParts, match="implement WorldModel.diagnostic_parts"):
         collect_clips(wm, _toy_batches())
+
+
+def test_open_loop_error_is_relative_to_predicting_the_mean():
+    from eval.diagnose import analyze as A
+    from eval.diagnose.collect import HORIZON, WindowLatents
+
+    rng = np.random.default_rng(3)
+    fused = rng.normal(size=(40, 2, 6))
+    pred = rng.normal(size=(40, HORIZON, 6))
+
+    def stat(p):
+        w = WindowLatents(fused, p, fused, None, None, None, {}, np.zeros(40))
+        return A.representation_stats(_toy_clips_for_stats(), w, "", A.Missing("toy"))["open_loop_h8"]
+
+    exact = pred.copy()
+    exact[:, HORIZON - 1] = fused[:, 1]
+    assert stat(exact)["relative_mse"] == 0.0 and stat(exact)["n"] == 40
+    mean = pred.copy()
+    mean[:, HORIZON - 1] = fused[:, 1].mean(0)
+    assert stat(mean)["relative_mse"] == pytest.approx(1.0)
+    assert stat(pred)["relative_mse"] > 1.0  # an unrelated guess is worse than the mean
+    missing = A.representation_stats(_toy_clips_for_stats(), None, "no windows", A.Missing("toy"))
+    assert isinstance(missing["open_loop_h8"]["relative_mse"], A.Missing)
+
+
+def _toy_clips_for_stats():
+    from eval.diagnose.collect import collect_clips
+
+    return collect_clips(_toy_model(False), _toy_batches())

@@ -61,8 +61,22 @@ def representation_stats(c: ClipLatents, w: WindowLatents | None, w_reason: str,
         "pred_h1": _stat(c.pred_h1, "no predictions"),
         "pred_h8": _stat(None if w is None else w.pred[:, HORIZON - 1], w_reason),
         "hidden": _stat(c.hidden, NO_SSM),
+        "open_loop_h8": _open_loop(w, w_reason),
         "geometry_latent_use": latent_use,
     }
+
+
+def _open_loop(w: WindowLatents | None, reason: str) -> dict:
+    """The h = 8 prediction's mean squared error against the encoded frame 8, over the error of
+    predicting every window the mean frame-8 latent: below 1 the rollout carries information about
+    where the actions lead, 1 or more means it is no better than the mean (a collapsed predictor)."""
+    if w is None:
+        return _missing_block(("relative_mse", "mse", "n"), reason)
+    pred, target = _flat(w.pred[:, HORIZON - 1]), _flat(w.fused[:, 1])
+    err = float(np.mean(np.square(pred - target)))
+    base = float(np.mean(np.square(target - target.mean(0))))
+    rel = err / base if base > 0 else Missing("the encoded frame-8 latents do not vary")
+    return {"relative_mse": rel, "mse": err, "n": int(len(target))}
 
 
 def _flat(z: np.ndarray) -> np.ndarray:
