@@ -111,7 +111,7 @@ def test_json_contract_for_the_three_models(runs, tmp_path):
     assert headline(g, "stats.geometry_latent_use") == pytest.approx(
         use["chamfer_shuffled"] / use["chamfer_own"]
     )
-    assert g["clips"]["n"] == 12 and g["ranking"]["fused"]["starts"] == 2
+    assert g["clips"]["n"] == 12 and g["ranking"]["fused"]["starts"] == 2 and g["ranking"]["jobs"] == "suite"
     assert g["clips"]["tokens"] == "cache"  # the run's feature cache holds every mix view, val included
     # DINO-WM + Geometry: geometry, no SSM, no aux head
     assert isinstance(n["stats"]["zg"]["erank"], float) and isinstance(
@@ -197,3 +197,27 @@ def test_dataset_without_validation_split(synthetic_dataset, tmp_path):  # noqa:
 
     with pytest.raises(DiagnoseError, match="no validation split"):
         _clip_source(Path(synthetic_dataset), None, 4, None)
+
+
+def test_ranking_on_validation_layouts(runs, tmp_path):
+    """--ranking-jobs val ranks at the validation episodes' own jobs: layouts the suite never uses."""
+    import polars as pl
+
+    from goinav_data.suite import validation_jobs
+
+    ds, paths = runs
+    jobs = validation_jobs(ds)
+    eps = pl.read_parquet(ds / "episodes.parquet")
+    val_layouts = set(eps.filter(pl.col("split") == "val")["layout_id"])
+    suite_layouts = set(pl.read_parquet(ds / "suite.parquet")["layout_id"])
+    assert jobs and {j["layout_id"] for j in jobs} <= val_layouts and not val_layouts & suite_layouts
+    assert [j["job_id"] for j in jobs] == sorted({j["job_id"] for j in jobs})
+    res = _diagnose("--checkpoint", paths["geomamba"], "--dataset", ds, "--clips", 4, "--starts", 2, "--json",
+                    "--ranking-jobs", "val", "--out", tmp_path / "v", "--cache-root", ds.parent / "features")  # fmt: skip
+    assert res.exit_code == 0, res.output
+    doc = json.loads((tmp_path / "v" / "diagnostics.json").read_text())
+    assert doc["ranking"]["jobs"] == "val" and doc["ranking"]["fused"]["starts"] == 2
+    assert isinstance(doc["ranking"]["fused"]["spearman"], float)
+    res = CliRunner().invoke(app, ["diagnose", "--checkpoint", str(paths["geomamba"]), "--dataset", str(ds),
+                                   "--clips", "4", "--ranking-jobs", "test"])  # fmt: skip
+    assert res.exit_code == 2 and "--ranking-jobs 'test': choose suite or val" in res.stderr

@@ -29,6 +29,11 @@ def diagnose_command(
     starts: int = typer.Option(
         150, "--starts", help="Start states of the CEM ranking study (A.7: 150; 0 skips it)."
     ),
+    ranking_jobs: str = typer.Option(
+        "suite",
+        "--ranking-jobs",
+        help="Start states of the ranking study: suite (A.7) or val (validation layouts, for model choice).",
+    ),
     as_json: bool = typer.Option(
         False, "--json", help="Print diagnostics.json on stdout instead of the table."
     ),
@@ -47,7 +52,10 @@ def diagnose_command(
 
         torch.set_num_threads(threads)
     cfg = DiagnoseConfig(
-        clips=clips, starts=starts, cache_root=None if cache_root is None else str(cache_root)
+        clips=clips,
+        starts=starts,
+        ranking_jobs=ranking_jobs,
+        cache_root=None if cache_root is None else str(cache_root),
     )
     from goinav_data.dataset import DatasetError, IntegrityError
 

@@ -35,6 +35,10 @@ class DiagnoseConfig:
     """Four-frame validation clips, balanced across conditions (A.2.9: 2500)."""
     starts: int = 150
     """Start states of the CEM ranking study (A.7: 150); 0 skips it."""
+    ranking_jobs: str = "suite"
+    """Whose start states the ranking study uses: "suite" (the suite's jobs, A.7) or "val" (the jobs of
+    the dataset's validation episodes, on layouts the suite never uses: for choosing models and
+    planners without touching the test set, ``goinav_data.suite.validation_jobs``)."""
     planner_preset: str = "paper"
     """CEM preset whose first iteration is ranked (A.7 scores A.2.6's 256 candidates, 25 elites)."""
     batch_size: int = 64
@@ -190,6 +194,8 @@ def diagnose(checkpoint: Path, dataset: Path, cfg: DiagnoseConfig | None = None,
         raise DiagnoseError("--clips must be at least 2")
     if cfg.starts < 0:
         raise DiagnoseError("--starts must be >= 0")
+    if cfg.ranking_jobs not in ("suite", "val"):
+        raise DiagnoseError(f"--ranking-jobs {cfg.ranking_jobs!r}: choose suite or val")
     checkpoint, dataset = Path(checkpoint), Path(dataset)
     if not (dataset / "dataset.json").is_file():
         raise DiagnoseError(f"{dataset}: not a dataset root (no dataset.json)")
@@ -271,8 +277,17 @@ def _ranking(wm, dataset: Path, cfg: DiagnoseConfig, env_factory, log) -> dict:
 
     suite = dataset_suite_path(dataset)
     try:
-        jobs = load_suite(suite, "all")
+        if cfg.ranking_jobs == "val":
+            from goinav_data.suite import validation_jobs
+
+            jobs = validation_jobs(dataset)
+        else:
+            jobs = load_suite(suite, "all")
     except (FileNotFoundError, ValueError) as exc:
+        from goinav_data.integrity import IntegrityError
+
+        if isinstance(exc, IntegrityError):  # a damaged file: the command's failed check (exit 1)
+            raise
         raise DiagnoseError(str(exc)) from None
     if env_factory is None:
         from eval.closed_loop import run_scene_version
@@ -283,5 +298,7 @@ def _ranking(wm, dataset: Path, cfg: DiagnoseConfig, env_factory, log) -> dict:
         cem = get_preset(cfg.planner_preset)
     except (KeyError, ValueError) as exc:
         raise DiagnoseError(f"planner preset: {exc}") from None
-    log(f"ranking the first CEM iteration at {min(cfg.starts, len(jobs))} start states")
-    return ranking_study(wm, jobs, env_factory, cem, cfg.starts)
+    log(
+        f"ranking the first CEM iteration at {min(cfg.starts, len(jobs))} start states ({cfg.ranking_jobs} jobs)"
+    )
+    return {**ranking_study(wm, jobs, env_factory, cem, cfg.starts), "jobs": cfg.ranking_jobs}
