@@ -480,14 +480,11 @@ def cpu() -> GeoMambaConfig:
     256 of the query's 1024 points in 32 local groups (the paper preset: 1024 in 64); the
     autoencoder's decoder is 128 wide (it is dropped after stage 0) and is pretrained for 4 epochs
     of batch 32 on all stored training queries (about 600 updates; the paper: 20 epochs) at 5e-4
-    with a cosine schedule; batch 32; stage 1 runs 6 epochs and stage 2 one. The EMA targets decay
-    at 0.99 per update: with the paper's 0.999 the target of a run this short (about 525 updates on
-    goinav-v2) still held 0.999^525 = 59 % of its random initial weights, so the predictor learned
-    to map online latents into another space and its rollouts collapsed (docs/model.md, "Predictor").
-    The predictor also learns from its own rollouts over each clip (``predictor.rollout_weight`` 1),
-    chosen on validation clips' open-loop error at the planning horizon (docs/model.md).
-    The world model's widths, depths, heads and loss weights stay at the paper's values. Measured
-    costs: docs/facts.md.
+    with a cosine schedule; batch 32; stage 1 runs 6 epochs and stage 2 one. The world model's
+    widths, depths, heads, EMA rates and loss weights stay at the paper's values: a faster EMA (0.99)
+    and the open-loop predictor term (``predictor.rollout_weight``) give predicted latents that
+    keep their spread but rank CEM candidates worse on the validation layouts (docs/model.md,
+    "Predictor"). Measured costs: docs/facts.md.
     """
     cfg = paper()
     cfg.name = "cpu"
@@ -503,9 +500,6 @@ def cpu() -> GeoMambaConfig:
     cfg.train.stage1_epochs = 6
     cfg.train.stage2_epochs = 1
     cfg.train.ladder = ((2, 0.0), (1, 0.1), (1, 0.2), (1, 0.3))
-    cfg.ema.fusion_rate = 0.99
-    cfg.ema.hidden_rate = 0.99
-    cfg.predictor.rollout_weight = 1.0
     return cfg.validate()
 
 

@@ -2,7 +2,6 @@
 predictor KV cache, training on synthetic data, every ablation switch, the DINO-WM baseline."""
 
 import copy
-import dataclasses
 
 import numpy as np
 import pytest
@@ -545,13 +544,11 @@ def test_config_overrides_and_errors():
     assert [(s["epochs"], s["lr"], s["teacher"]) for s in two] == [(20, 3e-4, False), (2, 3e-5, True)]
     assert copy.deepcopy(cfg) == preset("paper")
     cpu = preset("cpu")  # reduced schedule and tokens, the paper's widths (checkpoint shapes unchanged)
-    assert cpu.visual_tokens == 16 and cpu.dim == 384
-    paper_predictor = dataclasses.replace(cpu.predictor, rollout_weight=0.0)  # the one reading it adds
-    assert paper_predictor == preset("paper").predictor and cpu.predictor.rollout_weight == 1.0
+    assert cpu.visual_tokens == 16 and cpu.dim == 384 and cpu.predictor == preset("paper").predictor
     assert preset("tiny").visual_tokens == 16 and preset("paper").visual_tokens == 256
-    # a cpu run has about 525 updates on goinav-v2: its EMA targets must forget their random start
-    assert preset("paper").ema.fusion_rate == preset("paper").ema.hidden_rate == 0.999  # A.2.3
-    assert cpu.ema.fusion_rate**500 < 0.01 and cpu.ema.hidden_rate**500 < 0.01
+    # the paper's EMA rates and teacher forcing: the faster EMA and the open-loop term ranked worse
+    assert cpu.ema == preset("paper").ema and (cpu.ema.fusion_rate, cpu.ema.hidden_rate) == (0.999, 0.999)
+    assert cpu.predictor.rollout_weight == 0.0
 
 
 def test_drift_offsets_bounded_and_deterministic():
