@@ -270,3 +270,39 @@ def corruption_of(noise: str | None, corruption_seed: int, layout_id: int):
     from goinav_sim.corruptions import sample_corruption
 
     return sample_corruption(noise, int(corruption_seed), int(layout_id))
+
+
+def validation_jobs(root: str | Path) -> list[dict]:
+    """The jobs a dataset's validation episodes were generated from (``episodes.parquet`` ``job_json``,
+    one per job id, sorted by it), each checked by ``goinav_sim.jobs.validate_job``: start states and
+    goals on the validation layouts, which the suite never uses, so model and planner choices can be
+    judged without touching the test set (``goinav diagnose --ranking-jobs val``). The index's bytes
+    are checked against the manifest first; a bad row raises ``DatasetError`` naming the episode."""
+    import json
+
+    import polars as pl
+
+    from goinav_sim.condition import Condition
+    from goinav_sim.jobs import validate_job
+
+    root = Path(root)
+    if not (root / MANIFEST).is_file():
+        raise DatasetError(f"{root}: not a dataset root (no {MANIFEST})")
+    FileChecker(root, read_manifest(root)).check(INDEX_FILES["episodes"])
+    try:
+        eps = pl.read_parquet(root / INDEX_FILES["episodes"], columns=["episode_id", "split", "job_json"])
+    except (OSError, pl.exceptions.PolarsError) as e:
+        raise DatasetError(
+            f"{root}: cannot read the episode index ({' '.join(str(e).split())[:160]})"
+        ) from None
+    jobs: dict[str, dict] = {}
+    for r in eps.filter(pl.col("split") == "val").sort("episode_id").iter_rows(named=True):
+        try:
+            job = validate_job(json.loads(r["job_json"]))
+        except (TypeError, ValueError) as e:
+            raise DatasetError(
+                f"{root / INDEX_FILES['episodes']}: episode {r['episode_id']}: bad job_json ({e})"
+            ) from None
+        cond = Condition(job["aligned_variant"], job["geometry"], job["deformable"], job["noise"])
+        jobs.setdefault(job["job_id"], {**job, "condition": cond.name})
+    return [jobs[k] for k in sorted(jobs)]

@@ -203,7 +203,7 @@ def test_ranking_on_validation_layouts(runs, tmp_path):
     """--ranking-jobs val ranks at the validation episodes' own jobs: layouts the suite never uses."""
     import polars as pl
 
-    from goinav_data.suite import validation_jobs
+    from goinav_data.tables import validation_jobs
 
     ds, paths = runs
     jobs = validation_jobs(ds)

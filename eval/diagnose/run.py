@@ -38,7 +38,7 @@ class DiagnoseConfig:
     ranking_jobs: str = "suite"
     """Whose start states the ranking study uses: "suite" (the suite's jobs, A.7) or "val" (the jobs of
     the dataset's validation episodes, on layouts the suite never uses: for choosing models and
-    planners without touching the test set, ``goinav_data.suite.validation_jobs``)."""
+    planners without touching the test set, ``goinav_data.tables.validation_jobs``)."""
     planner_preset: str = "paper"
     """CEM preset whose first iteration is ranked (A.7 scores A.2.6's 256 candidates, 25 elites)."""
     batch_size: int = 64
@@ -278,7 +278,7 @@ def _ranking(wm, dataset: Path, cfg: DiagnoseConfig, env_factory, log) -> dict:
     suite = dataset_suite_path(dataset)
     try:
         if cfg.ranking_jobs == "val":
-            from goinav_data.suite import validation_jobs
+            from goinav_data.tables import validation_jobs
 
             jobs = validation_jobs(dataset)
         else:
