@@ -533,9 +533,10 @@ def _start_problems(ro: Rollouts, suite: Suite, name: str) -> list[str]:
 
 
 def validate_rollouts(
-    ro: Rollouts, suite: Suite, name: str, run_seeds: Sequence[int] | None, partial: bool
+    ro: Rollouts, suite: Suite, name: str, run_seeds: Sequence[int] | None
 ) -> tuple[list[str], int]:
-    """Problems with rollouts against their suite; returns (problems, number of suite jobs covered)."""
+    """Problems with rollouts against their suite; returns (problems, number of suite jobs covered).
+    Coverage (every suite job played, unless ``--partial``) is judged per run by :func:`merge_parts`."""
     problems = []
     rid = np.repeat(np.arange(len(ro)), np.diff(ro.offsets))
     finite = np.isfinite(ro.points).all(axis=1)
@@ -579,13 +580,7 @@ def validate_rollouts(
             )
     if len(ro) == 0:
         problems.append(f"{name}: no rollouts")
-    covered = len(set(ro.job_id) & known)
-    missing = [j for j in suite.job_ids if j not in set(ro.job_id)]
-    if missing and not partial and len(ro):
-        problems.append(
-            f"{name}: {len(missing)} of {len(known)} suite jobs have no rollouts (score with --partial to accept): {_examples(missing)}"
-        )
-    return problems, covered
+    return problems, len(set(ro.job_id) & known)
 
 
 # -------------------------------------------------------------------------------------- scoring
@@ -997,7 +992,6 @@ def _read_run_rollouts(run_dir: Path) -> tuple[Rollouts | None, list[str]]:
 def _load_run(
     run_dir: Path,
     override: Path | None,
-    partial: bool,
     suites: dict[Path, Suite | None],
     hashes: dict[Path, str | None],
 ) -> tuple[tuple | None, list[str]]:
@@ -1028,9 +1022,7 @@ def _load_run(
     ro, ro_problems = _read_run_rollouts(run_dir)
     if ro is None:
         return None, problems + ro_problems
-    ro_problems, covered = validate_rollouts(
-        ro, st, str(run_dir / "rollouts.parquet"), meta["seeds"], partial
-    )
+    ro_problems, covered = validate_rollouts(ro, st, str(run_dir / "rollouts.parquet"), meta["seeds"])
     if ro_problems:
         return None, problems + ro_problems
     return (run_dir, meta, st, ro, covered), problems
@@ -1076,18 +1068,6 @@ def merge_parts(loaded: list[tuple], partial: bool) -> tuple[list[tuple], list[s
         by_name.setdefault(run[1]["name"], []).append(run)
     merged, problems = [], []
     for name, parts in by_name.items():
-        if len(parts) == 1:
-            d, _, st, ro, _ = parts[0]
-            have = set(ro.job_id)
-            missing = [j for j in st.job_ids if j not in have]
-            if missing and not partial and len(ro):
-                problems.append(
-                    f"{d / 'rollouts.parquet'}: {len(missing)} of {len(st.job_ids)} suite jobs have no rollouts "
-                    f"(score with --partial to accept): {_examples(missing)}"
-                )
-            else:
-                merged.append(parts[0])
-            continue
         (d0, m0, st0, _, _) = parts[0]
         ident = {k: v for k, v in m0.items() if k not in PART_KEYS}
         seen: dict[str, Path] = {}
@@ -1113,15 +1093,20 @@ def merge_parts(loaded: list[tuple], partial: bool) -> tuple[list[tuple], list[s
                 seen[j] = d
         if bad:
             continue
-        ro = _concat_rollouts([p[3] for p in parts])
+        ro = parts[0][3] if len(parts) == 1 else _concat_rollouts([p[3] for p in parts])
         missing = [j for j in st0.job_ids if j not in seen]
-        if missing and not partial:
+        if missing and not partial and len(ro):
+            where = (
+                str(d0 / "rollouts.parquet")
+                if len(parts) == 1
+                else f"run {name!r} ({', '.join(str(p[0]) for p in parts)})"
+            )
             problems.append(
-                f"run {name!r} ({', '.join(str(p[0]) for p in parts)}): {len(missing)} of {len(st0.job_ids)} "
-                f"suite jobs have no rollouts (score with --partial to accept): {_examples(missing)}"
+                f"{where}: {len(missing)} of {len(st0.job_ids)} suite jobs have no rollouts "
+                f"(score with --partial to accept): {_examples(missing)}"
             )
             continue
-        merged.append((d0, m0, st0, ro, len(seen)))
+        merged.append((d0, m0, st0, ro, len(set(seen) & set(st0.job_ids))))
     return merged, problems
 
 
@@ -1138,8 +1123,7 @@ def score_directory(root: str | Path, suite: str | Path | None = None, partial: 
     hashes: dict[Path, str | None] = {}
     loaded = []
     for run_dir in run_dirs:
-        # coverage is judged after parts of one run are merged (merge_parts)
-        run, run_problems = _load_run(run_dir, override, True, suites, hashes)
+        run, run_problems = _load_run(run_dir, override, suites, hashes)
         problems += run_problems
         if run is not None:
             loaded.append(run)
