@@ -20,10 +20,12 @@ case). On a loaded machine that rate ratio is noisy, so the check's CPU seconds 
 against the unchecked pass's own (``process_time``). Targets: feature clips >= 50 % of their in-memory limit; image clips >= 400/s
 with 2 workers; checked >= 90 % of unchecked, per pass checked anew (the worst case) and over a
 `cpu`-preset training run's epochs, checked once (what a run pays). Timed after a warm-up (worker start and first
-page-cache reads excluded), best of ``--repeats``.
+page-cache reads excluded), best of ``--repeats`` (the check itself too, each time from a forgotten
+cache). ``--check-only`` measures the check alone (the two image loaders; no feature cache).
 
     .venv/bin/python bench/loader.py                  # builds /tmp/goinav-mini-bench if missing
     .venv/bin/python bench/loader.py --dataset datasets/goinav-mini --workers 2 --json
+    .venv/bin/python bench/loader.py --dataset datasets/goinav-v2 --check-only --workers 0,2 --clips 2400
 """
 
 from __future__ import annotations
@@ -165,20 +167,26 @@ def clips_per_second(
     return best
 
 
-def check_cpu(checked: ClipDataset, unchecked: ClipDataset, indices: list[int], batch_size: int) -> dict:
+def check_cpu(
+    checked: ClipDataset, unchecked: ClipDataset, indices: list[int], batch_size: int, repeats: int = 1
+) -> dict:
     """CPU seconds (``process_time``, so other load on the machine hardly matters) of checking every
     episode file of the dataset's views once, against the unchecked pass itself through an in-process
-    DataLoader (reading and collate; workers add transport on top, so the share is an upper bound)."""
+    DataLoader (reading and collate; workers add transport on top, so the share is an upper bound).
+    The check is timed ``repeats`` times from a forgotten cache, best of each (as the rates are)."""
     from goinav_data import integrity
 
     t = checked.tables
     ids = sorted({r["episode_id"] for r in checked.view_rows})
     files = sorted({t.episode(e).file for e in ids})
     kept = integrity.verified_keys()
-    integrity.forget()
-    c0, w0 = time.process_time(), time.perf_counter()
-    t.check_files(ids)
-    check_s, check_wall = time.process_time() - c0, time.perf_counter() - w0
+    check_s = check_wall = float("inf")
+    for _ in range(max(1, repeats)):
+        integrity.forget()
+        c0, w0 = time.process_time(), time.perf_counter()
+        t.check_files(ids)
+        check_s = min(check_s, time.process_time() - c0)
+        check_wall = min(check_wall, time.perf_counter() - w0)
     integrity.trust(kept)
     from torch.utils.data import DataLoader
 
@@ -235,6 +243,11 @@ def main(argv: list[str] | None = None) -> dict:
         default="pixelpool-384",
         help="encoder of the feature cache (DINOv2-shaped tokens by default)",
     )
+    ap.add_argument(
+        "--check-only",
+        action="store_true",
+        help="only the integrity check's measures: no feature cache, in-memory or transport loaders",
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     a = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -243,33 +256,33 @@ def main(argv: list[str] | None = None) -> dict:
     torch.set_num_threads(1)
     workers = [int(w) for w in str(a.workers).split(",")]
     root = ensure_dataset(a.dataset, max(1, max(workers)))
-    from goinav_data.cache import build_feature_cache
-
-    build_feature_cache(root, a.encoder)  # no-op when an up-to-date cache exists
-
     img = ClipDataset(root, a.split, clip_len=a.clip_len, mix=a.mix)
     sampler = mix_sampler(img, seed=0, num_samples=a.clips)
     idx = [int(i) for i in sampler.rank_indices(0)]
-    feat = ClipDataset(root, a.split, clip_len=a.clip_len, mix=a.mix, features=a.encoder)
-    t0 = time.perf_counter()
-    mem_img = InMemoryClips(img, features=False)
-    mem_feat = InMemoryClips(feat, features=True)
-    preload_s = time.perf_counter() - t0
-    for probe in idx[:8]:  # the in-memory copy really is the same data
-        a_, b_ = img[probe], mem_img[probe]
-        assert np.array_equal(a_["rgb"], b_["rgb"]) and np.array_equal(a_["prior"], b_["prior"])
-        assert np.array_equal(feat[probe]["features"], mem_feat[probe]["features"])
     unchecked = ClipDataset(root, a.split, clip_len=a.clip_len, mix=a.mix, verify=False)
-    loaders = {
-        "image": img,
-        "image_unchecked": unchecked,
-        "image_in_memory": mem_img,
-        "image_transport": TransportOnly(img, features=False),
-        "feature": feat,
-        "feature_in_memory": mem_feat,
-        "feature_transport": TransportOnly(feat, features=True),
-    }
-    cpu = check_cpu(img, unchecked, idx, a.batch_size)
+    loaders = {"image": img, "image_unchecked": unchecked}
+    feat, preload_s = None, 0.0
+    if not a.check_only:
+        from goinav_data.cache import build_feature_cache
+
+        build_feature_cache(root, a.encoder)  # no-op when an up-to-date cache exists
+        feat = ClipDataset(root, a.split, clip_len=a.clip_len, mix=a.mix, features=a.encoder)
+        t0 = time.perf_counter()
+        mem_img = InMemoryClips(img, features=False)
+        mem_feat = InMemoryClips(feat, features=True)
+        preload_s = time.perf_counter() - t0
+        for probe in idx[:8]:  # the in-memory copy really is the same data
+            a_, b_ = img[probe], mem_img[probe]
+            assert np.array_equal(a_["rgb"], b_["rgb"]) and np.array_equal(a_["prior"], b_["prior"])
+            assert np.array_equal(feat[probe]["features"], mem_feat[probe]["features"])
+        loaders.update({
+            "image_in_memory": mem_img,
+            "image_transport": TransportOnly(img, features=False),
+            "feature": feat,
+            "feature_in_memory": mem_feat,
+            "feature_transport": TransportOnly(feat, features=True),
+        })  # fmt: skip
+    cpu = check_cpu(img, unchecked, idx, a.batch_size, a.repeats)
     runs = []
     for w in workers:
         rates = {k: 0.0 for k in loaders}
@@ -280,8 +293,10 @@ def main(argv: list[str] | None = None) -> dict:
                 rates[k] = max(rates[k], clips_per_second(d, idx, w, a.batch_size, a.warmup, 1, cold))
         r = {"workers": w, "load_average": list(os.getloadavg())}
         r.update({f"{k}_clips_per_s": v for k, v in rates.items()})
-        r["image_ratio"] = rates["image"] / rates["image_in_memory"]
-        r["feature_ratio"] = rates["feature"] / rates["feature_in_memory"]
+        if feat is not None:
+            r["image_ratio"] = rates["image"] / rates["image_in_memory"]
+            r["feature_ratio"] = rates["feature"] / rates["feature_in_memory"]
+            r["feature_target_met"] = bool(r["feature_ratio"] >= 0.5)
         r["check_ratio"] = rates["image"] / rates["image_unchecked"]  # with / without the integrity check
         r["check_cpu_fraction"] = cpu["check_cpu_s"] / cpu["read_cpu_s"]  # checks once, before the pass
         r["check_target_met"] = bool(r["check_ratio"] >= 0.9)
@@ -292,7 +307,6 @@ def main(argv: list[str] | None = None) -> dict:
         r["run_epochs"], r["run_epoch_clips"] = epochs, per_epoch
         r["check_run_ratio"] = load_s / (load_s + cpu["check_wall_s"])
         r["image_target_met"] = bool(rates["image"] >= 400) if w == 2 else None
-        r["feature_target_met"] = bool(r["feature_ratio"] >= 0.5)
         runs.append(r)
     res = {
         "dataset": str(root),
@@ -302,8 +316,8 @@ def main(argv: list[str] | None = None) -> dict:
         "batch_size": a.batch_size,
         "clips_timed": len(idx),
         "encoder": a.encoder,
-        "token_shape": list(feat.features.token_shape),
-        "token_dtype": str(feat.features.dtype),
+        "token_shape": list(feat.features.token_shape) if feat is not None else None,
+        "token_dtype": str(feat.features.dtype) if feat is not None else None,
         "cpu_count": os.cpu_count(),
         "preload_seconds": preload_s,
         "check_cpu": cpu,
@@ -313,11 +327,13 @@ def main(argv: list[str] | None = None) -> dict:
         print(json.dumps(res, indent=1))
         return res
     print(f"{root} mix={a.mix} split={a.split} T={a.clip_len} batch={a.batch_size} clips={len(idx)} "
-          f"features={a.encoder} {tuple(res['token_shape'])} {res['token_dtype']}")  # fmt: skip
+          + (f"features={a.encoder} {tuple(res['token_shape'])} {res['token_dtype']}" if feat is not None
+             else "check only"))  # fmt: skip
     for r in runs:
         w = r["workers"]
         print(f"workers={w} (load average {r['load_average'][0]:.1f} on {os.cpu_count()} cores)")
-        for kind, target in (("image", "image clips >= 400/s with 2 workers"), ("feature", "ratio >= 0.50")):
+        kinds = (("image", "image clips >= 400/s with 2 workers"), ("feature", "ratio >= 0.50"))
+        for kind, target in kinds if feat is not None else ():
             met = r[f"{kind}_target_met"]
             print(f"  {kind:7s} clips {r[f'{kind}_clips_per_s']:7.0f}/s   in-memory limit "
                   f"{r[f'{kind}_in_memory_clips_per_s']:7.0f}/s   ratio {r[f'{kind}_ratio']:.2f}   "

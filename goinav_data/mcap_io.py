@@ -17,7 +17,6 @@ from __future__ import annotations
 import io
 import json
 import struct
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,6 +35,11 @@ from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory, timestamp_pb2
 from mcap.writer import CompressionType, IndexType, Writer
 from mcap_protobuf.schema import register_schema
+
+# zlib's CRC-32 (the polynomial MCAP uses), about 4x faster with PCLMULQDQ/VPCLMULQDQ: the loaders'
+# integrity check walks every chunk of every file (docs/data.md, "Integrity on every read").
+# tests/test_mcap_io.py checks it against zlib.crc32.
+from zlib_ng.zlib_ng import crc32
 
 from goinav_sim import constants as C
 
@@ -404,7 +408,7 @@ def _walk(scan: McapScan, data: memoryview, base: int, where: str, top: bool) ->
                 inner_base = -(10**18)  # offsets inside compressed chunks are meaningless
             if len(inner) != size:
                 raise EpisodeFormatError(f"{where}: chunk at byte {base + rec_start} has the wrong size")
-            if crc and zlib.crc32(inner) != crc:
+            if crc and crc32(inner) != crc:
                 raise EpisodeFormatError(f"{where}: chunk at byte {base + rec_start} fails its CRC")
             _walk(scan, memoryview(inner), inner_base, where, top=False)
         elif op == 0x0C:  # Metadata
@@ -454,10 +458,10 @@ def scan_mcap(data: bytes, where: str = "<mcap>") -> McapScan:
     if scan.data_end is None:
         raise EpisodeFormatError(f"{where}: no DataEnd record")
     end_at, data_crc = scan.data_end
-    if data_crc and zlib.crc32(mv[:end_at]) != data_crc:
+    if data_crc and crc32(mv[:end_at]) != data_crc:
         raise EpisodeFormatError(f"{where}: data section fails its CRC")
     summary_start, _offset_start, summary_crc = struct.unpack_from("<QQI", data, footer_at + 9)
-    if summary_crc and zlib.crc32(mv[summary_start : footer_at + 9 + 16]) != summary_crc:
+    if summary_crc and crc32(mv[summary_start : footer_at + 9 + 16]) != summary_crc:
         raise EpisodeFormatError(f"{where}: summary section fails its CRC")
     return scan
 
@@ -497,7 +501,7 @@ def check_mcap_crcs(data: bytes | memoryview, where: str = "<mcap>") -> None:
             inner = _decompress(compression, bytes(records), size, where) if compression else records
             if len(inner) != size:
                 raise EpisodeFormatError(f"{where}: chunk at byte {pos} has the wrong size")
-            if crc and zlib.crc32(inner) != crc:
+            if crc and crc32(inner) != crc:
                 raise EpisodeFormatError(f"{where}: chunk at byte {pos} fails its CRC")
         elif op == 0x0F:  # DataEnd
             data_end = pos
@@ -511,7 +515,7 @@ def check_mcap_crcs(data: bytes | memoryview, where: str = "<mcap>") -> None:
         raise EpisodeFormatError(f"{where}: no DataEnd record")
     summary_start, _offset_start, summary_crc = struct.unpack_from("<QQI", mv, footer_at + 9)
     if summary_crc and (
-        summary_start > footer_at or zlib.crc32(mv[summary_start : footer_at + 9 + 16]) != summary_crc
+        summary_start > footer_at or crc32(mv[summary_start : footer_at + 9 + 16]) != summary_crc
     ):
         raise EpisodeFormatError(f"{where}: summary section fails its CRC")
 

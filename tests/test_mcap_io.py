@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import zlib
 
 import numpy as np
 import pytest
@@ -22,6 +23,8 @@ from goinav_data.mcap_io import (
     TOPIC_TF,
     EpisodeData,
     EpisodeFormatError,
+    check_mcap_crcs,
+    crc32,
     decode_image,
     decode_points,
     display_prior,
@@ -165,6 +168,33 @@ def test_damage_is_detected_with_one_line(episode_bytes, damage, message):
     with pytest.raises(EpisodeFormatError) as e:
         scan_episode(damage(data), "x.mcap")
     assert message in str(e.value) and "\n" not in str(e.value) and str(e.value).startswith("x.mcap")
+
+
+@pytest.mark.parametrize("n", [0, 1, 15, 16, 17, 63, 64, 65, 255, 4096, 4097, (1 << 20) + 7])
+def test_fast_crc32_is_zlibs(n):
+    """The fast path (zlib-ng) against the reference (zlib): every length class of its folding loops,
+    unaligned views, a running start value."""
+    data = np.random.default_rng(n).integers(0, 256, n + 3, dtype=np.uint8).tobytes()
+    view = memoryview(data)[3:]
+    assert crc32(view) == zlib.crc32(view)
+    assert crc32(view, 0x1234ABCD) == zlib.crc32(view, 0x1234ABCD)
+    assert crc32(view[: n // 2], crc32(b"x")) == zlib.crc32(view[: n // 2], zlib.crc32(b"x"))
+
+
+def test_loader_check_catches_every_chunk_byte(episode_bytes):
+    """``check_mcap_crcs`` (the loaders' check) refuses a flip inside any frame's pixels (each in a
+    chunk's records): the first, middle and last byte of every frame."""
+    _, data = episode_bytes
+    check_mcap_crcs(data, "x.mcap")
+    scan = scan_episode(data, "x.mcap")
+    spots = [
+        o + d for o, n in zip(scan.rgb_offsets, scan.rgb_lengths, strict=True) for d in (0, n // 2, n - 1)
+    ]
+    for at in spots:
+        bad = bytearray(data)
+        bad[at] ^= 0x10
+        with pytest.raises(EpisodeFormatError, match="CRC"):
+            check_mcap_crcs(bytes(bad), "x.mcap")
 
 
 def test_wrong_major_version_is_refused():
