@@ -221,3 +221,31 @@ def test_ranking_on_validation_layouts(runs, tmp_path):
     res = CliRunner().invoke(app, ["diagnose", "--checkpoint", str(paths["geomamba"]), "--dataset", str(ds),
                                    "--clips", "4", "--ranking-jobs", "test"])  # fmt: skip
     assert res.exit_code == 2 and "--ranking-jobs 'test': choose suite or val" in res.stderr
+
+
+def test_planning_overrides_are_applied_and_recorded(runs, tmp_path):
+    """--set takes goinav eval's planning keys: applied to the loaded model (the goal latent of the
+    ranking study), recorded under model.overrides; any other key is refused in one line, exit 2."""
+    ds, paths = runs
+    common = ["--checkpoint", paths["geomamba"], "--dataset", ds, "--clips", 4,
+              "--cache-root", ds.parent / "features"]  # fmt: skip
+    res = _diagnose(*common, "--starts", 2, "--ranking-jobs", "val", "--set", "planning.goal_fusion=ema",
+                    "--out", tmp_path / "ema")  # fmt: skip
+    assert res.exit_code == 0, res.output
+    doc = json.loads((tmp_path / "ema" / "diagnostics.json").read_text())
+    assert doc["model"]["overrides"] == ["planning.goal_fusion=ema"]
+    base = _diagnose(*common, "--starts", 2, "--ranking-jobs", "val", "--out", tmp_path / "online")
+    assert base.exit_code == 0, base.output
+    plain = json.loads((tmp_path / "online" / "diagnostics.json").read_text())
+    assert plain["model"]["overrides"] == []
+    # the EMA fusion is another module: the goal latents, so the fused costs, are not the online ones
+    assert doc["ranking"]["fused"] != plain["ranking"]["fused"]
+    bad_sets = (
+        ("train.lr=1", "expected key=value with key one of"),
+        ("planning.goal_fusion=x", "goal_fusion"),
+    )
+    for bad, says in bad_sets:
+        res = CliRunner().invoke(app, ["diagnose", *[str(a) for a in common], "--starts", "0", "--set", bad])
+        assert res.exit_code == 2, res.output
+        err = res.stderr
+        assert err.startswith("goinav diagnose: ") and says in err and err.count("\n") == 1

@@ -42,6 +42,12 @@ def diagnose_command(
         None, "--cache-root", help="Where feature caches live (default DATASET/.features)."
     ),
     threads: int = typer.Option(0, "--threads", min=0, help="Torch CPU threads (0 = torch's default)."),
+    sets: list[str] | None = typer.Option(
+        None,
+        "--set",
+        help="Planning-time override KEY=VALUE (repeatable), the keys of `goinav eval --set`, "
+        "e.g. planning.goal_fusion=ema.",
+    ),
 ) -> None:
     """The paper's latent diagnostics of a checkpoint: representation statistics, linear probes, geometry perturbation, CKA, CEM ranking quality, SSM history, warnings (A.2.9, A.7, A.8)."""
     from eval.diagnose.report import table, write_outputs
@@ -56,6 +62,7 @@ def diagnose_command(
         starts=starts,
         ranking_jobs=ranking_jobs,
         cache_root=None if cache_root is None else str(cache_root),
+        overrides=tuple(sets or ()),
     )
     from goinav_data.dataset import DatasetError, IntegrityError
 

@@ -49,6 +49,10 @@ class DiagnoseConfig:
     """Where feature caches live (default DATASET/.features)."""
     device: str = "cpu"
     """Torch device of the model."""
+    overrides: tuple[str, ...] = ()
+    """Planning-time ``KEY=VALUE`` overrides of the checkpoint's config, the keys of ``goinav eval
+    --set`` (``eval.eval_command.PLANNING_KEYS``), e.g. ``planning.goal_fusion=ema``: the ranking
+    study and the goal latent then use them. Recorded under ``model.overrides``."""
 
 
 def file_sha256(path: Path) -> str:
@@ -207,6 +211,14 @@ def diagnose(checkpoint: Path, dataset: Path, cfg: DiagnoseConfig | None = None,
         raise DiagnoseError(str(exc)) from None
     except SafetensorError as exc:  # a file that is not a safetensors checkpoint at all
         raise DiagnoseError(f"cannot load {checkpoint}: not a checkpoint ({exc})") from None
+    if cfg.overrides:
+        from eval.eval_command import planning_overrides
+        from geomamba.config import apply_overrides
+
+        try:
+            wm.cfg = apply_overrides(wm.cfg, planning_overrides(list(cfg.overrides)))
+        except ValueError as exc:
+            raise DiagnoseError(f"--set {exc}" if not str(exc).startswith("--set") else str(exc)) from None
     dataset_sha = _check_dataset(dataset, ckpt)
     ds, source = _clip_source(dataset, wm, CLIP_LEN, cfg.cache_root)
     idx = C.balanced_indices(C.clip_conditions(ds), cfg.clips, cfg.seed)
@@ -237,6 +249,7 @@ def diagnose(checkpoint: Path, dataset: Path, cfg: DiagnoseConfig | None = None,
             "preset": wm.cfg.name,
             "checkpoint": str(ckpt),
             "parameters": wm.parameter_counts(),
+            "overrides": list(cfg.overrides),
         },  # fmt: skip
         "checkpoint_sha256": file_sha256(ckpt),
         "dataset_sha256": dataset_sha,
