@@ -179,6 +179,18 @@ class GoinavEnv(gym.Env):
         self.steps_timed += 1
         return obs, 1.0 if terminated else 0.0, terminated, truncated, info
 
+    def observe_at(self, x: float, z: float) -> dict[str, np.ndarray]:
+        """The observation (``rgb``, ``prior``, ``goal_rgb``, as :meth:`step` returns) the agent would
+        get standing at (x, z) now, under this episode's condition and block clock, without moving it
+        (``goinav diagnose``'s encoded finals: a perfect predictor's planning cost)."""
+        from goinav_sim.corruptions import apply_corruption
+
+        self._need_reset()
+        rgb = self._render_ego((float(x), float(z)))
+        if self._corruption is not None:
+            rgb = apply_corruption(rgb, self._corruption, self._block)
+        return {"rgb": rgb, "prior": self._prior.query(float(x), float(z)), "goal_rgb": self._goal_rgb.copy()}
+
     def render(self):
         """The overhead view (uint8 (S, S, 3), S = render_config.overhead_size), agent visible."""
         return self.render_overhead()

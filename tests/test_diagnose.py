@@ -249,3 +249,44 @@ def test_planning_overrides_are_applied_and_recorded(runs, tmp_path):
         assert res.exit_code == 2, res.output
         err = res.stderr
         assert err.startswith("goinav diagnose: ") and says in err and err.count("\n") == 1
+
+
+def test_encoded_finals(runs, tmp_path):
+    """--encoded-finals N ranks N candidates per start by the observation seen at their final
+    position; the cost at the start position is the cost of the start's own observation, bit for bit."""
+    import numpy as np
+
+    from eval.closed_loop import dataset_suite_path, run_scene_version
+    from eval.diagnose.ranking import _encoded_costs
+    from eval.eval_command import load_world_model
+    from eval.runner import scene_env_factory
+    from eval.wm_adapter import WorldModelPlanning
+    from goinav_data.tables import validation_jobs
+
+    ds, paths = runs
+    res = _diagnose("--checkpoint", paths["geomamba"], "--dataset", ds, "--clips", 4, "--starts", 2,
+                    "--ranking-jobs", "val", "--encoded-finals", 6, "--out", tmp_path / "e",
+                    "--cache-root", ds.parent / "features")  # fmt: skip
+    assert res.exit_code == 0, res.output
+    doc = json.loads((tmp_path / "e" / "diagnostics.json").read_text())
+    enc = doc["ranking"]["encoded"]
+    assert enc["candidates"] == 6 and enc["starts"] == 2
+    _nulls_have_reasons(enc)
+
+    wm, _ = load_world_model(paths["geomamba"])
+    adapter = WorldModelPlanning(wm)
+    job = validation_jobs(ds)[0]
+    env = scene_env_factory(run_scene_version(None, ds, dataset_suite_path(ds)))()
+    try:
+        obs, info = env.reset(seed=42, options={"job": job})
+        key = (job["job_id"], 42)
+        z_goal = adapter.goal_item(key, job, obs, info)
+        z0 = adapter.observation_item(key, obs, info)
+        x, z = info["position"]
+        at_start = _encoded_costs(adapter, env, key, np.array([[x, z]]), z_goal)  # one, as z0 was
+        pair = _encoded_costs(adapter, env, key, np.array([[x, z], [x + 0.3, z]]), z_goal)
+    finally:
+        env.close()
+    want = adapter.cost(z0[None, None], z_goal[None]).double().numpy()[0, 0]
+    assert at_start.shape == (1,) and at_start[0] == want
+    assert pair.shape == (2,) and abs(pair[0] - want) <= 1e-9 * abs(want) and pair[1] != pair[0]

@@ -162,6 +162,22 @@ def test_goal_rgb_is_the_clean_view_from_the_goal(env):
     assert obs["goal_rgb"].tobytes() == clean["rgb"].tobytes() == clean["goal_rgb"].tobytes()
 
 
+@pytest.mark.parametrize("cond", ["aligned-canonical", "gaussian"])
+def test_observe_at_is_what_the_agent_sees_there(env, cond):
+    """observe_at(x, z) gives the step's own observation at the agent's position, byte for byte (the
+    condition's corruption at the current block included), and moves nothing."""
+    obs, _ = env.reset(seed=5, options={"job": make_job(6, cond)})
+    for a in ACTIONS[:2]:
+        obs, *_ = env.step(np.array(a))
+    pos, block = env.position, env.block
+    there = env.observe_at(*pos)
+    for k in ("rgb", "prior", "goal_rgb"):
+        assert there[k].dtype == obs[k].dtype and there[k].tobytes() == obs[k].tobytes(), k
+    elsewhere = env.observe_at(pos[0] + 0.3, pos[1])
+    assert elsewhere["rgb"].tobytes() != obs["rgb"].tobytes()
+    assert env.position == pos and env.block == block
+
+
 def test_noise_changes_pixels_only(env):
     """Visual corruption (A.1.4) changes rgb, never physics, the prior or the goal image."""
     runs = {}

@@ -34,6 +34,13 @@ def diagnose_command(
         "--ranking-jobs",
         help="Start states of the ranking study: suite (A.7) or val (validation layouts, for model choice).",
     ),
+    encoded_finals: int = typer.Option(
+        0,
+        "--encoded-finals",
+        min=0,
+        help="Also rank N candidates per start by the encoded observation at their final position "
+        "(a perfect predictor's cost); 0 skips.",
+    ),
     as_json: bool = typer.Option(
         False, "--json", help="Print diagnostics.json on stdout instead of the table."
     ),
@@ -61,6 +68,7 @@ def diagnose_command(
         clips=clips,
         starts=starts,
         ranking_jobs=ranking_jobs,
+        encoded_finals=encoded_finals,
         cache_root=None if cache_root is None else str(cache_root),
         overrides=tuple(sets or ()),
     )

@@ -86,9 +86,13 @@ def ranking_study(
     cem_cfg,
     starts: int,
     seed: int = 42,
+    encoded: int = 0,
 ) -> dict:
     """Table 24 for ``starts`` start states of ``jobs`` (module docstring): ``{target: metrics}``,
-    a target the model cannot form holding ``reason``; plus ``starts`` and ``candidates``."""
+    a target the model cannot form holding ``reason``; plus ``starts`` and ``candidates``.
+    ``encoded`` > 0 adds the ``encoded`` target over the first ``encoded`` candidates of each start:
+    the planning cost of the observation actually seen at the candidate's final position
+    (:func:`_encoded_costs`), what a perfect predictor would give."""
     from eval.cem import seed_generator, solve
     from eval.wm_adapter import WorldModelPlanning, goal_prior_query
 
@@ -100,6 +104,13 @@ def ranking_study(
     oracle = GeodesicOracle()
     costs: dict[str, list] = {t: [] for t in TARGETS}
     dist, reached = [], []
+    n_enc = min(int(encoded), int(cfg.num_candidates))
+    enc_costs: list[np.ndarray] = []
+    enc_reason = (
+        "the adapter builds this model's geometry from drifted odometry, not from the scene's query"
+        if adapter.builds_geometry
+        else None
+    )
     env = env_factory()
     hidden_reason = None
     try:
@@ -129,6 +140,8 @@ def ranking_study(
             )  # fmt: skip
             dist.append(oracle.distances(np.full(len(final), fid), final))
             reached.append(ok)
+            if n_enc and enc_reason is None:
+                enc_costs.append(_encoded_costs(adapter, env, key, final[:n_enc], z_goal))
     finally:
         env.close()
     out: dict[str, Any] = {}
@@ -139,7 +152,37 @@ def ranking_study(
             out[t] = {k: M.Missing(hidden_reason or "no hidden target") for k in M.RANKING_KEYS}
     out["candidates"] = int(cfg.num_candidates)
     out["elites"] = int(cfg.num_elites)
+    if n_enc:
+        if enc_costs:
+            k = max(2, round(cfg.num_elites * n_enc / cfg.num_candidates))  # the same elite fraction
+            sub = np.s_[:, :n_enc]
+            out["encoded"] = {
+                **M.ranking_metrics(np.stack(enc_costs), np.stack(dist)[sub], np.stack(reached)[sub], k),
+                "candidates": n_enc,
+                # the model's own cost on the same candidates, for a like-for-like comparison
+                "fused_spearman": M.ranking_metrics(
+                    np.stack(costs["fused"])[sub], np.stack(dist)[sub], np.stack(reached)[sub], k
+                )["spearman"],
+            }
+        else:
+            out["encoded"] = {k: M.Missing(enc_reason or "no start state") for k in M.RANKING_KEYS}
     return out
+
+
+def _encoded_costs(adapter, env, key, finals: np.ndarray, z_goal: torch.Tensor) -> np.ndarray:
+    """The planning cost of the observation rendered at each final position (N, 2), encoded from a
+    fresh state at the episode's block 0 (as a goal is), against ``z_goal``: (N,)."""
+    out = []
+    for lo in range(0, len(finals), 64):
+        part = finals[lo : lo + 64]
+        keys = [(key, "encoded", lo + i) for i in range(len(part))]
+        obs = [env.observe_at(float(x), float(z)) for x, z in part]
+        infos = [{"position": (float(x), float(z)), "block": 0} for x, z in part]
+        z = torch.stack(adapter.observation_items(keys, obs, infos))
+        for k in keys:
+            adapter.end_episode(k)
+        out.append(adapter.cost(z[None], z_goal[None]).double().cpu().numpy()[0])
+    return np.concatenate(out)
 
 
 def _hidden_costs(wm, adapter, job, obs, z, cand, goal_prior_query) -> np.ndarray | str:

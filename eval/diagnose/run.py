@@ -39,6 +39,10 @@ class DiagnoseConfig:
     """Whose start states the ranking study uses: "suite" (the suite's jobs, A.7) or "val" (the jobs of
     the dataset's validation episodes, on layouts the suite never uses: for choosing models and
     planners without touching the test set, ``goinav_data.tables.validation_jobs``)."""
+    encoded_finals: int = 0
+    """Candidates per start state (the first of the 256) whose final position is rendered and encoded:
+    ``ranking.encoded``, the planning cost a perfect predictor would give, so a weak ranking is put on
+    the predictor or on the latent's own cost geometry; 0 skips it (one render and encode each)."""
     planner_preset: str = "paper"
     """CEM preset whose first iteration is ranked (A.7 scores A.2.6's 256 candidates, 25 elites)."""
     batch_size: int = 64
@@ -314,4 +318,5 @@ def _ranking(wm, dataset: Path, cfg: DiagnoseConfig, env_factory, log) -> dict:
     log(
         f"ranking the first CEM iteration at {min(cfg.starts, len(jobs))} start states ({cfg.ranking_jobs} jobs)"
     )
-    return {**ranking_study(wm, jobs, env_factory, cem, cfg.starts), "jobs": cfg.ranking_jobs}
+    study = ranking_study(wm, jobs, env_factory, cem, cfg.starts, encoded=cfg.encoded_finals)
+    return {**study, "jobs": cfg.ranking_jobs}
