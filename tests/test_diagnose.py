@@ -290,3 +290,24 @@ def test_encoded_finals(runs, tmp_path):
     want = adapter.cost(z0[None, None], z_goal[None]).double().numpy()[0, 0]
     assert at_start.shape == (1,) and at_start[0] == want
     assert pair.shape == (2,) and abs(pair[0] - want) <= 1e-9 * abs(want) and pair[1] != pair[0]
+
+
+def test_cost_landscape(runs, tmp_path):
+    """--landscape N costs the free room on a grid at N start states: every point free and costed,
+    Spearman of cost against the geodesic distance, a picture, a short markdown."""
+    ds, paths = runs
+    res = _diagnose("--checkpoint", paths["geomamba"], "--dataset", ds, "--clips", 4, "--starts", 2,
+                    "--ranking-jobs", "val", "--landscape", 1, "--out", tmp_path / "l",
+                    "--cache-root", ds.parent / "features")  # fmt: skip
+    assert res.exit_code == 0, res.output
+    doc = json.loads((tmp_path / "l" / "diagnostics.json").read_text())
+    land = doc["ranking"]["landscape"]
+    assert land["step"] == 0.2 and len(land["jobs"]) == 1
+    job = land["jobs"][0]
+    n = job["points"]
+    assert 100 < n < 37 * 37 and all(len(job[k]) == n for k in ("x", "z", "distance", "cost"))
+    assert min(job["distance"]) >= 0 and min(job["cost"]) >= 0
+    assert -1 <= job["room_spearman"] <= 1 and job["near_points"] > 0
+    assert (tmp_path / "l" / "landscape.png").stat().st_size > 1000
+    md = (tmp_path / "l" / "diagnostics.md").read_text()
+    assert "| landscape.jobs.0.room_spearman |" in md and f"({n} values: diagnostics.json)" in md

@@ -41,6 +41,12 @@ def diagnose_command(
         help="Also rank N candidates per start by the encoded observation at their final position "
         "(a perfect predictor's cost); 0 skips.",
     ),
+    landscape: int = typer.Option(
+        0,
+        "--landscape",
+        min=0,
+        help="Cost the room on a 0.2 m grid at the first N start states (landscape.png); 0 skips.",
+    ),
     as_json: bool = typer.Option(
         False, "--json", help="Print diagnostics.json on stdout instead of the table."
     ),
@@ -69,6 +75,7 @@ def diagnose_command(
         starts=starts,
         ranking_jobs=ranking_jobs,
         encoded_finals=encoded_finals,
+        landscape=landscape,
         cache_root=None if cache_root is None else str(cache_root),
         overrides=tuple(sets or ()),
     )

@@ -87,12 +87,16 @@ def ranking_study(
     starts: int,
     seed: int = 42,
     encoded: int = 0,
+    landscape: int = 0,
+    landscape_step: float = 0.2,
 ) -> dict:
     """Table 24 for ``starts`` start states of ``jobs`` (module docstring): ``{target: metrics}``,
     a target the model cannot form holding ``reason``; plus ``starts`` and ``candidates``.
     ``encoded`` > 0 adds the ``encoded`` target over the first ``encoded`` candidates of each start:
     the planning cost of the observation actually seen at the candidate's final position
-    (:func:`_encoded_costs`), what a perfect predictor would give."""
+    (:func:`_encoded_costs`), what a perfect predictor would give. ``landscape`` > 0 adds
+    ``landscape``: the cost over a ``landscape_step`` grid of the room at the first ``landscape``
+    start states (:mod:`eval.diagnose.landscape`)."""
     from eval.cem import seed_generator, solve
     from eval.wm_adapter import WorldModelPlanning, goal_prior_query
 
@@ -106,6 +110,7 @@ def ranking_study(
     dist, reached = [], []
     n_enc = min(int(encoded), int(cfg.num_candidates))
     enc_costs: list[np.ndarray] = []
+    lands: list[dict] = []
     enc_reason = (
         "the adapter builds this model's geometry from drifted odometry, not from the scene's query"
         if adapter.builds_geometry
@@ -142,6 +147,10 @@ def ranking_study(
             reached.append(ok)
             if n_enc and enc_reason is None:
                 enc_costs.append(_encoded_costs(adapter, env, key, final[:n_enc], z_goal))
+            if len(lands) < landscape and enc_reason is None:
+                from eval.diagnose.landscape import cost_landscape
+
+                lands.append(cost_landscape(adapter, env, job, oracle, key, z_goal, landscape_step))
     finally:
         env.close()
     out: dict[str, Any] = {}
@@ -166,6 +175,13 @@ def ranking_study(
             }
         else:
             out["encoded"] = {k: M.Missing(enc_reason or "no start state") for k in M.RANKING_KEYS}
+    if landscape:
+        from eval.diagnose.landscape import NEAR_RADIUS
+
+        if lands:
+            out["landscape"] = {"step": float(landscape_step), "near_radius": NEAR_RADIUS, "jobs": lands}
+        else:
+            out["landscape"] = {"jobs": M.Missing(enc_reason or "no start state")}
     return out
 
 

@@ -87,6 +87,11 @@ def _md_rows(d: dict, prefix: str = "") -> list[str]:
         name = f"{prefix}{k}"
         if isinstance(v, dict):
             rows += _md_rows(v, name + ".")
+        elif isinstance(v, list) and v and isinstance(v[0], dict):
+            for i, item in enumerate(v):
+                rows += _md_rows(item, f"{name}.{i}.")
+        elif isinstance(v, list) and len(v) > 8:
+            rows.append(f"| {name} | ({len(v)} values: diagnostics.json) |")
         elif v is None:
             rows.append(f"| {name} | null ({d.get(k + '_reason', '')}) |")
         else:
@@ -157,6 +162,13 @@ def plots(doc: dict, out: Path) -> list[Path]:
     files.append(out / "cka.png")
     fig.savefig(files[-1], dpi=100)
     plt.close(fig)
+
+    land = doc["ranking"].get("landscape") if isinstance(doc.get("ranking"), dict) else None
+    if isinstance(land, dict) and isinstance(land.get("jobs"), list):
+        from eval.diagnose.landscape import plot
+
+        files.append(out / "landscape.png")
+        plot(land, doc["model"]["name"], files[-1])
     return files
 
 

@@ -43,6 +43,12 @@ class DiagnoseConfig:
     """Candidates per start state (the first of the 256) whose final position is rendered and encoded:
     ``ranking.encoded``, the planning cost a perfect predictor would give, so a weak ranking is put on
     the predictor or on the latent's own cost geometry; 0 skips it (one render and encode each)."""
+    landscape: int = 0
+    """Start states (the ranking study's first) whose room is costed on a grid: ``ranking.landscape``
+    and ``landscape.png``, the planning cost of the observation at every free cell against the
+    geodesic distance to the goal; 0 skips it (about 1,300 renders and encodes per job at 0.2 m)."""
+    landscape_step: float = 0.2
+    """Grid spacing of the landscape, metres."""
     planner_preset: str = "paper"
     """CEM preset whose first iteration is ranked (A.7 scores A.2.6's 256 candidates, 25 elites)."""
     batch_size: int = 64
@@ -318,5 +324,6 @@ def _ranking(wm, dataset: Path, cfg: DiagnoseConfig, env_factory, log) -> dict:
     log(
         f"ranking the first CEM iteration at {min(cfg.starts, len(jobs))} start states ({cfg.ranking_jobs} jobs)"
     )
-    study = ranking_study(wm, jobs, env_factory, cem, cfg.starts, encoded=cfg.encoded_finals)
+    study = ranking_study(wm, jobs, env_factory, cem, cfg.starts, encoded=cfg.encoded_finals,
+                          landscape=cfg.landscape, landscape_step=cfg.landscape_step)  # fmt: skip
     return {**study, "jobs": cfg.ranking_jobs}

@@ -1,0 +1,105 @@
+"""Cost landscape (docs/diagnostics.md, "What is measured", ``ranking.landscape``): a model's planning
+cost (3.6) of the observation at every free cell of a grid over the room, against the geodesic
+distance to the goal, for a few start states of the ranking study.
+
+Each grid point is rendered with ``GoinavEnv.observe_at`` (the view and local query there, under the
+job's condition) and encoded from a fresh state, as the encoded finals are
+(:func:`eval.diagnose.ranking._encoded_costs`); cells the scorer's occupancy grid marks occupied
+(rigid boxes inflated by the agent radius, walls) are left out. Per job: Spearman of cost against
+distance over the whole free room and within :data:`NEAR_RADIUS` of the start (what the first CEM
+iteration's eight blocks reach); the grids themselves go into the JSON and ``landscape.png``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from eval.diagnose import metrics as M
+
+NEAR_RADIUS = 1.2
+"""Metres around the start: about where the first iteration's candidates end (8 blocks, 0.15 m sd)."""
+EXTENT = 3.6
+"""Half side of the square grid, metres (the room is 3.84 inside its walls)."""
+
+
+def cost_landscape(adapter, env, job: dict, oracle, key: Any, z_goal, step: float) -> dict:
+    """One job's landscape (module docstring); the environment must be reset at the job's start."""
+    from eval.diagnose.ranking import _encoded_costs
+    from eval.geodesic import CELL_CENTRES
+
+    xs = np.arange(-EXTENT, EXTENT + 1e-9, step)
+    pts = np.array([(x, z) for z in xs for x in xs], dtype=np.float64)
+    fid = oracle.add(job["physical_boxes"], (job["goal_x"], job["goal_z"]))
+    occ = oracle.grid(oracle.grid_id(job["physical_boxes"]))
+    ii = np.abs(CELL_CENTRES[None, :] - pts[:, :1]).argmin(1)
+    jj = np.abs(CELL_CENTRES[None, :] - pts[:, 1:]).argmin(1)
+    dist = oracle.distances(np.full(len(pts), fid), pts)
+    free = np.isfinite(dist) & ~occ[ii, jj]
+    pts, dist = pts[free], dist[free]
+    cost = _encoded_costs(adapter, env, key, pts, z_goal)
+    start = np.array([float(job["start_x"]), float(job["start_z"])])
+    near = np.linalg.norm(pts - start, axis=1) <= NEAR_RADIUS
+    return {
+        "job_id": str(job["job_id"]),
+        "condition": str(job.get("condition", job.get("group", ""))),
+        "points": int(len(pts)),
+        "room_spearman": M.spearman(cost, dist),
+        "near_points": int(near.sum()),
+        "near_start_spearman": M.spearman(cost[near], dist[near]) if near.sum() > 2 else None,
+        "start": start.tolist(),
+        "goal": [float(job["goal_x"]), float(job["goal_z"])],
+        "boxes": [{k: b[k] for k in ("kind", "cx", "cz", "size_x", "size_z")} for b in job["physical_boxes"]],
+        "x": pts[:, 0].round(4).tolist(),
+        "z": pts[:, 1].round(4).tolist(),
+        "distance": dist.round(4).tolist(),
+        "cost": cost.tolist(),
+    }
+
+
+def plot(land: dict, title: str, path) -> None:
+    """``landscape.png``: per job, the geodesic distance and log10(1 + cost) over the free room."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle, Rectangle
+
+    jobs = land["jobs"]
+    fig, axes = plt.subplots(
+        len(jobs), 2, figsize=(6.6, 3.3 * len(jobs)), squeeze=False, constrained_layout=True
+    )
+    step = float(land["step"])
+    for row, job in zip(axes, jobs, strict=True):
+        x, z = np.asarray(job["x"]), np.asarray(job["z"])
+        n = int(round(2 * EXTENT / step)) + 1
+        i = np.rint((x + EXTENT) / step).astype(int)
+        j = np.rint((z + EXTENT) / step).astype(int)
+        near = job["near_start_spearman"]
+        panels = (
+            (np.asarray(job["distance"]), "viridis", "geodesic distance to the goal (m)"),
+            (np.log10(1.0 + np.asarray(job["cost"])), "magma",
+             f"log10(1 + cost); Spearman room {job['room_spearman']:+.2f}, "
+             f"near start {'n/a' if near is None else f'{near:+.2f}'}"),
+        )  # fmt: skip
+        for ax, (v, cmap, label) in zip(row, panels, strict=True):
+            img = np.full((n, n), np.nan)
+            img[j, i] = v  # rows: z, columns: x
+            ext = (-EXTENT - step / 2, EXTENT + step / 2, -EXTENT - step / 2, EXTENT + step / 2)
+            ax.imshow(img, origin="lower", extent=ext, cmap=cmap)
+            for b in job["boxes"]:
+                ax.add_patch(Rectangle((b["cx"] - b["size_x"] / 2, b["cz"] - b["size_z"] / 2), b["size_x"],
+                                       b["size_z"], fill=False, ec="w", lw=1.2,
+                                       ls="-" if b["kind"] == "rigid" else "--"))  # fmt: skip
+            ax.plot(*job["start"], "o", mfc="w", mec="k", ms=7)
+            ax.plot(*job["goal"], "*", mfc="w", mec="k", ms=12)
+            ax.add_patch(Circle(job["start"], NEAR_RADIUS, fill=False, ec="w", lw=1, ls=":"))
+            ax.set_title(f"{job['job_id']}\n{label}", fontsize=8)
+            ax.set_xticks([])
+            ax.set_yticks([])
+    fig.suptitle(
+        f"{title}: start o (dotted: {NEAR_RADIUS} m), goal *; the camera looks along +z (up)", fontsize=9
+    )
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
