@@ -308,6 +308,9 @@ def test_cost_landscape(runs, tmp_path):
     assert 100 < n < 37 * 37 and all(len(job[k]) == n for k in ("x", "z", "distance", "cost"))
     assert min(job["distance"]) >= 0 and min(job["cost"]) >= 0
     assert -1 <= job["room_spearman"] <= 1 and job["near_points"] > 0
+    # the visual tokens, their mean and the mean raw geometry token are ranked too (GeoMamba-WM has all)
+    assert set(job["parts"]) == {"z_o_tokens", "z_o_pooled", "z_g_pooled"}
+    assert all(-1 <= p["room_spearman"] <= 1 for p in job["parts"].values())
     assert (tmp_path / "l" / "landscape.png").stat().st_size > 1000
     md = (tmp_path / "l" / "diagnostics.md").read_text()
     assert "| landscape.jobs.0.room_spearman |" in md and f"({n} values: diagnostics.json)" in md

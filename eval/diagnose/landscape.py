@@ -15,6 +15,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import torch
 
 from eval.diagnose import metrics as M
 
@@ -38,9 +39,17 @@ def cost_landscape(adapter, env, job: dict, oracle, key: Any, z_goal, step: floa
     dist = oracle.distances(np.full(len(pts), fid), pts)
     free = np.isfinite(dist) & ~occ[ii, jj]
     pts, dist = pts[free], dist[free]
-    cost = _encoded_costs(adapter, env, key, pts, z_goal)
+    parts: dict[str, list] = {}
+    goal = _goal_parts(adapter, job, env)
+    cost = _encoded_costs(adapter, env, key, pts, z_goal,
+                          seen=lambda obs: _part_costs(adapter, obs, goal, parts))  # fmt: skip
     start = np.array([float(job["start_x"]), float(job["start_z"])])
     near = np.linalg.norm(pts - start, axis=1) <= NEAR_RADIUS
+    by_part = {}
+    for name, chunks in parts.items():
+        c = np.concatenate(chunks)
+        by_part[name] = {"room_spearman": M.spearman(c, dist),
+                         "near_start_spearman": M.spearman(c[near], dist[near]) if near.sum() > 2 else None}  # fmt: skip
     return {
         "job_id": str(job["job_id"]),
         "condition": str(job.get("condition", job.get("group", ""))),
@@ -48,6 +57,7 @@ def cost_landscape(adapter, env, job: dict, oracle, key: Any, z_goal, step: floa
         "room_spearman": M.spearman(cost, dist),
         "near_points": int(near.sum()),
         "near_start_spearman": M.spearman(cost[near], dist[near]) if near.sum() > 2 else None,
+        "parts": by_part,
         "start": start.tolist(),
         "goal": [float(job["goal_x"]), float(job["goal_z"])],
         "boxes": [{k: b[k] for k in ("kind", "cx", "cz", "size_x", "size_z")} for b in job["physical_boxes"]],
@@ -56,6 +66,42 @@ def cost_landscape(adapter, env, job: dict, oracle, key: Any, z_goal, step: floa
         "distance": dist.round(4).tolist(),
         "cost": cost.tolist(),
     }
+
+
+PARTS = ("z_o_tokens", "z_o_pooled", "z_g_pooled")
+"""Latent parts whose squared distance to the goal's is also ranked: the frozen visual tokens, their
+mean, and the mean raw geometry token (a function of position and map only); a part the model lacks
+is left out."""
+
+
+def _parts(wm, rgb, prior) -> dict[str, torch.Tensor]:
+    got = wm.diagnostic_parts(rgb, prior) or {}
+    out = {}
+    if got.get("z_o") is not None:
+        out["z_o_tokens"] = got["z_o"].double()
+        out["z_o_pooled"] = got["z_o"].double().mean(1)
+    if got.get("z_g") is not None:
+        out["z_g_pooled"] = got["z_g"].double().mean(1)
+    return out
+
+
+def _goal_parts(adapter, job: dict, env) -> dict[str, torch.Tensor]:
+    from eval.wm_adapter import goal_prior_query
+
+    obs = env.observe_at(float(job["goal_x"]), float(job["goal_z"]))
+    rgb = torch.as_tensor(np.asarray(obs["goal_rgb"])[None], device=adapter.device)
+    prior = torch.as_tensor(goal_prior_query(job)[None], dtype=torch.float32, device=adapter.device)
+    with torch.no_grad():
+        return _parts(adapter.wm, rgb, prior)
+
+
+def _part_costs(adapter, obs: list[dict], goal: dict, into: dict[str, list]) -> None:
+    rgb = torch.as_tensor(np.stack([o["rgb"] for o in obs]), device=adapter.device)
+    prior = torch.as_tensor(np.stack([o["prior"] for o in obs]), dtype=torch.float32, device=adapter.device)
+    with torch.no_grad():
+        got = _parts(adapter.wm, rgb, prior)
+    for name, z in got.items():
+        into.setdefault(name, []).append((z - goal[name]).pow(2).flatten(1).sum(1).cpu().numpy())
 
 
 def plot(land: dict, title: str, path) -> None:

@@ -185,14 +185,17 @@ def ranking_study(
     return out
 
 
-def _encoded_costs(adapter, env, key, finals: np.ndarray, z_goal: torch.Tensor) -> np.ndarray:
+def _encoded_costs(adapter, env, key, finals: np.ndarray, z_goal: torch.Tensor, seen=None) -> np.ndarray:
     """The planning cost of the observation rendered at each final position (N, 2), encoded from a
-    fresh state at the episode's block 0 (as a goal is), against ``z_goal``: (N,)."""
+    fresh state at the episode's block 0 (as a goal is), against ``z_goal``: (N,). ``seen``, if
+    given, is called with each batch of rendered observations (the landscape's latent parts)."""
     out = []
     for lo in range(0, len(finals), 64):
         part = finals[lo : lo + 64]
         keys = [(key, "encoded", lo + i) for i in range(len(part))]
         obs = [env.observe_at(float(x), float(z)) for x, z in part]
+        if seen is not None:
+            seen(obs)
         infos = [{"position": (float(x), float(z)), "block": 0} for x, z in part]
         z = torch.stack(adapter.observation_items(keys, obs, infos))
         for k in keys:
