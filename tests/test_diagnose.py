@@ -257,7 +257,7 @@ def test_encoded_finals(runs, tmp_path):
     import numpy as np
 
     from eval.closed_loop import dataset_suite_path, run_scene_version
-    from eval.diagnose.ranking import _encoded_costs
+    from eval.diagnose.landscape import encoded_costs
     from eval.eval_command import load_world_model
     from eval.runner import scene_env_factory
     from eval.wm_adapter import WorldModelPlanning
@@ -283,8 +283,8 @@ def test_encoded_finals(runs, tmp_path):
         z_goal = adapter.goal_item(key, job, obs, info)
         z0 = adapter.observation_item(key, obs, info)
         x, z = info["position"]
-        at_start = _encoded_costs(adapter, env, key, np.array([[x, z]]), z_goal)  # one, as z0 was
-        pair = _encoded_costs(adapter, env, key, np.array([[x, z], [x + 0.3, z]]), z_goal)
+        at_start = encoded_costs(adapter, env, key, np.array([[x, z]]), z_goal)  # one, as z0 was
+        pair = encoded_costs(adapter, env, key, np.array([[x, z], [x + 0.3, z]]), z_goal)
     finally:
         env.close()
     want = adapter.cost(z0[None, None], z_goal[None]).double().numpy()[0, 0]

@@ -4,7 +4,7 @@ distance to the goal, for a few start states of the ranking study.
 
 Each grid point is rendered with ``GoinavEnv.observe_at`` (the view and local query there, under the
 job's condition) and encoded from a fresh state, as the encoded finals are
-(:func:`eval.diagnose.ranking._encoded_costs`); cells the scorer's occupancy grid marks occupied
+(:func:`encoded_costs`); cells the scorer's occupancy grid marks occupied
 (rigid boxes inflated by the agent radius, walls) are left out. Per job: Spearman of cost against
 distance over the whole free room and within :data:`NEAR_RADIUS` of the start (what the first CEM
 iteration's eight blocks reach); the grids themselves go into the JSON and ``landscape.png``.
@@ -25,9 +25,27 @@ EXTENT = 3.6
 """Half side of the square grid, metres (the room is 3.84 inside its walls)."""
 
 
+def encoded_costs(adapter, env, key, finals: np.ndarray, z_goal: torch.Tensor, seen=None) -> np.ndarray:
+    """The planning cost of the observation rendered at each final position (N, 2), encoded from a
+    fresh state at the episode's block 0 (as a goal is), against ``z_goal``: (N,). ``seen``, if
+    given, is called with each batch of rendered observations (the landscape's latent parts)."""
+    out = []
+    for lo in range(0, len(finals), 64):
+        part = finals[lo : lo + 64]
+        keys = [(key, "encoded", lo + i) for i in range(len(part))]
+        obs = [env.observe_at(float(x), float(z)) for x, z in part]
+        if seen is not None:
+            seen(obs)
+        infos = [{"position": (float(x), float(z)), "block": 0} for x, z in part]
+        z = torch.stack(adapter.observation_items(keys, obs, infos))
+        for k in keys:
+            adapter.end_episode(k)
+        out.append(adapter.cost(z[None], z_goal[None]).double().cpu().numpy()[0])
+    return np.concatenate(out)
+
+
 def cost_landscape(adapter, env, job: dict, oracle, key: Any, z_goal, step: float) -> dict:
     """One job's landscape (module docstring); the environment must be reset at the job's start."""
-    from eval.diagnose.ranking import _encoded_costs
     from eval.geodesic import CELL_CENTRES
 
     xs = np.arange(-EXTENT, EXTENT + 1e-9, step)
@@ -41,7 +59,7 @@ def cost_landscape(adapter, env, job: dict, oracle, key: Any, z_goal, step: floa
     pts, dist = pts[free], dist[free]
     parts: dict[str, list] = {}
     goal = _goal_parts(adapter, job, env)
-    cost = _encoded_costs(adapter, env, key, pts, z_goal,
+    cost = encoded_costs(adapter, env, key, pts, z_goal,
                           seen=lambda obs: _part_costs(adapter, obs, goal, parts))  # fmt: skip
     start = np.array([float(job["start_x"]), float(job["start_z"])])
     near = np.linalg.norm(pts - start, axis=1) <= NEAR_RADIUS

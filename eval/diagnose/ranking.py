@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from eval.diagnose import landscape as L
 from eval.diagnose import metrics as M
 from eval.geodesic import GeodesicOracle, containing_cells
 
@@ -94,7 +95,7 @@ def ranking_study(
     a target the model cannot form holding ``reason``; plus ``starts`` and ``candidates``.
     ``encoded`` > 0 adds the ``encoded`` target over the first ``encoded`` candidates of each start:
     the planning cost of the observation actually seen at the candidate's final position
-    (:func:`_encoded_costs`), what a perfect predictor would give. ``landscape`` > 0 adds
+    (:func:`eval.diagnose.landscape.encoded_costs`), what a perfect predictor would give. ``landscape`` > 0 adds
     ``landscape``: the cost over a ``landscape_step`` grid of the room at the first ``landscape``
     start states (:mod:`eval.diagnose.landscape`)."""
     from eval.cem import seed_generator, solve
@@ -146,11 +147,9 @@ def ranking_study(
             dist.append(oracle.distances(np.full(len(final), fid), final))
             reached.append(ok)
             if n_enc and enc_reason is None:
-                enc_costs.append(_encoded_costs(adapter, env, key, final[:n_enc], z_goal))
+                enc_costs.append(L.encoded_costs(adapter, env, key, final[:n_enc], z_goal))
             if len(lands) < landscape and enc_reason is None:
-                from eval.diagnose.landscape import cost_landscape
-
-                lands.append(cost_landscape(adapter, env, job, oracle, key, z_goal, landscape_step))
+                lands.append(L.cost_landscape(adapter, env, job, oracle, key, z_goal, landscape_step))
     finally:
         env.close()
     out: dict[str, Any] = {}
@@ -162,46 +161,25 @@ def ranking_study(
     out["candidates"] = int(cfg.num_candidates)
     out["elites"] = int(cfg.num_elites)
     if n_enc:
-        if enc_costs:
-            k = max(2, round(cfg.num_elites * n_enc / cfg.num_candidates))  # the same elite fraction
-            sub = np.s_[:, :n_enc]
-            out["encoded"] = {
-                **M.ranking_metrics(np.stack(enc_costs), np.stack(dist)[sub], np.stack(reached)[sub], k),
-                "candidates": n_enc,
-                # the model's own cost on the same candidates, for a like-for-like comparison
-                "fused_spearman": M.ranking_metrics(
-                    np.stack(costs["fused"])[sub], np.stack(dist)[sub], np.stack(reached)[sub], k
-                )["spearman"],
-            }
-        else:
-            out["encoded"] = {k: M.Missing(enc_reason or "no start state") for k in M.RANKING_KEYS}
+        out["encoded"] = _encoded_target(cfg, n_enc, enc_costs, costs["fused"], dist, reached, enc_reason)
     if landscape:
-        from eval.diagnose.landscape import NEAR_RADIUS
-
-        if lands:
-            out["landscape"] = {"step": float(landscape_step), "near_radius": NEAR_RADIUS, "jobs": lands}
-        else:
-            out["landscape"] = {"jobs": M.Missing(enc_reason or "no start state")}
+        out["landscape"] = (
+            {"step": float(landscape_step), "near_radius": L.NEAR_RADIUS, "jobs": lands}
+            if lands
+            else {"jobs": M.Missing(enc_reason or "no start state")}
+        )
     return out
 
 
-def _encoded_costs(adapter, env, key, finals: np.ndarray, z_goal: torch.Tensor, seen=None) -> np.ndarray:
-    """The planning cost of the observation rendered at each final position (N, 2), encoded from a
-    fresh state at the episode's block 0 (as a goal is), against ``z_goal``: (N,). ``seen``, if
-    given, is called with each batch of rendered observations (the landscape's latent parts)."""
-    out = []
-    for lo in range(0, len(finals), 64):
-        part = finals[lo : lo + 64]
-        keys = [(key, "encoded", lo + i) for i in range(len(part))]
-        obs = [env.observe_at(float(x), float(z)) for x, z in part]
-        if seen is not None:
-            seen(obs)
-        infos = [{"position": (float(x), float(z)), "block": 0} for x, z in part]
-        z = torch.stack(adapter.observation_items(keys, obs, infos))
-        for k in keys:
-            adapter.end_episode(k)
-        out.append(adapter.cost(z[None], z_goal[None]).double().cpu().numpy()[0])
-    return np.concatenate(out)
+def _encoded_target(cfg, n: int, enc_costs, fused, dist, reached, reason) -> dict:
+    """``ranking.encoded``: the encoded finals' metrics over the first ``n`` candidates, with the
+    model's own Spearman on the same candidates (a like-for-like comparison)."""
+    if not enc_costs:
+        return {k: M.Missing(reason or "no start state") for k in M.RANKING_KEYS}
+    k = max(2, round(cfg.num_elites * n / cfg.num_candidates))  # the same elite fraction
+    d, r = np.stack(dist)[:, :n], np.stack(reached)[:, :n]
+    own = M.ranking_metrics(np.stack(fused)[:, :n], d, r, k)["spearman"]
+    return {**M.ranking_metrics(np.stack(enc_costs), d, r, k), "candidates": n, "fused_spearman": own}
 
 
 def _hidden_costs(wm, adapter, job, obs, z, cand, goal_prior_query) -> np.ndarray | str:

@@ -197,6 +197,19 @@ def _check_dataset(root: Path, ckpt: Path) -> str:
     return sha
 
 
+def _apply_overrides(wm, overrides: tuple[str, ...]) -> None:
+    """``--set``: goinav eval's planning-time keys onto the loaded model's config (DiagnoseError)."""
+    if not overrides:
+        return
+    from eval.eval_command import planning_overrides
+    from geomamba.config import apply_overrides
+
+    try:
+        wm.cfg = apply_overrides(wm.cfg, planning_overrides(list(overrides)))
+    except ValueError as exc:
+        raise DiagnoseError(str(exc) if str(exc).startswith("--set") else f"--set {exc}") from None
+
+
 def diagnose(checkpoint: Path, dataset: Path, cfg: DiagnoseConfig | None = None, env_factory=None,
              log=lambda msg: None) -> dict:  # fmt: skip
     """The diagnostics document (docs/diagnostics.md) of ``checkpoint`` on ``dataset``."""
@@ -221,14 +234,7 @@ def diagnose(checkpoint: Path, dataset: Path, cfg: DiagnoseConfig | None = None,
         raise DiagnoseError(str(exc)) from None
     except SafetensorError as exc:  # a file that is not a safetensors checkpoint at all
         raise DiagnoseError(f"cannot load {checkpoint}: not a checkpoint ({exc})") from None
-    if cfg.overrides:
-        from eval.eval_command import planning_overrides
-        from geomamba.config import apply_overrides
-
-        try:
-            wm.cfg = apply_overrides(wm.cfg, planning_overrides(list(cfg.overrides)))
-        except ValueError as exc:
-            raise DiagnoseError(f"--set {exc}" if not str(exc).startswith("--set") else str(exc)) from None
+    _apply_overrides(wm, cfg.overrides)
     dataset_sha = _check_dataset(dataset, ckpt)
     ds, source = _clip_source(dataset, wm, CLIP_LEN, cfg.cache_root)
     idx = C.balanced_indices(C.clip_conditions(ds), cfg.clips, cfg.seed)
