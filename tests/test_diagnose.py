@@ -223,20 +223,23 @@ def test_ranking_on_validation_layouts(runs, tmp_path):
     assert res.exit_code == 2 and "--ranking-jobs 'test': choose suite or val" in res.stderr
 
 
+def _val_doc(ds, paths, out, *extra) -> dict:
+    """diagnose the GeoMamba-WM run with 4 clips and 2 validation starts plus ``extra``; its JSON."""
+    res = _diagnose("--checkpoint", paths["geomamba"], "--dataset", ds, "--clips", 4, "--starts", 2,
+                    "--ranking-jobs", "val", *extra, "--out", out, "--cache-root", ds.parent / "features")  # fmt: skip
+    assert res.exit_code == 0, res.output
+    return json.loads((out / "diagnostics.json").read_text())
+
+
 def test_planning_overrides_are_applied_and_recorded(runs, tmp_path):
     """--set takes goinav eval's planning keys: applied to the loaded model (the goal latent of the
     ranking study), recorded under model.overrides; any other key is refused in one line, exit 2."""
     ds, paths = runs
     common = ["--checkpoint", paths["geomamba"], "--dataset", ds, "--clips", 4,
               "--cache-root", ds.parent / "features"]  # fmt: skip
-    res = _diagnose(*common, "--starts", 2, "--ranking-jobs", "val", "--set", "planning.goal_fusion=ema",
-                    "--out", tmp_path / "ema")  # fmt: skip
-    assert res.exit_code == 0, res.output
-    doc = json.loads((tmp_path / "ema" / "diagnostics.json").read_text())
+    doc = _val_doc(ds, paths, tmp_path / "ema", "--set", "planning.goal_fusion=ema")
     assert doc["model"]["overrides"] == ["planning.goal_fusion=ema"]
-    base = _diagnose(*common, "--starts", 2, "--ranking-jobs", "val", "--out", tmp_path / "online")
-    assert base.exit_code == 0, base.output
-    plain = json.loads((tmp_path / "online" / "diagnostics.json").read_text())
+    plain = _val_doc(ds, paths, tmp_path / "online")
     assert plain["model"]["overrides"] == []
     # the EMA fusion is another module: the goal latents, so the fused costs, are not the online ones
     assert doc["ranking"]["fused"] != plain["ranking"]["fused"]
@@ -264,12 +267,7 @@ def test_encoded_finals(runs, tmp_path):
     from goinav_data.tables import validation_jobs
 
     ds, paths = runs
-    res = _diagnose("--checkpoint", paths["geomamba"], "--dataset", ds, "--clips", 4, "--starts", 2,
-                    "--ranking-jobs", "val", "--encoded-finals", 6, "--out", tmp_path / "e",
-                    "--cache-root", ds.parent / "features")  # fmt: skip
-    assert res.exit_code == 0, res.output
-    doc = json.loads((tmp_path / "e" / "diagnostics.json").read_text())
-    enc = doc["ranking"]["encoded"]
+    enc = _val_doc(ds, paths, tmp_path / "e", "--encoded-finals", 6)["ranking"]["encoded"]
     assert enc["candidates"] == 6 and enc["starts"] == 2
     _nulls_have_reasons(enc)
 
@@ -296,12 +294,7 @@ def test_cost_landscape(runs, tmp_path):
     """--landscape N costs the free room on a grid at N start states: every point free and costed,
     Spearman of cost against the geodesic distance, a picture, a short markdown."""
     ds, paths = runs
-    res = _diagnose("--checkpoint", paths["geomamba"], "--dataset", ds, "--clips", 4, "--starts", 2,
-                    "--ranking-jobs", "val", "--landscape", 1, "--out", tmp_path / "l",
-                    "--cache-root", ds.parent / "features")  # fmt: skip
-    assert res.exit_code == 0, res.output
-    doc = json.loads((tmp_path / "l" / "diagnostics.json").read_text())
-    land = doc["ranking"]["landscape"]
+    land = _val_doc(ds, paths, tmp_path / "l", "--landscape", 1)["ranking"]["landscape"]
     assert land["step"] == 0.2 and len(land["jobs"]) == 1
     job = land["jobs"][0]
     n = job["points"]

@@ -44,38 +44,39 @@ def encoded_costs(adapter, env, key, finals: np.ndarray, z_goal: torch.Tensor, s
     return np.concatenate(out)
 
 
-def cost_landscape(adapter, env, job: dict, oracle, key: Any, z_goal, step: float) -> dict:
-    """One job's landscape (module docstring); the environment must be reset at the job's start."""
-    from eval.geodesic import CELL_CENTRES
+def cost_landscape(adapter, env, job: dict, oracle, key: Any, z_goal, goal_rgb, step: float) -> dict:
+    """One job's landscape (module docstring); the environment must be reset at the job's start,
+    ``goal_rgb`` its goal image (as the reset observation carries it)."""
+    from eval.geodesic import containing_cells
 
     xs = np.arange(-EXTENT, EXTENT + 1e-9, step)
     pts = np.array([(x, z) for z in xs for x in xs], dtype=np.float64)
     fid = oracle.add(job["physical_boxes"], (job["goal_x"], job["goal_z"]))
     occ = oracle.grid(oracle.grid_id(job["physical_boxes"]))
-    ii = np.abs(CELL_CENTRES[None, :] - pts[:, :1]).argmin(1)
-    jj = np.abs(CELL_CENTRES[None, :] - pts[:, 1:]).argmin(1)
     dist = oracle.distances(np.full(len(pts), fid), pts)
-    free = np.isfinite(dist) & ~occ[ii, jj]
+    free = np.isfinite(dist) & ~occ[containing_cells(pts)]
     pts, dist = pts[free], dist[free]
     parts: dict[str, list] = {}
-    goal = _goal_parts(adapter, job, env)
+    goal = _parts(goal_diagnostic_parts(adapter, job, goal_rgb))
     cost = encoded_costs(adapter, env, key, pts, z_goal,
                           seen=lambda obs: _part_costs(adapter, obs, goal, parts))  # fmt: skip
     start = np.array([float(job["start_x"]), float(job["start_z"])])
     near = np.linalg.norm(pts - start, axis=1) <= NEAR_RADIUS
-    by_part = {}
-    for name, chunks in parts.items():
-        c = np.concatenate(chunks)
-        by_part[name] = {"room_spearman": M.spearman(c, dist),
-                         "near_start_spearman": M.spearman(c[near], dist[near]) if near.sum() > 2 else None}  # fmt: skip
+
+    def near_rho(c: np.ndarray) -> float | None:
+        return M.spearman(c[near], dist[near]) if near.sum() > 2 else None
+
+    def ranked(c: np.ndarray) -> dict:
+        return {"room_spearman": M.spearman(c, dist), "near_start_spearman": near_rho(c)}
+
     return {
         "job_id": str(job["job_id"]),
         "condition": str(job.get("condition", job.get("group", ""))),
         "points": int(len(pts)),
         "room_spearman": M.spearman(cost, dist),
         "near_points": int(near.sum()),
-        "near_start_spearman": M.spearman(cost[near], dist[near]) if near.sum() > 2 else None,
-        "parts": by_part,
+        "near_start_spearman": near_rho(cost),
+        "parts": {name: ranked(np.concatenate(chunks)) for name, chunks in parts.items()},
         "start": start.tolist(),
         "goal": [float(job["goal_x"]), float(job["goal_z"])],
         "boxes": [{k: b[k] for k in ("kind", "cx", "cz", "size_x", "size_z")} for b in job["physical_boxes"]],
@@ -86,14 +87,23 @@ def cost_landscape(adapter, env, job: dict, oracle, key: Any, z_goal, step: floa
     }
 
 
-PARTS = ("z_o_tokens", "z_o_pooled", "z_g_pooled")
-"""Latent parts whose squared distance to the goal's is also ranked: the frozen visual tokens, their
-mean, and the mean raw geometry token (a function of position and map only); a part the model lacks
-is left out."""
+def goal_diagnostic_parts(adapter, job: dict, goal_rgb) -> dict | None:
+    """``diagnostic_parts`` of the goal: its image with the static-map query at the goal, fresh state
+    (A.2.6's z_goal inputs; the hidden ranking targets and the landscape's parts use it)."""
+    from eval.wm_adapter import goal_prior_query
+
+    rgb = torch.as_tensor(np.asarray(goal_rgb)[None], device=adapter.device)
+    prior = torch.as_tensor(goal_prior_query(job)[None], dtype=torch.float32, device=adapter.device)
+    with torch.no_grad():
+        return adapter.wm.diagnostic_parts(rgb, prior)
 
 
-def _parts(wm, rgb, prior) -> dict[str, torch.Tensor]:
-    got = wm.diagnostic_parts(rgb, prior) or {}
+def _parts(got: dict | None) -> dict[str, torch.Tensor]:
+    """The latent parts whose squared distance to the goal's is also ranked, from a
+    ``diagnostic_parts`` dict: ``z_o_tokens`` (the frozen visual tokens), ``z_o_pooled`` (their mean),
+    ``z_g_pooled`` (the mean raw geometry token, a function of position and map only); a part the
+    model lacks is left out."""
+    got = got or {}
     out = {}
     if got.get("z_o") is not None:
         out["z_o_tokens"] = got["z_o"].double()
@@ -103,21 +113,11 @@ def _parts(wm, rgb, prior) -> dict[str, torch.Tensor]:
     return out
 
 
-def _goal_parts(adapter, job: dict, env) -> dict[str, torch.Tensor]:
-    from eval.wm_adapter import goal_prior_query
-
-    obs = env.observe_at(float(job["goal_x"]), float(job["goal_z"]))
-    rgb = torch.as_tensor(np.asarray(obs["goal_rgb"])[None], device=adapter.device)
-    prior = torch.as_tensor(goal_prior_query(job)[None], dtype=torch.float32, device=adapter.device)
-    with torch.no_grad():
-        return _parts(adapter.wm, rgb, prior)
-
-
 def _part_costs(adapter, obs: list[dict], goal: dict, into: dict[str, list]) -> None:
     rgb = torch.as_tensor(np.stack([o["rgb"] for o in obs]), device=adapter.device)
     prior = torch.as_tensor(np.stack([o["prior"] for o in obs]), dtype=torch.float32, device=adapter.device)
     with torch.no_grad():
-        got = _parts(adapter.wm, rgb, prior)
+        got = _parts(adapter.wm.diagnostic_parts(rgb, prior))
     for name, z in got.items():
         into.setdefault(name, []).append((z - goal[name]).pow(2).flatten(1).sum(1).cpu().numpy())
 

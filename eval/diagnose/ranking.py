@@ -99,7 +99,7 @@ def ranking_study(
     ``landscape``: the cost over a ``landscape_step`` grid of the room at the first ``landscape``
     start states (:mod:`eval.diagnose.landscape`)."""
     from eval.cem import seed_generator, solve
-    from eval.wm_adapter import WorldModelPlanning, goal_prior_query
+    from eval.wm_adapter import WorldModelPlanning
 
     chosen = _starts(jobs, starts)
     if not chosen:
@@ -131,7 +131,7 @@ def ranking_study(
             cand = seen["candidates"][0]
             fused = seen["costs"][0].double().cpu().numpy()
             costs["fused"].append(fused)
-            hidden = _hidden_costs(wm, adapter, job, obs, z, cand, goal_prior_query)
+            hidden = _hidden_costs(wm, adapter, job, obs, z, cand)
             if isinstance(hidden, str):
                 hidden_reason = hidden
             else:
@@ -149,7 +149,9 @@ def ranking_study(
             if n_enc and enc_reason is None:
                 enc_costs.append(L.encoded_costs(adapter, env, key, final[:n_enc], z_goal))
             if len(lands) < landscape and enc_reason is None:
-                lands.append(L.cost_landscape(adapter, env, job, oracle, key, z_goal, landscape_step))
+                lands.append(
+                    L.cost_landscape(adapter, env, job, oracle, key, z_goal, obs["goal_rgb"], landscape_step)
+                )
     finally:
         env.close()
     out: dict[str, Any] = {}
@@ -182,15 +184,13 @@ def _encoded_target(cfg, n: int, enc_costs, fused, dist, reached, reason) -> dic
     return {**M.ranking_metrics(np.stack(enc_costs), d, r, k), "candidates": n, "fused_spearman": own}
 
 
-def _hidden_costs(wm, adapter, job, obs, z, cand, goal_prior_query) -> np.ndarray | str:
+def _hidden_costs(wm, adapter, job, obs, z, cand) -> np.ndarray | str:
     """C_Hidden = ||A(zhat_H) - H_goal||^2 per candidate (A.7), or why the model has none."""
     z_h = adapter.rollout(z[None], cand[None])[0]
     readout = wm.hidden_readout(z_h)
     if readout is None:
         return "the model has no auxiliary hidden-state head (A.7's hidden targets need one)"
-    goal_rgb = torch.as_tensor(np.asarray(obs["goal_rgb"])[None], device=adapter.device)
-    goal_prior = torch.as_tensor(goal_prior_query(job)[None], dtype=torch.float32, device=adapter.device)
-    parts = wm.diagnostic_parts(goal_rgb, goal_prior)
+    parts = L.goal_diagnostic_parts(adapter, job, obs["goal_rgb"])
     h_goal = None if parts is None or parts.get("h") is None else wm.hidden_summary(parts["h"])
     if h_goal is None:
         return "the model has no SSM hidden state at the goal"
