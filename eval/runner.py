@@ -281,7 +281,15 @@ def load_finished(out_dir: Path, run: Mapping, resume: bool) -> tuple[dict, dict
                     continue
                 before = previous.get(k, _ABSENT_MEANS.get(k))
                 if before != run.get(k):
-                    raise ValueError(f"cannot resume {out_dir}: {k} differs ({before!r} vs {run.get(k)!r})")
+                    hint = (
+                        "; to add seeds, play them into another --out under the same --name "
+                        "(goinav score merges the parts)"
+                        if k == "seeds"
+                        else ""
+                    )
+                    raise ValueError(
+                        f"cannot resume {out_dir}: {k} differs ({before!r} vs {run.get(k)!r}){hint}"
+                    )
     rows_by_key: dict[EpisodeKey, dict] = {}
     if resume:
         if ro_path.exists():

@@ -714,7 +714,8 @@ def group_score(per_rollout: pl.DataFrame, job_ids: Iterable[str]) -> GroupScore
     sr, sr_sd = mean_sd(per_seed["sr"].to_list())
     sp, sp_sd = mean_sd(per_seed["softspl"].to_list())
     # The crossing rate is over the deformable jobs only (crossed is null elsewhere), per seed like SR:
-    # every job has the same seeds, so the mean over seeds is also the pooled rate.
+    # every job of a suite group has the same seeds (validate_rollouts, merge_parts), so the mean over
+    # seeds is also the pooled rate.
     deformable = sel.filter(pl.col("crossed").is_not_null())
     crossing_jobs = deformable["job_id"].n_unique()
     crossing, crossing_sd, crossing_per_seed = None, None, ()
@@ -1060,41 +1061,33 @@ def _concat_rollouts(parts: Sequence[Rollouts]) -> Rollouts:
 
 def merge_parts(loaded: list[tuple], partial: bool) -> tuple[list[tuple], list[str]]:
     """Runs that share a name are parts of one run played in several folders (say, the aligned group
-    in one and the stratified inconsistent sample in another, ``goinav eval --name``): one row, their
-    rollouts together. Parts must agree on everything but their jobs (:data:`PART_KEYS` may differ)
-    and play disjoint jobs; the coverage rule (``--partial``) applies to the union."""
+    in one, the stratified inconsistent sample in another, and seeds 43 44 of both in two more,
+    ``goinav eval --name``): one row, their rollouts together. Parts must agree on everything but
+    their jobs and seeds (:data:`PART_KEYS` and ``seeds`` may differ), play disjoint (job, seed)
+    pairs, and together give every job of a suite group the same seeds (SR's mean and sd over seeds
+    need them); the coverage rule (``--partial``) applies to the union."""
     by_name: dict[str, list[tuple]] = {}
     for run in loaded:
         by_name.setdefault(run[1]["name"], []).append(run)
     merged, problems = [], []
     for name, parts in by_name.items():
-        (d0, m0, st0, _, _) = parts[0]
-        ident = {k: v for k, v in m0.items() if k not in PART_KEYS}
-        seen: dict[str, Path] = {}
-        bad = False
-        for d, m, st, ro, _ in parts:
-            other = {k: v for k, v in m.items() if k not in PART_KEYS}
-            if other != ident or st.sha256 != st0.sha256:
-                keys = sorted(k for k in set(ident) | set(other) if ident.get(k) != other.get(k))
-                problems.append(
-                    f"{d / 'run.json'}: run name {name!r} is also used by {d0 / 'run.json'}, and the two differ "
-                    f"in {', '.join(keys) or 'their suite'} (parts of one run differ only in their jobs)"
-                )
-                bad = True
-                continue
-            for j in dict.fromkeys(ro.job_id):
-                if j in seen and seen[j] != d:
-                    problems.append(
-                        f"{d / 'run.json'}: run name {name!r} is also used by {seen[j] / 'run.json'}, and both "
-                        f"play job {j} (parts of one run play disjoint jobs)"
-                    )
-                    bad = True
-                    break
-                seen[j] = d
-        if bad:
+        part_problems = _part_problems(name, parts)
+        if part_problems:
+            problems += part_problems
             continue
+        (d0, m0, st0, _, _) = parts[0]
         ro = parts[0][3] if len(parts) == 1 else _concat_rollouts([p[3] for p in parts])
-        missing = [j for j in st0.job_ids if j not in seen]
+        if len(parts) > 1:
+            m0 = {**m0, "seeds": sorted({int(s) for p in parts for s in p[1]["seeds"]})}
+            uneven = _uneven_seed_groups(st0, ro)
+            if uneven:
+                problems.append(
+                    f"run {name!r} ({', '.join(str(p[0]) for p in parts)}): jobs of one suite group have "
+                    f"different seeds across the parts: {_examples(uneven)}"
+                )
+                continue
+        played = set(ro.job_id)
+        missing = [j for j in st0.job_ids if j not in played]
         if missing and not partial and len(ro):
             where = (
                 str(d0 / "rollouts.parquet")
@@ -1106,8 +1099,52 @@ def merge_parts(loaded: list[tuple], partial: bool) -> tuple[list[tuple], list[s
                 f"(score with --partial to accept): {_examples(missing)}"
             )
             continue
-        merged.append((d0, m0, st0, ro, len(set(seen) & set(st0.job_ids))))
+        merged.append((d0, m0, st0, ro, len(played & set(st0.job_ids))))
     return merged, problems
+
+
+def _part_problems(name: str, parts: list[tuple]) -> list[str]:
+    """Why the folders named ``name`` cannot be parts of one run: a field other than the jobs and
+    seeds differs, or two parts play the same (job, seed)."""
+    (d0, m0, st0, _, _) = parts[0]
+    ident = {k: v for k, v in m0.items() if k not in PART_KEYS | {"seeds"}}
+    seen: dict[tuple[str, int], Path] = {}
+    problems = []
+    for d, m, st, ro, _ in parts:
+        other = {k: v for k, v in m.items() if k not in PART_KEYS | {"seeds"}}
+        if other != ident or st.sha256 != st0.sha256:
+            keys = sorted(k for k in set(ident) | set(other) if ident.get(k) != other.get(k))
+            problems.append(
+                f"{d / 'run.json'}: run name {name!r} is also used by {d0 / 'run.json'}, and the two differ "
+                f"in {', '.join(keys) or 'their suite'} (parts of one run differ only in their jobs and seeds)"
+            )
+            continue
+        for key in dict.fromkeys(zip(ro.job_id, (int(s) for s in ro.seed), strict=True)):
+            if key in seen and seen[key] != d:
+                problems.append(
+                    f"{d / 'run.json'}: run name {name!r} is also used by {seen[key] / 'run.json'}, and both "
+                    f"play job {key[0]} with seed {key[1]} (parts of one run play disjoint jobs or seeds)"
+                )
+                break
+            seen[key] = d
+    return problems
+
+
+def _uneven_seed_groups(suite: Suite, ro: Rollouts) -> list[str]:
+    """Suite groups (``aligned``, ``inconsistent``) whose played jobs do not all have one seed set,
+    each as 'group: {seeds}, {seeds}'."""
+    df = pl.DataFrame({"job_id": ro.job_id, "seed": ro.seed}, schema={"job_id": pl.String, "seed": pl.Int64})
+    sets = (
+        df.group_by("job_id")
+        .agg(pl.col("seed").sort().cast(pl.String).str.join(",").alias("seeds"))
+        .join(suite.jobs.select("job_id", "group"), on="job_id")
+    )
+    out = []
+    for group in sorted(set(sets["group"].to_list())):
+        distinct = sets.filter(pl.col("group") == group)["seeds"].unique().sort().to_list()
+        if len(distinct) > 1:
+            out.append(f"{group}: " + ", ".join("{" + s + "}" for s in distinct))
+    return out
 
 
 def score_directory(root: str | Path, suite: str | Path | None = None, partial: bool = False) -> ScoreReport:
@@ -1149,6 +1186,16 @@ def score_directory(root: str | Path, suite: str | Path | None = None, partial: 
                 ro,
             )
         )
+        groups = report.runs[-1].groups
+        by_seeds = {g: groups[g].seeds for g in ("aligned", "inconsistent") if groups[g].seeds}
+        if len(set(by_seeds.values())) > 1:  # parts with other seeds for one group (merge_parts)
+            report.notes.append(
+                f"{meta['name']}: "
+                + ", ".join(
+                    f"the {g} group is over seed{'s' * (len(s) > 1)} {' '.join(map(str, s))}"
+                    for g, s in by_seeds.items()
+                )
+            )
         mismatch = int((per["success"] != per["reported_success"]).sum())
         if mismatch:
             report.notes.append(

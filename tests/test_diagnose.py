@@ -307,3 +307,54 @@ def test_cost_landscape(runs, tmp_path):
     assert (tmp_path / "l" / "landscape.png").stat().st_size > 1000
     md = (tmp_path / "l" / "diagnostics.md").read_text()
     assert "| landscape.jobs.0.room_spearman |" in md and f"({n} values: diagnostics.json)" in md
+
+
+def test_near_start_geometry(runs, tmp_path):
+    """--near-start-geometry ranks the cells near every start by the geometry's part of the cost
+    alone; that part equals the planning cost of an observation with the goal's image and the
+    cell's local query (the adapter's own path), and DINO-WM, without geometry, says why it has none."""
+    import numpy as np
+
+    from eval.closed_loop import dataset_suite_path, run_scene_version
+    from eval.diagnose.landscape import goal_view_costs
+    from eval.eval_command import load_world_model
+    from eval.runner import scene_env_factory
+    from eval.wm_adapter import WorldModelPlanning
+    from goinav_data.tables import validation_jobs
+    from goinav_sim.prior import PriorQuery
+
+    ds, paths = runs
+    near = _val_doc(ds, paths, tmp_path / "n", "--near-start-geometry")["ranking"]["near_start_geometry"]
+    assert near["starts"] == 2 and len(near["jobs"]) == 2
+    assert all(
+        r["points"] > 10 and -1 <= r["fused"] <= 1 and -1 <= r["z_g_pooled"] <= 1 for r in near["jobs"]
+    )
+    assert 0 <= near["fused"]["below_zero"] <= 1 and near["fused"]["mean"] == np.mean(
+        [r["fused"] for r in near["jobs"]]
+    )
+
+    wm, _ = load_world_model(paths["geomamba"])
+    adapter = WorldModelPlanning(wm)
+    job = validation_jobs(ds)[0]
+    env = scene_env_factory(run_scene_version(None, ds, dataset_suite_path(ds)))()
+    try:
+        obs, info = env.reset(seed=42, options={"job": job})
+    finally:
+        env.close()
+    pts = np.array([[job["start_x"], job["start_z"]], [job["start_x"] + 0.4, job["start_z"]]])
+    raw, fused = goal_view_costs(adapter, job, obs["goal_rgb"], pts)
+    z_goal = adapter.goal_item(("g", 0), job, obs, info)
+    query = PriorQuery.from_boxes(job["map_boxes"])
+    for i, p in enumerate(pts):
+        z = adapter.observation_item(
+            ("p", i), {"rgb": obs["goal_rgb"], "prior": query.query(float(p[0]), float(p[1]))}, info
+        )
+        want = adapter.cost(z[None, None], z_goal[None]).double().numpy()[0, 0]
+        assert abs(fused[i] - want) <= 1e-6 * abs(want)
+    assert raw.shape == (2,) and raw[0] != raw[1]
+    dino = _diagnose("--checkpoint", paths["dino_wm"], "--dataset", ds, "--clips", 4, "--starts", 1, "--json",
+                     "--ranking-jobs", "val", "--near-start-geometry", "--out", tmp_path / "d",
+                     "--cache-root", ds.parent / "features")  # fmt: skip
+    assert dino.exit_code == 0, dino.output
+    doc = json.loads((tmp_path / "d" / "diagnostics.json").read_text())["ranking"]["near_start_geometry"]
+    assert doc["starts"] is None and doc["starts_reason"] == "the model has no geometry branch"

@@ -14,6 +14,7 @@ import errno
 import hashlib
 import json
 import os
+import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -725,6 +726,55 @@ def test_parts_of_one_run_score_as_that_run(tree):
     assert invoke(tree.results / "parts", "--partial").exit_code == 0
 
 
+def _split_by_seed(t: Tree, parts: dict[str, tuple[list[str], list[int]]], name: str = "model-x") -> None:
+    """run-a's rollouts cut into folders by (jobs, seeds), every part named ``name``."""
+    table = t.table()
+    jobs, seeds = table.column("job_id").to_pylist(), table.column("seed").to_pylist()
+    for folder, (keep, keep_seeds) in parts.items():
+        rows = table.take(
+            [i for i, (j, s) in enumerate(zip(jobs, seeds, strict=True)) if j in keep and s in keep_seeds]
+        )
+        make_run(t.results / "seeds" / folder, name, t.suite, rows, keep_seeds)
+
+
+def test_parts_that_play_other_seeds_score_as_one_run(tree):
+    """Seed 42 of every job in one folder, seeds 43 and 44 of the aligned jobs and of the rest in two
+    more (goinav eval --name, run later): one row, SR's mean and sd over the three seeds exactly as
+    from one folder; a part that leaves a group's job without a seed the others have is refused."""
+    from eval.score import contract_json, score_directory
+
+    ids = [j["job_id"] for j in _jobs()]
+    _split_by_seed(tree, {"s42": (ids, [42]), "s4344-a": (ids[:2], [43, 44]), "s4344-i": (ids[2:], [43, 44])})
+    make_run(tree.results / "seeds" / "whole", "whole", tree.suite, tree.table(), SEEDS)
+    doc = contract_json(score_directory(tree.results / "seeds"))["runs"]
+    assert doc["model-x"] == doc["whole"]
+    # seeds 43 and 44 of the aligned group only: the inconsistent group scores over seed 42 alone
+    shutil.rmtree(tree.results / "seeds" / "s4344-i")
+    shutil.rmtree(tree.results / "seeds" / "whole")
+    groups = contract_json(score_directory(tree.results / "seeds"))["runs"]["model-x"]["groups"]
+    assert groups["aligned"] == doc["whole"]["groups"]["aligned"]
+    assert groups["inconsistent"]["sr_std"] == 0.0
+    res = invoke(tree.results / "seeds")
+    assert res.exit_code == 0
+    assert (
+        "model-x: the aligned group is over seeds 42 43 44, the inconsistent group is over seed 42"
+        in res.stdout
+    )
+    # an uneven group (one inconsistent job with seed 43 too) is refused in one line
+    _split_by_seed(tree, {"s43-one": (ids[2:3], [43])})
+    res = invoke(tree.results / "seeds")
+    assert res.exit_code == 2
+    assert (
+        "jobs of one suite group have different seeds across the parts: inconsistent: {42}, {42,43}"
+        in res.stderr
+    )
+    # and two parts that play the same (job, seed) are refused
+    shutil.rmtree(tree.results / "seeds" / "s43-one")
+    _split_by_seed(tree, {"s42-again": (ids[:1], [42])})
+    res = invoke(tree.results / "seeds")
+    assert res.exit_code == 2 and f"play job {ids[0]} with seed 42" in res.stderr
+
+
 def test_parts_that_differ_in_more_than_their_jobs_are_refused(tree):
     ids = [j["job_id"] for j in _jobs()]
     _split_run(tree, {"aligned": ids[:2], "inconsistent": ids[2:]})
@@ -736,6 +786,24 @@ def test_parts_that_differ_in_more_than_their_jobs_are_refused(tree):
     assert res.stderr.strip().splitlines() == [
         f"goinav score: {meta_path}: run name 'model-x' is also used by "
         f"{tree.results / 'parts' / 'aligned' / 'run.json'}, and the two differ in model "
-        "(parts of one run differ only in their jobs)"
+        "(parts of one run differ only in their jobs and seeds)"
     ]
     assert leftovers(tree.results) == []
+
+
+def test_a_resume_with_other_seeds_says_how_to_add_them(tmp_path):
+    """Seeds are part of a run's identity: a resume with others is refused, and the message names
+    the way to add seeds (another --out under the same --name, merged by goinav score)."""
+    from test_closed_loop import JOBS, ToyEnv, zero_clock
+
+    from eval.closed_loop import evaluate
+    from eval.policies import ReferencePolicyFactory
+
+    def run(seeds, resume=False):
+        return evaluate(JOBS[:1], seeds, ReferencePolicyFactory("oracle"), tmp_path / "r", resume=resume,
+                        env_factory=ToyEnv, progress=False, clock=zero_clock)  # fmt: skip
+
+    run([42])
+    with pytest.raises(ValueError, match=r"seeds differs \(\[42\] vs \[42, 43\]\); to add seeds, play them into "
+                       r"another --out under the same --name \(goinav score merges the parts\)"):  # fmt: skip
+        run([42, 43], resume=True)

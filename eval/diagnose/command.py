@@ -47,6 +47,12 @@ def diagnose_command(
         min=0,
         help="Cost the room on a 0.2 m grid at the first N start states (landscape.png); 0 skips.",
     ),
+    near_start_geometry: bool = typer.Option(
+        False,
+        "--near-start-geometry",
+        help="At every start state, rank the cells within 1.2 m by the geometry's part of the cost alone "
+        "(the view held at the goal's); cheap.",
+    ),
     as_json: bool = typer.Option(
         False, "--json", help="Print diagnostics.json on stdout instead of the table."
     ),
@@ -76,6 +82,7 @@ def diagnose_command(
         ranking_jobs=ranking_jobs,
         encoded_finals=encoded_finals,
         landscape=landscape,
+        near_start_geometry=near_start_geometry,
         cache_root=None if cache_root is None else str(cache_root),
         overrides=tuple(sets or ()),
     )

@@ -87,6 +87,77 @@ def cost_landscape(adapter, env, job: dict, oracle, key: Any, z_goal, goal_rgb, 
     }
 
 
+def goal_view_costs(adapter, job: dict, goal_rgb, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """At each position (N, 2), with the view held at the goal's (the goal image's tokens) and only
+    the local query taken there: (the mean raw geometry token's squared distance to the goal's,
+    the planning cost of the latent the model forms from them, fresh state, against z_goal); None
+    for a model without a geometry branch or a vision encoder."""
+    from eval.wm_adapter import goal_prior_query
+    from geomamba.data import prior_inputs
+
+    wm = adapter.wm
+    if getattr(wm, "vision", None) is None:
+        return None
+    rgb = torch.as_tensor(np.asarray(goal_rgb)[None], device=adapter.device)
+    goal_prior = torch.as_tensor(goal_prior_query(job)[None], dtype=torch.float32, device=adapter.device)
+    with torch.no_grad():
+        tokens = wm.vision(rgb)
+        goal = wm.diagnostic_parts(tokens, goal_prior)
+        if goal is None or goal.get("z_g") is None:
+            return None
+        z_goal = wm.encode_goal(rgb, goal_prior=goal_prior)
+    raw, fused = [], []
+    for lo in range(0, len(pts), 64):
+        prior = torch.as_tensor(prior_inputs(job["map_boxes"], pts[lo : lo + 64]), device=adapter.device)
+        with torch.no_grad():
+            got = wm.diagnostic_parts(tokens.expand(len(prior), *tokens.shape[1:]), prior)
+        raw.append((got["z_g"].double().mean(1) - goal["z_g"].double().mean(1)).pow(2).sum(1).cpu().numpy())
+        fused.append(adapter.cost(got["z_f"][None], z_goal)[0].cpu().numpy())
+    return np.concatenate(raw), np.concatenate(fused)
+
+
+def near_start_geometry(adapter, job: dict, oracle, goal_rgb, step: float) -> dict | None:
+    """The geometry's share of the planning cost near one start (``ranking.near_start_geometry``),
+    None for a model without a geometry branch: at each free cell of a ``step`` grid within
+    :data:`NEAR_RADIUS` of the start, :func:`goal_view_costs`, and the Spearman of each against the
+    geodesic distance (``z_g_pooled``, ``fused``). No rendering: cheap for every start."""
+    from eval.geodesic import containing_cells
+
+    start = np.array([float(job["start_x"]), float(job["start_z"])])
+    offs = np.arange(-NEAR_RADIUS, NEAR_RADIUS + 1e-9, step)
+    pts = np.array([start + (x, z) for z in offs for x in offs if x * x + z * z <= NEAR_RADIUS**2 + 1e-9])
+    pts = pts[(np.abs(pts) <= EXTENT).all(axis=1)]
+    fid = oracle.add(job["physical_boxes"], (job["goal_x"], job["goal_z"]))
+    occ = oracle.grid(oracle.grid_id(job["physical_boxes"]))
+    dist = oracle.distances(np.full(len(pts), fid), pts)
+    free = np.isfinite(dist) & ~occ[containing_cells(pts)]
+    pts, dist = pts[free], dist[free]
+    got = goal_view_costs(adapter, job, goal_rgb, pts)
+    if got is None:
+        return None
+    ok = len(pts) > 2
+    return {
+        "job_id": str(job["job_id"]),
+        "points": int(len(pts)),
+        "z_g_pooled": M.spearman(got[0], dist) if ok else None,
+        "fused": M.spearman(got[1], dist) if ok else None,
+    }
+
+
+def near_start_summary(rows: list[dict]) -> dict:
+    """Mean, median, standard error and share below zero of each Spearman over the starts."""
+    out: dict = {"starts": len(rows), "jobs": rows}
+    for part in ("z_g_pooled", "fused"):
+        v = np.array([r[part] for r in rows if r[part] is not None], dtype=np.float64)
+        out[part] = {
+            "mean": float(v.mean()) if v.size else None,
+            "median": float(np.median(v)) if v.size else None,
+            "se": float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else None,
+            "below_zero": float((v < 0).mean()) if v.size else None,
+        }
+    return out
+
+
 def goal_diagnostic_parts(adapter, job: dict, goal_rgb) -> dict | None:
     """``diagnostic_parts`` of the goal: its image with the static-map query at the goal, fresh state
     (A.2.6's z_goal inputs; the hidden ranking targets and the landscape's parts use it)."""

@@ -90,6 +90,7 @@ def ranking_study(
     encoded: int = 0,
     landscape: int = 0,
     landscape_step: float = 0.2,
+    near_start: bool = False,
 ) -> dict:
     """Table 24 for ``starts`` start states of ``jobs`` (module docstring): ``{target: metrics}``,
     a target the model cannot form holding ``reason``; plus ``starts`` and ``candidates``.
@@ -97,7 +98,8 @@ def ranking_study(
     the planning cost of the observation actually seen at the candidate's final position
     (:func:`eval.diagnose.landscape.encoded_costs`), what a perfect predictor would give. ``landscape`` > 0 adds
     ``landscape``: the cost over a ``landscape_step`` grid of the room at the first ``landscape``
-    start states (:mod:`eval.diagnose.landscape`)."""
+    start states (:mod:`eval.diagnose.landscape`). ``near_start`` adds ``near_start_geometry``: the
+    geometry's share of the cost near every start (:func:`eval.diagnose.landscape.near_start_geometry`)."""
     from eval.cem import seed_generator, solve
     from eval.wm_adapter import WorldModelPlanning
 
@@ -109,14 +111,8 @@ def ranking_study(
     oracle = GeodesicOracle()
     costs: dict[str, list] = {t: [] for t in TARGETS}
     dist, reached = [], []
-    n_enc = min(int(encoded), int(cfg.num_candidates))
-    enc_costs: list[np.ndarray] = []
-    lands: list[dict] = []
-    enc_reason = (
-        "the adapter builds this model's geometry from drifted odometry, not from the scene's query"
-        if adapter.builds_geometry
-        else None
-    )
+    extras = _Extras(adapter, oracle, min(int(encoded), int(cfg.num_candidates)), landscape, landscape_step,
+                     near_start)  # fmt: skip
     env = env_factory()
     hidden_reason = None
     try:
@@ -146,12 +142,7 @@ def ranking_study(
             )  # fmt: skip
             dist.append(oracle.distances(np.full(len(final), fid), final))
             reached.append(ok)
-            if n_enc and enc_reason is None:
-                enc_costs.append(L.encoded_costs(adapter, env, key, final[:n_enc], z_goal))
-            if len(lands) < landscape and enc_reason is None:
-                lands.append(
-                    L.cost_landscape(adapter, env, job, oracle, key, z_goal, obs["goal_rgb"], landscape_step)
-                )
+            extras.add(env, job, key, obs, z_goal, final)
     finally:
         env.close()
     out: dict[str, Any] = {}
@@ -162,15 +153,63 @@ def ranking_study(
             out[t] = {k: M.Missing(hidden_reason or "no hidden target") for k in M.RANKING_KEYS}
     out["candidates"] = int(cfg.num_candidates)
     out["elites"] = int(cfg.num_elites)
-    if n_enc:
-        out["encoded"] = _encoded_target(cfg, n_enc, enc_costs, costs["fused"], dist, reached, enc_reason)
-    if landscape:
-        out["landscape"] = (
-            {"step": float(landscape_step), "near_radius": L.NEAR_RADIUS, "jobs": lands}
-            if lands
-            else {"jobs": M.Missing(enc_reason or "no start state")}
+    return {**out, **extras.results(cfg, costs["fused"], dist, reached)}
+
+
+class _Extras:
+    """The optional studies at each start (``encoded``, ``near_start_geometry``, ``landscape``):
+    :meth:`add` per start, :meth:`results` the keys they add to ``ranking``."""
+
+    def __init__(self, adapter, oracle, n_enc: int, landscape: int, step: float, near_start: bool) -> None:
+        self.adapter, self.oracle, self.n_enc, self.landscape, self.step = (
+            adapter,
+            oracle,
+            n_enc,
+            landscape,
+            step,
         )
-    return out
+        self.near_start = near_start
+        self.enc_costs: list[np.ndarray] = []
+        self.lands: list[dict] = []
+        self.near: list[dict] = []
+        self.near_reason: str | None = None
+        self.reason = (  # every study renders or queries the scene at the true position
+            "the adapter builds this model's geometry from drifted odometry, not from the scene's query"
+            if adapter.builds_geometry
+            else None
+        )
+
+    def add(self, env, job: dict, key, obs: dict, z_goal, final: np.ndarray) -> None:
+        if self.reason is not None:
+            return
+        if self.n_enc:
+            self.enc_costs.append(L.encoded_costs(self.adapter, env, key, final[: self.n_enc], z_goal))
+        if self.near_start and self.near_reason is None:
+            row = L.near_start_geometry(self.adapter, job, self.oracle, obs["goal_rgb"], self.step)
+            self.near_reason = "the model has no geometry branch" if row is None else None
+            self.near += [row] if row is not None else []
+        if len(self.lands) < self.landscape:
+            self.lands.append(L.cost_landscape(self.adapter, env, job, self.oracle, key, z_goal, obs["goal_rgb"],
+                                               self.step))  # fmt: skip
+
+    def results(self, cfg, fused: list, dist: list, reached: list) -> dict:
+        out: dict[str, Any] = {}
+        if self.n_enc:
+            out["encoded"] = _encoded_target(
+                cfg, self.n_enc, self.enc_costs, fused, dist, reached, self.reason
+            )
+        if self.near_start:
+            why = self.reason or self.near_reason or "no start state"
+            out["near_start_geometry"] = (
+                L.near_start_summary(self.near) if self.near else {"starts": M.Missing(why)}
+            )
+        if self.landscape:
+            out["landscape"] = (
+                {"step": float(self.step), "near_radius": L.NEAR_RADIUS, "jobs": self.lands}
+                if self.lands
+                else {"jobs": M.Missing(self.reason or "no start state")}
+            )
+        return out
 
 
 def _encoded_target(cfg, n: int, enc_costs, fused, dist, reached, reason) -> dict:

@@ -87,11 +87,11 @@ def _md_rows(d: dict, prefix: str = "") -> list[str]:
         name = f"{prefix}{k}"
         if isinstance(v, dict):
             rows += _md_rows(v, name + ".")
+        elif isinstance(v, list) and len(v) > 8:  # per-start rows, grids: only in the JSON
+            rows.append(f"| {name} | ({len(v)} values: diagnostics.json) |")
         elif isinstance(v, list) and v and isinstance(v[0], dict):
             for i, item in enumerate(v):
                 rows += _md_rows(item, f"{name}.{i}.")
-        elif isinstance(v, list) and len(v) > 8:
-            rows.append(f"| {name} | ({len(v)} values: diagnostics.json) |")
         elif v is None:
             rows.append(f"| {name} | null ({d.get(k + '_reason', '')}) |")
         else:

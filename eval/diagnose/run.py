@@ -49,6 +49,9 @@ class DiagnoseConfig:
     geodesic distance to the goal; 0 skips it (about 1,300 renders and encodes per job at 0.2 m)."""
     landscape_step: float = 0.2
     """Grid spacing of the landscape, metres."""
+    near_start_geometry: bool = False
+    """Also measure, at every start state, the geometry's share of the planning cost within 1.2 m
+    of the start (``ranking.near_start_geometry``; cheap, no rendering)."""
     planner_preset: str = "paper"
     """CEM preset whose first iteration is ranked (A.7 scores A.2.6's 256 candidates, 25 elites)."""
     batch_size: int = 64
@@ -331,5 +334,6 @@ def _ranking(wm, dataset: Path, cfg: DiagnoseConfig, env_factory, log) -> dict:
         f"ranking the first CEM iteration at {min(cfg.starts, len(jobs))} start states ({cfg.ranking_jobs} jobs)"
     )
     study = ranking_study(wm, jobs, env_factory, cem, cfg.starts, encoded=cfg.encoded_finals,
-                          landscape=cfg.landscape, landscape_step=cfg.landscape_step)  # fmt: skip
+                          landscape=cfg.landscape, landscape_step=cfg.landscape_step,
+                          near_start=cfg.near_start_geometry)  # fmt: skip
     return {**study, "jobs": cfg.ranking_jobs}
