@@ -1,7 +1,7 @@
 """Closed-loop evaluation: every (job, seed) of a suite played in ``goinav_sim`` by a policy
 (paper 3.6, 4, A.1.6, A.1.7, A.2.7), written as ``OUT/run.json`` and ``OUT/rollouts.parquet``.
 
-- :func:`load_suite`: the jobs of a ``suite.parquet`` (a group, a stratified sample, a limit);
+- :func:`load_suite`: the jobs of a ``suite.parquet`` (a group, a stratified sample, a limit, a shard);
 - :func:`evaluate`: any policy (:mod:`eval.policies`) through the runner (:mod:`eval.runner`), the
   rows in :mod:`eval.rollouts`' columns; run.json records what was played and by what (policy,
   model, checkpoint, ``planner`` settings and ``planner_name``), the costs and a summary;
@@ -39,11 +39,16 @@ SUITES = ("aligned", "inconsistent", "all")
 
 
 def load_suite(
-    path: str | Path, suite: str = "all", limit: int | None = None, per_condition: int | None = None
+    path: str | Path,
+    suite: str = "all",
+    limit: int | None = None,
+    per_condition: int | None = None,
+    shard: tuple[int, int] | None = None,
 ) -> list[dict]:
     """Jobs of ``suite.parquet`` (docs/contracts.md, section "The job") in file order: the ``aligned`` or
     ``inconsistent`` group or ``all``; with ``per_condition`` only the first that many jobs of each
-    condition (a stratified sample that keeps every condition); then the first ``limit`` of them."""
+    condition (a stratified sample that keeps every condition); then the first ``limit`` of them;
+    then, with ``shard`` = (k, n), every n-th of those from the k-th on (:func:`take_shard`)."""
     import pyarrow.parquet as pq
 
     if suite not in SUITES:
@@ -73,7 +78,25 @@ def load_suite(
                 taken[c] = taken.get(c, 0) + 1
                 picked.append(r)
         rows = picked
-    return rows[:limit] if limit is not None else rows
+    return take_shard(rows[:limit] if limit is not None else rows, shard)
+
+
+def check_shard(shard: Sequence[int] | None) -> tuple[int, int] | None:
+    """``shard`` as a (k, n) pair with 1 <= k <= n, or None; a ValueError names a bad one."""
+    if shard is None:
+        return None
+    k, n = (int(v) for v in shard)
+    if not 1 <= k <= n:
+        raise ValueError(f"shard {k}/{n}: expected K/N with 1 <= K <= N")
+    return k, n
+
+
+def take_shard(rows: list, shard: Sequence[int] | None) -> list:
+    """Shard k of n of a job selection: the jobs at positions k-1, k-1+n, k-1+2n, ... Dealt round
+    the selection, so each shard holds a mix of its conditions and costs about 1/n of the time; the n
+    shards are disjoint and together are the selection (docs/evaluation.md, "Sharding a run")."""
+    pair = check_shard(shard)
+    return rows if pair is None else rows[pair[0] - 1 :: pair[1]]
 
 
 def dataset_suite_path(dataset: str | Path) -> Path:
@@ -126,14 +149,19 @@ def _sr_text(successes: int, n: int) -> str:
 
 
 def _select_jobs(
-    jobs: Sequence[Mapping] | str | Path, suite: str, limit: int | None, per_condition: int | None
+    jobs: Sequence[Mapping] | str | Path,
+    suite: str,
+    limit: int | None,
+    per_condition: int | None,
+    shard: tuple[int, int] | None = None,
 ) -> tuple[list[dict], Path | None]:
     """(the jobs to play, the suite file they come from when ``jobs`` names one)."""
     if isinstance(jobs, str | Path):
-        return load_suite(Path(jobs), suite, limit, per_condition), Path(jobs)
+        return load_suite(Path(jobs), suite, limit, per_condition, shard), Path(jobs)
     if per_condition is not None:
         raise ValueError("per_condition needs the suite.parquet path as jobs")
-    return ([dict(j) for j in jobs][:limit] if limit is not None else [dict(j) for j in jobs]), None
+    rows = [dict(j) for j in jobs]
+    return take_shard(rows[:limit] if limit is not None else rows, shard), None
 
 
 def _run_header(
@@ -271,6 +299,7 @@ def evaluate(
     suite: str = "all",
     limit: int | None = None,
     per_condition: int | None = None,
+    shard: tuple[int, int] | None = None,
     resume: bool = False,
     record: bool = False,
     workers: int = 1,
@@ -288,7 +317,7 @@ def evaluate(
 
     ``jobs``: job dicts, or the path of a ``suite.parquet`` (then ``suite`` picks the group). Pass
     the policy either as ``policy_factory`` (needed for ``workers`` > 1; must be picklable then) or
-    as ``policy``. ``limit``, ``per_condition``: see :func:`load_suite`. ``meta``: free fields for run.json
+    as ``policy``. ``limit``, ``per_condition``, ``shard``: see :func:`load_suite`. ``meta``: free fields for run.json
     (model, checkpoint, ...). ``params_loaded`` and ``model_evals_per_action`` go into ``costs``
     (a planner policy fills them itself). ``clock`` is injectable so tests get exact timings.
     ``scene_version``: the room the episodes are rendered in (default: the dataset's, see
@@ -298,7 +327,8 @@ def evaluate(
     from eval.runner import scene_env_factory
 
     out_dir = Path(out_dir)
-    jobs, from_file = _select_jobs(jobs, suite, limit, per_condition)
+    shard = check_shard(shard)
+    jobs, from_file = _select_jobs(jobs, suite, limit, per_condition, shard)
     suite_path = from_file if from_file is not None else suite_path
     if suite_path is None and dataset is not None:
         suite_path = dataset_suite_path(dataset)
@@ -311,6 +341,8 @@ def evaluate(
         raise ValueError("workers > 1 needs a picklable policy_factory")
     pol = policy if policy is not None else policy_factory()
     selection = {"suite_group": suite, "limit": limit, "per_condition": per_condition, "seeds": seeds}
+    if shard is not None:  # absent when unsharded: run.json of unsharded runs keeps its bytes
+        selection["shard"] = list(shard)
     runtime = runtime_info(batch_envs=int(batch_envs), workers=int(workers), device=device)
     run = _run_header(out_dir, name, suite_path, dataset, selection, pol, meta, runtime)
     if env_factory is None:

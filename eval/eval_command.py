@@ -146,6 +146,21 @@ def _seeds(first: list[int] | None, extra: list[str]) -> list[int]:
     return seeds
 
 
+def _shard(text: str | None) -> tuple[int, int] | None:
+    """``--shard K/N`` as (K, N); a bad value fails in one line."""
+    if text is None:
+        return None
+    from eval.closed_loop import check_shard
+
+    k, sep, n = text.partition("/")
+    try:
+        if sep:
+            return check_shard((int(k), int(n)))
+    except ValueError:
+        pass
+    fail(f"--shard {text!r}: expected K/N with 1 <= K <= N, e.g. --shard 1/2")
+
+
 def _device(name: str) -> str:
     import torch
 
@@ -188,6 +203,13 @@ def eval_command(
         "--per-condition",
         min=1,
         help="Only the first N jobs of each condition: a stratified sample that keeps every condition.",
+    ),
+    shard: str | None = typer.Option(
+        None,
+        "--shard",
+        help="Play only shard K of N of the selected jobs, e.g. 1/2 and 2/2 on two machines under one "
+        "--name: goinav score merges the parts (every N-th job from the K-th; docs/evaluation.md).",
+        show_default=False,
     ),
     seeds: list[int] | None = typer.Option(
         None, "--seeds", help="Evaluation seeds, e.g. --seeds 42 43 44 (the default, A.1.6)."
@@ -271,7 +293,8 @@ def eval_command(
     if workers > 1 and checkpoint is not None:
         fail("--workers > 1 is for reference policies; plan many jobs at once with --batch-envs")
     common = dict(
-        dataset=dataset, suite=suite, limit=limit, per_condition=per_condition, resume=resume, record=record, batch_envs=batch_envs,
+        dataset=dataset, suite=suite, limit=limit, per_condition=per_condition, shard=_shard(shard), resume=resume,
+        record=record, batch_envs=batch_envs,
         name=name, progress=progress,
     )  # fmt: skip
     if threads:

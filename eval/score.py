@@ -1036,6 +1036,7 @@ PART_KEYS = frozenset(
         "suite_group",
         "limit",
         "per_condition",
+        "shard",
         "suite",
         "suite_from_run",
         "dataset",

@@ -376,6 +376,53 @@ def test_run_json_finds_its_suite_from_any_folder(tmp_path, monkeypatch):
     assert len(score_directory(Path("results")).runs) == 1
 
 
+def test_shards_are_disjoint_and_score_as_the_whole_run(tmp_path):
+    """--shard K/N: every N-th job of the selection from the K-th; the shards are disjoint, together
+    they are the selection, and under one --name goinav score merges them into the unsharded row."""
+    import polars as pl
+
+    from eval.closed_loop import check_shard, load_suite, take_shard
+    from eval.score import contract_json, score_directory
+    from goinav_data.suite import SUITE_SCHEMA, job_row, write_parquet_atomic
+    from goinav_sim.jobs import job_condition
+
+    assert take_shard(list("abcde"), (1, 2)) == ["a", "c", "e"]
+    assert take_shard(list("abcde"), (2, 2)) == ["b", "d"]
+    assert take_shard(list("abcde"), (3, 3)) == ["c"] and take_shard(list("ab"), None) == ["a", "b"]
+    for bad in ((0, 2), (3, 2), (1, 0)):
+        with pytest.raises(ValueError, match="1 <= K <= N"):
+            check_shard(bad)
+    rows = [job_row(j, job_condition(j), j["job_id"], C.MAX_BLOCKS, C.SUCCESS_RADIUS) for j in JOBS]
+    suite = tmp_path / "data" / "suite.parquet"
+    suite.parent.mkdir()
+    write_parquet_atomic(pl.DataFrame(rows, schema=SUITE_SCHEMA, orient="row"), suite)
+    ids = [r["job_id"] for r in load_suite(suite)]
+    assert [r["job_id"] for r in load_suite(suite, shard=(1, 2))] == ids[0::2]
+    assert [r["job_id"] for r in load_suite(suite, "aligned", limit=2, shard=(2, 2))] == ids[1:2]
+
+    def play(folder, name, shard=None):
+        return evaluate(suite, [42, 43], ReferencePolicyFactory("oracle"), tmp_path / "results" / folder,
+                        name=name, shard=shard, env_factory=ToyEnv, progress=False, clock=zero_clock)  # fmt: skip
+
+    one, two = play("s1", "sharded", (1, 2)), play("s2", "sharded", (2, 2))
+    assert (one.ran, two.ran) == (4, 2)
+    assert json.loads((tmp_path / "results" / "s1" / "run.json").read_text())["shard"] == [1, 2]
+    whole = play("whole", "whole")
+    assert "shard" not in json.loads((tmp_path / "results" / "whole" / "run.json").read_text())
+    doc = contract_json(score_directory(tmp_path / "results"))["runs"]
+    assert doc["sharded"] == doc["whole"]
+    # a resume that drops --shard widens the shard into the whole selection
+    wide = evaluate(suite, [42, 43], ReferencePolicyFactory("oracle"), tmp_path / "results" / "s2", name="sharded",
+                    resume=True, env_factory=ToyEnv, progress=False, clock=zero_clock)  # fmt: skip
+    assert (wide.skipped, wide.ran) == (2, 4)
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in ("policy_ms", "sim_ms")} for r in rows]  # noqa: E731
+    assert strip(wide.rows) == strip(whole.rows)
+    # and one that moves to the other shard would drop finished rollouts: refused
+    with pytest.raises(ValueError, match="outside the selection"):
+        evaluate(suite, [42, 43], ReferencePolicyFactory("oracle"), tmp_path / "results" / "s1", name="sharded",
+                 shard=(2, 2), resume=True, env_factory=ToyEnv, progress=False)  # fmt: skip
+
+
 # ------------------------------------------------------------------------------------------ the CLI
 
 
@@ -410,6 +457,10 @@ def test_eval_command_user_errors_exit_2(tmp_path):
         app, ["eval", "--dataset", str(tmp_path), "--out", str(tmp_path / "o"), "--policy", "greedy"]
     )
     assert r.exit_code == 2 and "unknown --policy" in r.output
+    for bad in ("3/2", "0/1", "x", "1/"):
+        r = runner.invoke(app, ["eval", "--dataset", str(tmp_path), "--out", str(tmp_path / "o"), "--policy",
+                                "oracle", "--shard", bad])  # fmt: skip
+        assert r.exit_code == 2 and f"--shard '{bad}': expected K/N with 1 <= K <= N" in r.output, r.output
     r = runner.invoke(app, ["eval", "--dataset", str(tmp_path), "--out", str(tmp_path / "o"), "--policy", "oracle",
                             "--seeds", "42", "x"])  # fmt: skip
     assert r.exit_code == 2 and "--seeds takes integers" in r.output
