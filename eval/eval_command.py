@@ -207,8 +207,8 @@ def eval_command(
     shard: str | None = typer.Option(
         None,
         "--shard",
-        help="Play only shard K of N of the selected jobs, e.g. 1/2 and 2/2 on two machines under one "
-        "--name: goinav score merges the parts (every N-th job from the K-th; docs/evaluation.md).",
+        help="Play only shard K of N of the selected jobs (every N-th job from the K-th), e.g. 1/2 and "
+        "2/2 on two machines under one --name: goinav score merges the parts.",
         show_default=False,
     ),
     seeds: list[int] | None = typer.Option(

@@ -144,6 +144,20 @@ def test_tiny_dataset_is_valid_and_matches_the_simulator(tiny_dataset):
     manifest = json.loads((root / "dataset.json").read_text())
     assert manifest["counts"]["unique_transitions"] == int(ep["n_steps"].sum())
     assert "dataset_sha256" in (root / "README.md").read_text()
+    # what else the bytes depend on (docs/contracts.md, "Dataset root"): the writer libraries' versions
+    # as installed, and the renderer SAPIEN reports (the tiny dataset was rendered, so there is one)
+    from importlib.metadata import version
+
+    import pyarrow.parquet as pq
+
+    from goinav_data.manifest import WRITER_LIBRARIES
+
+    gen = manifest["generator"]
+    assert sorted(gen["libraries"]) == sorted(WRITER_LIBRARIES)
+    assert gen["libraries"]["polars"] == version("polars") == pl.__version__
+    assert f"version {pl.__version__}" in pq.ParquetFile(root / "suite.parquet").metadata.created_by
+    assert isinstance(gen["renderer"], str) and gen["renderer"]
+    assert f"polars {pl.__version__}" in (root / "README.md").read_text()
 
 
 def test_interrupted_then_resumed_gives_the_same_bytes(tiny_dataset, tmp_path):

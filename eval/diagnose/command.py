@@ -64,8 +64,7 @@ def diagnose_command(
     sets: list[str] | None = typer.Option(
         None,
         "--set",
-        help="Planning-time override KEY=VALUE (repeatable), the keys of `goinav eval --set`, "
-        "e.g. planning.goal_fusion=ema.",
+        help="Planning-time override KEY=VALUE (repeatable); `goinav eval --set help` lists the keys.",
     ),
 ) -> None:
     """The paper's latent diagnostics of a checkpoint: representation statistics, linear probes, geometry perturbation, CKA, CEM ranking quality, SSM history, warnings (A.2.9, A.7, A.8)."""
