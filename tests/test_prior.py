@@ -316,3 +316,21 @@ def test_query_speed_report(curtain_query):
         f"candidates median {np.median(sizes):.0f} (min {min(sizes)}, max {max(sizes)}); "
         f"{np.median(best) * 1e3:.2f} ms per query median, {np.percentile(best, 95) * 1e3:.2f} ms p95"
     )
+
+
+def test_start_and_goal_maps_are_open_floor_and_the_barrier_enters_on_the_way():
+    """A.1 samples the start and the goal 1.05-1.15 m from the barrier on opposite sides, and A.2.2
+    queries 1 m around the agent: on canonical layouts both local maps are all walkable floor, and
+    0.3 m from the start towards the goal the barrier is in the map. Why the terminal objective's
+    geometry term carries no direction near the start (docs/evaluation.md, "What the terminal
+    objective rewards on goinav-v2")."""
+    from goinav_sim.jobs import make_job
+
+    for layout in range(12):
+        job = make_job(layout, "aligned-canonical")
+        q = PriorQuery.from_boxes(job["map_boxes"])
+        s, g = np.array([job["start_x"], job["start_z"]]), np.array([job["goal_x"], job["goal_z"]])
+        on_way = s + 0.3 * (g - s) / np.linalg.norm(g - s)
+        start, goal, way = q.query_many(np.stack([s, g, on_way]))
+        assert (start[:, 3] == 1).all() and (goal[:, 3] == 1).all(), layout
+        assert (way[:, 3] == 0).mean() > 0.1, layout
