@@ -31,7 +31,7 @@ import pyarrow.parquet as pq
 
 from eval.crossing import rollout_crosses
 from eval.geodesic import ROOM_HALF, GeodesicOracle
-from eval.rollouts import SCORED_COLUMNS, format_problem
+from eval.rollouts import SCORED_COLUMNS, SIDE_CAR, format_problem
 
 # The condition vocabulary is the simulator's registry, read at call time; importing it loads numpy
 # only (no SAPIEN, torch or open3d: tests/test_score.py checks in a fresh process).
@@ -826,7 +826,15 @@ def _run_file_problems(run_dir: Path, root: Path, base: Path) -> list[str]:
         elif p.exists() and not _real(p).is_relative_to(base):
             problems.append(f"{p}: resolves to {_real(p)}, outside {root}: scored files must lie inside it")
         elif leaf == "rollouts.parquet" and not p.is_file():
-            problems.append(f"{p}: missing rollouts file for run {run_dir / 'run.json'}")
+            unfinished = (run_dir / SIDE_CAR).is_file()  # goinav eval writes the Parquet file at the end
+            problems.append(
+                f"{p}: missing rollouts file for run {run_dir / 'run.json'}"
+                + (
+                    "; the run is unfinished (rollouts.partial.jsonl): finish it with goinav eval --resume"
+                    if unfinished
+                    else ""
+                )
+            )
     return problems
 
 

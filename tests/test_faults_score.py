@@ -262,6 +262,16 @@ def _(t):
     return f"{t.run() / 'rollouts.parquet'}: missing rollouts file"
 
 
+@fault("run unfinished")
+def _(t):
+    (t.run() / "rollouts.parquet").unlink()
+    (t.run() / "rollouts.partial.jsonl").write_text("")
+    return (
+        f"{t.run() / 'rollouts.parquet'}: missing rollouts file for run {t.run() / 'run.json'}; the run is "
+        "unfinished (rollouts.partial.jsonl): finish it with goinav eval --resume"
+    )
+
+
 @fault("run.json missing")
 def _(t):
     (t.run() / "run.json").unlink()
