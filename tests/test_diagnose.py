@@ -4,6 +4,7 @@ metric a number or null with a reason) and the one-line errors."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 from dataclasses import asdict
 from pathlib import Path
@@ -254,37 +255,46 @@ def test_planning_overrides_are_applied_and_recorded(runs, tmp_path):
         assert err.startswith("goinav diagnose: ") and says in err and err.count("\n") == 1
 
 
+@contextlib.contextmanager
+def _at_first_val_start(ds, checkpoint):
+    """(adapter, job, env, obs, info) of a checkpoint at the first validation job's start, seed 42;
+    the environment closes when the block ends."""
+    from eval.closed_loop import dataset_suite_path, run_scene_version
+    from eval.eval_command import load_world_model
+    from eval.runner import scene_env_factory
+    from eval.wm_adapter import WorldModelPlanning
+    from goinav_data.tables import validation_jobs
+
+    wm, _ = load_world_model(checkpoint)
+    adapter = WorldModelPlanning(wm)
+    job = validation_jobs(ds)[0]
+    env = scene_env_factory(run_scene_version(None, ds, dataset_suite_path(ds)))()
+    try:
+        obs, info = env.reset(seed=42, options={"job": job})
+        yield adapter, job, env, obs, info
+    finally:
+        env.close()
+
+
 def test_encoded_finals(runs, tmp_path):
     """--encoded-finals N ranks N candidates per start by the observation seen at their final
     position; the cost at the start position is the cost of the start's own observation, bit for bit."""
     import numpy as np
 
-    from eval.closed_loop import dataset_suite_path, run_scene_version
     from eval.diagnose.landscape import encoded_costs
-    from eval.eval_command import load_world_model
-    from eval.runner import scene_env_factory
-    from eval.wm_adapter import WorldModelPlanning
-    from goinav_data.tables import validation_jobs
 
     ds, paths = runs
     enc = _val_doc(ds, paths, tmp_path / "e", "--encoded-finals", 6)["ranking"]["encoded"]
     assert enc["candidates"] == 6 and enc["starts"] == 2
     _nulls_have_reasons(enc)
 
-    wm, _ = load_world_model(paths["geomamba"])
-    adapter = WorldModelPlanning(wm)
-    job = validation_jobs(ds)[0]
-    env = scene_env_factory(run_scene_version(None, ds, dataset_suite_path(ds)))()
-    try:
-        obs, info = env.reset(seed=42, options={"job": job})
+    with _at_first_val_start(ds, paths["geomamba"]) as (adapter, job, env, obs, info):
         key = (job["job_id"], 42)
         z_goal = adapter.goal_item(key, job, obs, info)
         z0 = adapter.observation_item(key, obs, info)
         x, z = info["position"]
         at_start = encoded_costs(adapter, env, key, np.array([[x, z]]), z_goal)  # one, as z0 was
         pair = encoded_costs(adapter, env, key, np.array([[x, z], [x + 0.3, z]]), z_goal)
-    finally:
-        env.close()
     want = adapter.cost(z0[None, None], z_goal[None]).double().numpy()[0, 0]
     assert at_start.shape == (1,) and at_start[0] == want
     assert pair.shape == (2,) and abs(pair[0] - want) <= 1e-9 * abs(want) and pair[1] != pair[0]
@@ -315,12 +325,7 @@ def test_near_start_geometry(runs, tmp_path):
     cell's local query (the adapter's own path), and DINO-WM, without geometry, says why it has none."""
     import numpy as np
 
-    from eval.closed_loop import dataset_suite_path, run_scene_version
     from eval.diagnose.landscape import goal_view_costs
-    from eval.eval_command import load_world_model
-    from eval.runner import scene_env_factory
-    from eval.wm_adapter import WorldModelPlanning
-    from goinav_data.tables import validation_jobs
     from goinav_sim.prior import PriorQuery
 
     ds, paths = runs
@@ -333,14 +338,8 @@ def test_near_start_geometry(runs, tmp_path):
         [r["fused"] for r in near["jobs"]]
     )
 
-    wm, _ = load_world_model(paths["geomamba"])
-    adapter = WorldModelPlanning(wm)
-    job = validation_jobs(ds)[0]
-    env = scene_env_factory(run_scene_version(None, ds, dataset_suite_path(ds)))()
-    try:
-        obs, info = env.reset(seed=42, options={"job": job})
-    finally:
-        env.close()
+    with _at_first_val_start(ds, paths["geomamba"]) as (adapter, job, _, obs, info):
+        pass
     pts = np.array([[job["start_x"], job["start_z"]], [job["start_x"] + 0.4, job["start_z"]]])
     raw, fused = goal_view_costs(adapter, job, obs["goal_rgb"], pts)
     z_goal = adapter.goal_item(("g", 0), job, obs, info)

@@ -44,18 +44,24 @@ def encoded_costs(adapter, env, key, finals: np.ndarray, z_goal: torch.Tensor, s
     return np.concatenate(out)
 
 
-def cost_landscape(adapter, env, job: dict, oracle, key: Any, z_goal, goal_rgb, step: float) -> dict:
-    """One job's landscape (module docstring); the environment must be reset at the job's start,
-    ``goal_rgb`` its goal image (as the reset observation carries it)."""
+def _free_cells(oracle, job: dict, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the points (N, 2) that are free, their geodesic distance to the goal): reachable, and in a cell
+    the scorer's occupancy grid leaves free (eval.geodesic.containing_cells, the scorer's mapping)."""
     from eval.geodesic import containing_cells
 
-    xs = np.arange(-EXTENT, EXTENT + 1e-9, step)
-    pts = np.array([(x, z) for z in xs for x in xs], dtype=np.float64)
     fid = oracle.add(job["physical_boxes"], (job["goal_x"], job["goal_z"]))
     occ = oracle.grid(oracle.grid_id(job["physical_boxes"]))
     dist = oracle.distances(np.full(len(pts), fid), pts)
     free = np.isfinite(dist) & ~occ[containing_cells(pts)]
-    pts, dist = pts[free], dist[free]
+    return pts[free], dist[free]
+
+
+def cost_landscape(adapter, env, job: dict, oracle, key: Any, z_goal, goal_rgb, step: float) -> dict:
+    """One job's landscape (module docstring); the environment must be reset at the job's start,
+    ``goal_rgb`` its goal image (as the reset observation carries it)."""
+    xs = np.arange(-EXTENT, EXTENT + 1e-9, step)
+    pts = np.array([(x, z) for z in xs for x in xs], dtype=np.float64)
+    pts, dist = _free_cells(oracle, job, pts)
     parts: dict[str, list] = {}
     goal = _parts(goal_diagnostic_parts(adapter, job, goal_rgb))
     cost = encoded_costs(adapter, env, key, pts, z_goal,
@@ -92,14 +98,12 @@ def goal_view_costs(adapter, job: dict, goal_rgb, pts: np.ndarray) -> tuple[np.n
     the local query taken there: (the mean raw geometry token's squared distance to the goal's,
     the planning cost of the latent the model forms from them, fresh state, against z_goal); None
     for a model without a geometry branch or a vision encoder."""
-    from eval.wm_adapter import goal_prior_query
     from geomamba.data import prior_inputs
 
     wm = adapter.wm
     if getattr(wm, "vision", None) is None:
         return None
-    rgb = torch.as_tensor(np.asarray(goal_rgb)[None], device=adapter.device)
-    goal_prior = torch.as_tensor(goal_prior_query(job)[None], dtype=torch.float32, device=adapter.device)
+    rgb, goal_prior = _goal_inputs(adapter, job, goal_rgb)
     with torch.no_grad():
         tokens = wm.vision(rgb)
         goal = wm.diagnostic_parts(tokens, goal_prior)
@@ -121,17 +125,11 @@ def near_start_geometry(adapter, job: dict, oracle, goal_rgb, step: float) -> di
     None for a model without a geometry branch: at each free cell of a ``step`` grid within
     :data:`NEAR_RADIUS` of the start, :func:`goal_view_costs`, and the Spearman of each against the
     geodesic distance (``z_g_pooled``, ``fused``). No rendering: cheap for every start."""
-    from eval.geodesic import containing_cells
-
     start = np.array([float(job["start_x"]), float(job["start_z"])])
     offs = np.arange(-NEAR_RADIUS, NEAR_RADIUS + 1e-9, step)
     pts = np.array([start + (x, z) for z in offs for x in offs if x * x + z * z <= NEAR_RADIUS**2 + 1e-9])
     pts = pts[(np.abs(pts) <= EXTENT).all(axis=1)]
-    fid = oracle.add(job["physical_boxes"], (job["goal_x"], job["goal_z"]))
-    occ = oracle.grid(oracle.grid_id(job["physical_boxes"]))
-    dist = oracle.distances(np.full(len(pts), fid), pts)
-    free = np.isfinite(dist) & ~occ[containing_cells(pts)]
-    pts, dist = pts[free], dist[free]
+    pts, dist = _free_cells(oracle, job, pts)
     got = goal_view_costs(adapter, job, goal_rgb, pts)
     if got is None:
         return None
@@ -161,12 +159,18 @@ def near_start_summary(rows: list[dict]) -> dict:
 def goal_diagnostic_parts(adapter, job: dict, goal_rgb) -> dict | None:
     """``diagnostic_parts`` of the goal: its image with the static-map query at the goal, fresh state
     (A.2.6's z_goal inputs; the hidden ranking targets and the landscape's parts use it)."""
+    rgb, prior = _goal_inputs(adapter, job, goal_rgb)
+    with torch.no_grad():
+        return adapter.wm.diagnostic_parts(rgb, prior)
+
+
+def _goal_inputs(adapter, job: dict, goal_rgb) -> tuple[torch.Tensor, torch.Tensor]:
+    """(the goal image as a batch of one, the static-map query at the goal), on the adapter's device."""
     from eval.wm_adapter import goal_prior_query
 
     rgb = torch.as_tensor(np.asarray(goal_rgb)[None], device=adapter.device)
     prior = torch.as_tensor(goal_prior_query(job)[None], dtype=torch.float32, device=adapter.device)
-    with torch.no_grad():
-        return adapter.wm.diagnostic_parts(rgb, prior)
+    return rgb, prior
 
 
 def _parts(got: dict | None) -> dict[str, torch.Tensor]:
