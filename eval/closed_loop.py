@@ -103,6 +103,40 @@ def dataset_suite_path(dataset: str | Path) -> Path:
     return Path(dataset) / "suite.parquet"
 
 
+JOB_SOURCES = ("suite", "val")
+"""Where ``goinav eval`` takes its jobs: the dataset's suite (the test set) or its validation jobs."""
+VAL_JOBS = "val_jobs.parquet"
+"""The validation jobs a ``--jobs val`` run plays, written into its run folder (the run's suite file)."""
+
+
+def validation_suite_file(dataset: str | Path, out_dir: str | Path) -> Path:
+    """``OUT/val_jobs.parquet``: the dataset's validation jobs as a suite file
+    (``goinav_data.suite.validation_suite``), which run.json names as the run's suite so that
+    ``goinav score`` and ``--resume`` check it like any suite (docs/evaluation.md, "Validation jobs").
+    Written atomically; an existing file is kept when it holds the same jobs, and a ValueError names
+    one that differs (the run folder was played on another dataset), so nothing is overwritten."""
+    import io
+
+    from goinav_data.suite import write_parquet_atomic
+    from goinav_data.tables import validation_suite
+
+    path = Path(out_dir) / VAL_JOBS
+    df = validation_suite(dataset)
+    if df.height == 0:
+        raise ValueError(f"{dataset}: the dataset has no validation episodes (split 'val')")
+    if path.is_file():
+        buf = io.BytesIO()
+        df.write_parquet(buf, compression="zstd", compression_level=3, statistics=True)
+        if path.read_bytes() != buf.getvalue():
+            raise ValueError(
+                f"{path} holds other jobs than {dataset}'s validation episodes: "
+                "this run folder was played on another dataset (choose another --out)"
+            )
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return write_parquet_atomic(df, path)
+
+
 # -------------------------------------------------------------------------------------------- evaluate
 
 

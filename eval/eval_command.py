@@ -15,6 +15,7 @@ from pathlib import Path
 
 import typer
 
+from goinav_data.integrity import DatasetError
 from goinav_sim.cli_grammar import dataset_option, fail, renamed
 
 EVAL_CONTEXT_SETTINGS = {"allow_extra_args": True, "ignore_unknown_options": False}
@@ -161,6 +162,16 @@ def _shard(text: str | None) -> tuple[int, int] | None:
     fail(f"--shard {text!r}: expected K/N with 1 <= K <= N, e.g. --shard 1/2")
 
 
+def _jobs_file(jobs: str, dataset: Path, out: Path, suite_file: Path) -> Path:
+    """The suite file a run plays: the dataset's, or with ``--jobs val`` OUT/val_jobs.parquet
+    (written once the model has loaded, so a failed start leaves no run folder behind)."""
+    if jobs != "val":
+        return suite_file
+    from eval.closed_loop import validation_suite_file
+
+    return validation_suite_file(dataset, out)
+
+
 def _device(name: str) -> str:
     import torch
 
@@ -192,6 +203,12 @@ def eval_command(
     ),
     policy: str | None = typer.Option(
         None, "--policy", help="Reference policy instead of a model: oracle (privileged A*) or random."
+    ),
+    jobs: str = typer.Option(
+        "suite",
+        "--jobs",
+        help="suite (the test set, A.1.6) or val: the validation layouts' jobs, for choosing a checkpoint, "
+        "seed or setting without the test set (kept in the run folder).",
     ),
     group: str = typer.Option("all", "--group", help="Which jobs: aligned, inconsistent or all (A.1.6)."),
     old_group: str | None = typer.Option(None, "--suite", hidden=True, help="Deprecated: --group."),
@@ -260,7 +277,7 @@ def eval_command(
     ),
 ) -> None:
     """Play every (job, seed) of a suite in the simulator and write the rollouts (docs/contracts.md)."""
-    from eval.closed_loop import SUITES, dataset_suite_path, evaluate, evaluate_model
+    from eval.closed_loop import JOB_SOURCES, SUITES, dataset_suite_path, evaluate, evaluate_model
     from eval.planners import PlannerError, get_planner
     from eval.policies import POLICY_NAMES, ReferencePolicyFactory
 
@@ -279,6 +296,8 @@ def eval_command(
         fail(f"unknown --policy {policy!r} (choose from {', '.join(POLICY_NAMES)})")
     if suite not in SUITES:
         fail(f"unknown --group {suite!r} (choose from {', '.join(SUITES)})")
+    if jobs not in JOB_SOURCES:
+        fail(f"unknown --jobs {jobs!r} (choose from {', '.join(JOB_SOURCES)})")
     try:
         spec = get_planner(planner)
     except PlannerError as exc:
@@ -295,7 +314,7 @@ def eval_command(
     common = dict(
         dataset=dataset, suite=suite, limit=limit, per_condition=per_condition, shard=_shard(shard), resume=resume,
         record=record, batch_envs=batch_envs,
-        name=name, progress=progress,
+        name=name, progress=progress, meta={"jobs": "val"} if jobs == "val" else {},
     )  # fmt: skip
     if threads:
         import torch
@@ -303,6 +322,7 @@ def eval_command(
         torch.set_num_threads(threads)
     try:
         if policy is not None:
+            suite_file = _jobs_file(jobs, dataset, out, suite_file)
             res = evaluate(
                 suite_file, seed_list, ReferencePolicyFactory(policy), out, workers=workers, **common
             )
@@ -317,11 +337,12 @@ def eval_command(
                     wm.cfg = apply_overrides(wm.cfg, overrides)
                 except ValueError as exc:
                     fail(f"--set {exc}")
-                common["meta"] = {"overrides": overrides}
+                common["meta"]["overrides"] = overrides
+            suite_file = _jobs_file(jobs, dataset, out, suite_file)
             res = evaluate_model(
                 wm, planner_cfg, suite_file, seed_list, out, checkpoint=checkpoint, planner=planner, **common
             )
-    except (CheckpointError, FileExistsError, FileNotFoundError, ValueError) as exc:
+    except (CheckpointError, DatasetError, FileExistsError, FileNotFoundError, ValueError) as exc:
         fail(str(exc))
         return
     except OSError as exc:  # a full disk or no permission: one line (the writes left no temporary)

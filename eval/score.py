@@ -1205,6 +1205,10 @@ def score_directory(root: str | Path, suite: str | Path | None = None, partial: 
                     for g, s in by_seeds.items()
                 )
             )
+        if meta.get("jobs") == "val":  # goinav eval --jobs val: for model choice, never a test result
+            report.notes.append(
+                f"{meta['name']}: plays the dataset's validation jobs (goinav eval --jobs val), not its suite"
+            )
         mismatch = int((per["success"] != per["reported_success"]).sum())
         if mismatch:
             report.notes.append(

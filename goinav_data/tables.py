@@ -306,3 +306,24 @@ def validation_jobs(root: str | Path) -> list[dict]:
         cond = Condition(job["aligned_variant"], job["geometry"], job["deformable"], job["noise"])
         jobs.setdefault(job["job_id"], {**job, "condition": cond.name})
     return [jobs[k] for k in sorted(jobs)]
+
+
+def validation_suite(root: str | Path):
+    """The jobs of a dataset's validation episodes as a suite (``goinav_data.suite.SUITE_SCHEMA``, by job id):
+    the same start/goal rule and conditions as the suite's, on the validation layouts the suite never
+    uses, so closed-loop choices (a checkpoint, a training seed, a planner setting) are made without
+    touching the test set (``goinav eval --jobs val``; docs/evaluation.md, "Validation jobs").
+    validation_jobs reads and checks them; a bad dataset raises ``DatasetError``."""
+    import polars as pl
+
+    from goinav_data.suite import SUITE_SCHEMA, job_row
+    from goinav_sim.condition import Condition
+    from goinav_sim.jobs import validate_job
+
+    rows = []
+    for job in validation_jobs(root):
+        cond = Condition(job["aligned_variant"], job["geometry"], job["deformable"], job["noise"])
+        row = job_row(job, cond, str(job["job_id"]), int(job["max_blocks"]), float(job["success_radius"]))
+        validate_job({**job, **row})
+        rows.append(row)
+    return pl.DataFrame(rows, schema=SUITE_SCHEMA, orient="row")

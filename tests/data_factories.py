@@ -153,3 +153,32 @@ def rehash_manifest(root: Path, rel: str) -> None:
             f["sha256"], f["bytes"] = hashlib.sha256(data).hexdigest(), len(data)
     m["dataset_sha256"] = dataset_sha256([(f["path"], f["sha256"]) for f in m["files"]])
     (root / "dataset.json").write_text(json.dumps(m))
+
+
+def make_val_dataset(root: Path, features: bool = True) -> Path:
+    """The tiny recipe with every source also in a two-layout val split, episodes of 9 steps (so
+    Table 22's eight-step windows exist), synthetic pixels; plus (``features``) a feature cache of its
+    training views."""
+    from dataclasses import asdict
+
+    from goinav_data.cache import build_feature_cache
+    from goinav_data.episodes import episode_specs
+    from goinav_data.manifest import write_manifest_and_card
+    from goinav_data.mcap_io import encode_episode
+    from goinav_data.recipe import parse_recipe
+    from goinav_sim.files import write_atomic
+
+    d = tiny_recipe_dict(max_blocks=9)
+    d["splits"]["val"] = {"start": 80, "stop": 82}
+    for s in d["source"]:
+        s["splits"], s["policies"] = ["train", "val"], ["shortest"]
+    recipe = parse_recipe(d, origin="<diagnose test>")
+    specs = episode_specs(recipe)
+    for spec in specs:
+        write_atomic(
+            root / spec.file, encode_episode(synthetic_episode(spec, n_steps=9), **asdict(recipe.format))
+        )
+    write_manifest_and_card(root, recipe, specs)
+    if features:
+        build_feature_cache(root, TINY_ENCODER, cache_root=root.parent / "features")
+    return root

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-from dataclasses import asdict
 from pathlib import Path
 
 import pytest
@@ -14,35 +13,10 @@ import torch
 from typer.testing import CliRunner
 
 from goinav_cli import app
-from tests.data_factories import TINY_ENCODER, synthetic_dataset, synthetic_episode, tiny_recipe_dict  # noqa: F401
+from tests.data_factories import TINY_ENCODER, make_val_dataset, synthetic_dataset  # noqa: F401
 
 torch.set_num_threads(1)
 MODELS = {"geomamba": None, "no_ssm": "no_ssm", "dino_wm": "dino_wm"}
-
-
-def make_val_dataset(root: Path) -> Path:
-    """The tiny recipe with every source also in a two-layout val split, episodes of 9 steps (so
-    Table 22's eight-step windows exist), synthetic pixels; plus a feature cache of its training views."""
-    from goinav_data.cache import build_feature_cache
-    from goinav_data.episodes import episode_specs
-    from goinav_data.manifest import write_manifest_and_card
-    from goinav_data.mcap_io import encode_episode
-    from goinav_data.recipe import parse_recipe
-    from goinav_sim.files import write_atomic
-
-    d = tiny_recipe_dict(max_blocks=9)
-    d["splits"]["val"] = {"start": 80, "stop": 82}
-    for s in d["source"]:
-        s["splits"], s["policies"] = ["train", "val"], ["shortest"]
-    recipe = parse_recipe(d, origin="<diagnose test>")
-    specs = episode_specs(recipe)
-    for spec in specs:
-        write_atomic(
-            root / spec.file, encode_episode(synthetic_episode(spec, n_steps=9), **asdict(recipe.format))
-        )
-    write_manifest_and_card(root, recipe, specs)
-    build_feature_cache(root, TINY_ENCODER, cache_root=root.parent / "features")
-    return root
 
 
 @pytest.fixture(scope="module")
