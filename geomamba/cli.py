@@ -168,6 +168,12 @@ def train_command(
     checkpoint_every: int = typer.Option(
         0, "--checkpoint-every", help="Also checkpoint every N updates (0: at epoch ends only)."
     ),
+    keep_epochs: bool = typer.Option(
+        False,
+        "--keep-epochs",
+        help="Also keep each epoch's checkpoint (PHASE_epochK in checkpoints/), to choose one on "
+        "validation jobs (goinav eval --jobs val).",
+    ),
     stop_after_steps: int | None = typer.Option(
         None,
         "--stop-after-steps",
@@ -243,7 +249,7 @@ def train_command(
     data.on_batch = follower
     t0 = time.perf_counter()
     job = dict(out=out, stage=stage, run_info=run_info, dev=dev, vision=vision, resume=resume,
-               checkpoint_every=checkpoint_every, stop_after_steps=stop_after_steps)  # fmt: skip
+               checkpoint_every=checkpoint_every, stop_after_steps=stop_after_steps, keep_epochs=keep_epochs)  # fmt: skip
     summary = _run_stages(cfg, data, con, follower, rank, world, **job)
     _report(out, summary, data, time.perf_counter() - t0, con.main)
     if dist.is_initialized():
@@ -381,7 +387,7 @@ def _open_data(dataset: Path, cfg, features: str, cache_root: Path | None, epoch
 
 def _run_stages(cfg, data, con: _Console, follower, rank: int, world: int, *, out: Path, stage: str,
                 run_info: dict, dev, vision, resume: bool, checkpoint_every: int,
-                stop_after_steps: int | None) -> dict:  # fmt: skip
+                stop_after_steps: int | None, keep_epochs: bool = False) -> dict:  # fmt: skip
     """Stage 0 alone (--stage 0) or the curriculum phases through ``geomamba.train.train``; the
     trainer's summary. Data errors become one line and exit 2; the data workers always stop."""
     from geomamba.data import DataError
@@ -409,7 +415,8 @@ def _run_stages(cfg, data, con: _Console, follower, rank: int, world: int, *, ou
         else:
             summary = train(cfg, out, data.train_batches, data.val_batches if data.has_val else None,
                             point_batches, resume=resume, run_info=run_info, device=dev, vision=vision,
-                            checkpoint_every=checkpoint_every, stop_after_steps=stop_after_steps, log=con.say)  # fmt: skip
+                            checkpoint_every=checkpoint_every, stop_after_steps=stop_after_steps, log=con.say,
+                            keep_epochs=keep_epochs)  # fmt: skip
         follower()
     except (IntegrityError, WriteError) as e:  # a corrupt file read, a full disk: exit 1
         con.stop()

@@ -330,10 +330,12 @@ def train(
     checkpoint_every: int = 0,
     stop_after_steps: int | None = None,
     log: Callable[[str], None] = print,
+    keep_epochs: bool = False,
 ) -> dict:
     """Run stage 0 (when ``point_batches`` is given and the encoder is frozen) and every curriculum
     phase. ``checkpoint_every`` > 0 also checkpoints every that many updates; ``stop_after_steps``
-    stops early (after checkpointing) to simulate an interruption. Returns a summary."""
+    stops early (after checkpointing) to simulate an interruption; ``keep_epochs`` also keeps every
+    epoch's end as ``<phase>_epoch<k>`` (to choose one on validation jobs). Returns a summary."""
     cfg.validate()
     dist = _Dist()
     out = Path(out_dir)
@@ -352,6 +354,7 @@ def train(
     model.train()
     phases = cfg.stages()
     runner = _Curriculum(cfg, model, out, dev, dist, log, checkpoint_every, stop_after_steps, prec)
+    runner.keep_epochs = keep_epochs
     start = runner.resume() if resume else (None, None)
     summary: dict = {"phases": [], "geometry_encoder": geometry_source}
     for pi in range(runner.position["phase"], len(phases)):
@@ -424,6 +427,7 @@ class _Curriculum:
         self.opt = None
         self.stopped = False
         self.precision = prec  # what this device runs (precision.resolve of train.precision)
+        self.keep_epochs = False  # also keep <phase>_epoch<k> at every epoch's end
 
     def save(self, name: str) -> None:
         if self.dist.main:
@@ -510,6 +514,8 @@ class _Curriculum:
             self.save(f"{phase['name']}_last")
             if improved:
                 self.save(f"{phase['name']}_best")
+            if self.keep_epochs:  # the epoch's end, whatever its validation loss (docs/training.md)
+                self.save(f"{phase['name']}_epoch{epoch}")
             self.log(f"{phase['name']} epoch {epoch}: val wm {val} ({time.perf_counter() - t0:.1f} s)")
         self.position.update(phase=pi + 1, epoch=0, batch=0, best_val=None)
         self.save(f"{phase['name']}_last")

@@ -87,8 +87,8 @@ def test_train_lowers_loss_and_writes_the_run(tiny_dataset, tiny_feature_cache, 
 
 def test_resume_continues_exactly(tiny_dataset, tiny_feature_cache, tmp_path):  # noqa: F811
     sets = ("train.stage1_epochs=2", "train.stage2_epochs=1")
-    straight = tmp_path / "straight"
-    assert run(*base_args(tiny_dataset, tiny_feature_cache, straight, *sets)).exit_code == 0
+    straight = tmp_path / "straight"  # also keeps every epoch, which must not change the training
+    assert run(*base_args(tiny_dataset, tiny_feature_cache, straight, *sets), "--keep-epochs").exit_code == 0
     split = tmp_path / "split"
     args = base_args(tiny_dataset, tiny_feature_cache, split, *sets)
     first = run(*args, "--stop-after-steps", "2")  # the updates of epoch 0, before its validation
@@ -107,6 +107,21 @@ def test_resume_continues_exactly(tiny_dataset, tiny_feature_cache, tmp_path):  
         assert torch.equal(a[k], b[k]), k
     strip = lambda rs: [r for r in rs if r.get("stage") != "geometry"]  # noqa: E731
     assert strip(lines(straight / "metrics.jsonl")) == strip(lines(split / "metrics.jsonl"))
+    from eval.eval_command import resolve_checkpoint
+    from geomamba.train import read_checkpoint
+
+    kept = {p.name for p in (straight / "checkpoints").glob("*_epoch*.safetensors")}
+    assert kept == {
+        "aligned_epoch0.safetensors",
+        "aligned_epoch1.safetensors",
+        "variational_epoch0.safetensors",
+    }
+    assert not any((split / "checkpoints").glob("*_epoch*"))
+    assert resolve_checkpoint(straight).name == "variational_last.safetensors"
+    epoch1, meta = read_checkpoint(straight / "checkpoints" / "aligned_epoch1.safetensors")
+    assert meta["position"] == {**meta["position"], "phase": 0, "epoch": 2, "batch": 0}
+    epoch0, _ = read_checkpoint(straight / "checkpoints" / "aligned_epoch0.safetensors")
+    assert any(not torch.equal(epoch0[k], epoch1[k]) for k in epoch1 if k.startswith("model."))
 
 
 def test_stages_run_separately(tiny_dataset, tiny_feature_cache, tmp_path):  # noqa: F811
