@@ -6,12 +6,14 @@ Noise (and A.1.6's Multi-factor) marginals, SR and SoftSPL in percent as mean +-
 deformable job); run.json ``costs`` become extra columns. Files written next to the scored runs
 (``DIR`` of ``goinav score DIR``): ``scores.json`` (the score JSON of docs/contracts.md,
 :func:`eval.score.contract_json`); ``scores.csv`` (per run ``<group>_sr``, ``_sr_std``, ``_softspl``,
-``_softspl_std``, ``_jobs``, ``_crossing``, ``_crossing_std``, ``_crossing_jobs``, coverage, costs);
+``_softspl_std``, ``_jobs``, ``_crossing``, ``_crossing_std``, ``_crossing_jobs``, ``_receded``,
+``_receded_std``, coverage, costs);
 ``scores.md`` (the same in Markdown, with ``--by condition`` the per-condition tables); with ``--by
 condition`` ``scores_by_condition.csv``. All or none is written; a failed write is one line
 (:func:`score_command`). The terminal table fits the terminal: Aligned and Inconsistent always, more
-columns while whole ones fit, the rest named with how to see them; the crossing rate and the costs
-are tables of their own (:func:`print_rich`).
+columns while whole ones fit, the rest named with how to see them; the crossing rate, the receded
+share (rollouts ending farther from the goal than they started) and the costs are tables of their
+own (:func:`print_rich`).
 """
 
 from __future__ import annotations
@@ -124,14 +126,19 @@ def _score_cols(prefix: str, s: GroupScore) -> dict:
         f"{prefix}crossing": s.crossing,
         f"{prefix}crossing_std": s.crossing_std,
         f"{prefix}crossing_jobs": s.crossing_jobs,
+        f"{prefix}receded": s.receded,
+        f"{prefix}receded_std": s.receded_std,
     }
 
 
-def _crossing_schema(prefix: str) -> dict:
+def _extra_schema(prefix: str) -> dict:
+    """The columns after SR and SoftSPL: Table 3's crossing rate and the receded share."""
     return {
         f"{prefix}crossing": pl.Float64,
         f"{prefix}crossing_std": pl.Float64,
         f"{prefix}crossing_jobs": pl.Int64,
+        f"{prefix}receded": pl.Float64,
+        f"{prefix}receded_std": pl.Float64,
     }
 
 
@@ -166,7 +173,7 @@ def scores_frame(report: ScoreReport) -> pl.DataFrame:
             f"{g}_softspl": pl.Float64,
             f"{g}_softspl_std": pl.Float64,
             f"{g}_jobs": pl.Int64,
-        } | _crossing_schema(f"{g}_")
+        } | _extra_schema(f"{g}_")
     schema |= {k: pl.Float64 for k in COST_KEYS}
     return pl.DataFrame(rows, schema=schema, orient="row")
 
@@ -197,7 +204,7 @@ def conditions_frame(report: ScoreReport) -> pl.DataFrame:
         "sr_std": pl.Float64,
         "softspl": pl.Float64,
         "softspl_std": pl.Float64,
-    } | _crossing_schema("")
+    } | _extra_schema("")
     return pl.DataFrame(rows, schema=schema, orient="row")
 
 
@@ -238,6 +245,24 @@ def _md_table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
+RECEDED_GROUPS = ("aligned", "inconsistent")
+RECEDED_NOTE = (
+    "Percent of rollouts that end farther from the goal (geodesic) than they started, mean ± sd over "
+    "the seeds: a planner that drives away from the goal shows here before SR says why "
+    '(docs/contracts.md, "Receded").'
+)
+
+
+def receded_rows(report: ScoreReport) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of the receded table: per run, the Aligned and Inconsistent shares."""
+    header = ["Method"] + [f"{GROUP_LABELS[g]} receded" for g in RECEDED_GROUPS]
+    rows = [
+        [r.name] + [fmt_pm(r.groups[g].receded, r.groups[g].receded_std) for g in RECEDED_GROUPS]
+        for r in report.runs
+    ]
+    return header, rows
+
+
 def seeds_text(report: ScoreReport) -> str:
     seeds = sorted({s for r in report.runs for s in r.per_rollout["seed"].to_list()})
     return ", ".join(str(s) for s in seeds)
@@ -262,6 +287,7 @@ def markdown(report: ScoreReport, by_condition: bool = False) -> str:
             f"suite `{run.suite.path.name}` sha256 `{run.suite.sha256[:16]}…`"
         )
     out += [f"- note: {n}" for n in report.notes]
+    out += ["", "## Receded", "", RECEDED_NOTE, "", _md_table(*receded_rows(report))]
     if by_condition:
         h, r = condition_table(report)
         out += ["", "## By condition", "", _md_table(h, r)]
@@ -424,6 +450,14 @@ def _crossing_table(report: ScoreReport) -> _TermTable | None:
     return _TermTable("Barrier crossing (Table 3, %)", cols[:1], [cols[1:]], 1)
 
 
+def _receded_table(report: ScoreReport) -> _TermTable:
+    """The share of rollouts ending farther from the goal than they started, Aligned and Inconsistent."""
+    header, rows = receded_rows(report)
+    cols = [_Column("Method", [r[0] for r in rows], first=True)]
+    cols += [_Column(h.replace(" receded", ""), [r[i] for r in rows]) for i, h in enumerate(header) if i]
+    return _TermTable("Receded (% of rollouts ending farther from the goal)", cols[:1], [cols[1:]], 1)
+
+
 def _terminal_tables(report: ScoreReport, by_condition: bool, width: int | None) -> list[_TermTable]:
     """The scores (Aligned and Inconsistent always), the crossing rate, the costs and the conditions
     (every run)."""
@@ -437,6 +471,7 @@ def _terminal_tables(report: ScoreReport, by_condition: bool, width: int | None)
     out = [_TermTable(f"GOI-NAV scores (%, mean ± sd over seeds {seeds_text(report)})", cols[:1], blocks, 2)]
     crossing = _crossing_table(report)
     out += [crossing] if crossing else []
+    out.append(_receded_table(report))
     if cut < len(header):
         costs = _columns(["Method", *header[cut:]], [[r[0], *r[cut:]] for r in rows], _two_lines)
         out.append(_TermTable("Costs per action (run.json)", costs[:1], [[c] for c in costs[1:]], 0))

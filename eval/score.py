@@ -588,7 +588,9 @@ def validate_rollouts(
 
 def score_rollouts(suite: Suite, ro: Rollouts, oracle: GeodesicOracle | None = None) -> pl.DataFrame:
     """Per-rollout metrics (one row per rollout, input order): job_id, seed, success, softspl, d0, dT,
-    L, K, P, E, crossed. Vectorised over all rollouts; the oracle's fields are computed in one batch."""
+    L, K, P, E, crossed, receded. Vectorised over all rollouts; the oracle's fields are computed in one
+    batch. ``receded``: the rollout ends farther from the goal than it started (dT > d0, geodesic;
+    null for an unreachable start), the closed-loop diagnostic of docs/contracts.md, "Receded"."""
     oracle = oracle if oracle is not None else GeodesicOracle()
     n = len(ro)
     jobs = suite.jobs
@@ -648,9 +650,10 @@ def score_rollouts(suite: Suite, ro: Rollouts, oracle: GeodesicOracle | None = N
             "P": P,
             "E": E,
             "crossed": _crossed(suite, ro, rows, K),
+            "receded": [None if u else bool(r) for u, r in zip(unreachable, dT > d0, strict=True)],
             "reported_success": ro.reported_success,
         },
-        schema_overrides={"job_id": pl.String, "crossed": pl.Boolean},
+        schema_overrides={"job_id": pl.String, "crossed": pl.Boolean, "receded": pl.Boolean},
     )
 
 
@@ -685,6 +688,10 @@ class GroupScore:
     crossing_jobs: int = 0
     """The group's deformable jobs (those the crossing rate is over)."""
     crossing_per_seed: tuple[float, ...] = ()
+    receded: float | None = None
+    """Percent of the group's rollouts that end farther from the goal than they started (dT > d0),
+    mean over seeds; None when no rollout has a reachable start (docs/contracts.md, "Receded")."""
+    receded_std: float | None = None
 
 
 def mean_sd(values: Sequence[float]) -> tuple[float, float]:
@@ -728,6 +735,7 @@ def group_score(per_rollout: pl.DataFrame, job_ids: Iterable[str]) -> GroupScore
         )
         crossing, crossing_sd = mean_sd(rates)
         crossing_per_seed = tuple(rates)
+    receded, receded_sd = _receded(sel)
     return GroupScore(
         sr,
         sr_sd,
@@ -741,7 +749,24 @@ def group_score(per_rollout: pl.DataFrame, job_ids: Iterable[str]) -> GroupScore
         crossing_sd,
         crossing_jobs,
         crossing_per_seed,
+        receded,
+        receded_sd,
     )
+
+
+def _receded(sel: pl.DataFrame) -> tuple[float | None, float | None]:
+    """Mean and sd over seeds of the percent of rollouts that end farther from the goal than they
+    started; rollouts from unreachable starts (receded null) are left out."""
+    reachable = sel.filter(pl.col("receded").is_not_null())
+    if reachable.height == 0:
+        return None, None
+    rates = (
+        reachable.group_by("seed")
+        .agg((pl.col("receded").cast(pl.Float64).mean() * 100.0).alias("receded"))
+        .sort("seed")["receded"]
+        .to_list()
+    )
+    return mean_sd(rates)
 
 
 def score_groups(suite: Suite, per_rollout: pl.DataFrame) -> dict[str, GroupScore]:
@@ -1230,7 +1255,8 @@ def contract_json(report: ScoreReport) -> dict:
     Group figures are percent; per-rollout ``softspl`` is P * E in [0, 1]; ``d0``, ``dT`` and ``L``
     are metres (``null`` when infinite). Empty groups have null figures and ``jobs`` 0; a group
     without deformable jobs has a null ``crossing`` and ``crossing_jobs`` 0, a rollout of a job
-    that is not deformable a null ``crossed``.
+    that is not deformable a null ``crossed``; ``receded`` (percent per group, a bool per rollout)
+    is null for unreachable starts.
     """
     runs = {}
     for run in report.runs:
@@ -1244,13 +1270,15 @@ def contract_json(report: ScoreReport) -> dict:
                 "crossing": s.crossing,
                 "crossing_std": s.crossing_std,
                 "crossing_jobs": s.crossing_jobs,
+                "receded": s.receded,
+                "receded_std": s.receded_std,
             }
             for g, s in run.groups.items()
         }
         jobs: dict[str, dict[str, dict]] = {}
         per = run.per_rollout.sort(["job_id", "seed"])
-        for job_id, seed, success, softspl, d0, dT, L, crossed in per.select(
-            ["job_id", "seed", "success", "softspl", "d0", "dT", "L", "crossed"]
+        for job_id, seed, success, softspl, d0, dT, L, crossed, receded in per.select(
+            ["job_id", "seed", "success", "softspl", "d0", "dT", "L", "crossed", "receded"]
         ).iter_rows():
             jobs.setdefault(job_id, {})[str(seed)] = {
                 "success": bool(success),
@@ -1259,6 +1287,7 @@ def contract_json(report: ScoreReport) -> dict:
                 "dT": _num(dT),
                 "L": float(L),
                 "crossed": crossed,
+                "receded": receded,
             }
         runs[run.name] = {"groups": groups, "jobs": jobs}
     return {"runs": runs}

@@ -370,10 +370,12 @@ def test_contract_json_shape_and_determinism(tmp_path):
             "crossing",
             "crossing_std",
             "crossing_jobs",
+            "receded",
+            "receded_std",
         }
     assert run["groups"]["aligned"]["jobs"] == 1 and run["groups"]["inconsistent"]["jobs"] == 1
     assert set(run["jobs"]["j1"]) == {"42", "43"}
-    assert set(run["jobs"]["j1"]["42"]) == {"success", "softspl", "d0", "dT", "L", "crossed"}
+    assert set(run["jobs"]["j1"]["42"]) == {"success", "softspl", "d0", "dT", "L", "crossed", "receded"}
     assert run["jobs"]["j1"]["42"]["success"] is True
     # j1's straight path goes through its curtain; j2 has no curtain: null, not false.
     assert run["jobs"]["j1"]["42"]["crossed"] is True and run["jobs"]["j2"]["42"]["crossed"] is None
@@ -383,6 +385,51 @@ def test_contract_json_shape_and_determinism(tmp_path):
     )
     assert run["groups"]["aligned"]["crossing"] is None and run["groups"]["aligned"]["crossing_jobs"] == 0
     assert run["jobs"]["j2"]["42"]["d0"] is None and run["jobs"]["j2"]["42"]["dT"] is None
+    # Unreachable start: neither receded nor not; the aligned group has no other rollout.
+    assert run["jobs"]["j2"]["42"]["receded"] is None and run["groups"]["aligned"]["receded"] is None
+    assert run["jobs"]["j1"]["42"]["receded"] is False
     assert run["groups"]["aligned"]["sr"] == 0.0  # the unreachable job is the aligned one
     assert run["groups"]["deformation"]["sr"] == 100.0 and run["groups"]["deformation"]["sr_std"] == 0.0
     assert run["groups"]["noise"]["sr"] is None and run["groups"]["noise"]["jobs"] == 0
+
+
+def test_receded_golden(tmp_path):
+    """docs/contracts.md, "Receded": dT > d0 per rollout (equal is not receded), per-seed percent
+    over a group's rollouts, mean and sample sd over seeds; the JSON and the CSV carry it."""
+    from score_factories import make_run
+
+    noisy = job("still", S, G, [], noise="gaussian")
+    write_suite(tmp_path / "suite.parquet", [job("toward", S, G, []), job("away", S, G, []), noisy])
+    closer, farther = [S, (0.025, -0.675)], [S, (0.025, -1.475)]
+    paths = {("toward", 42): closer, ("toward", 43): farther, ("away", 42): farther, ("away", 43): farther}
+    rows = [(j, s, paths.get((j, s), [S, S]), False) for j in ("toward", "away", "still") for s in (42, 43)]
+    make_run(tmp_path / "res" / "a", "run-a", tmp_path / "suite.parquet", rows, [42, 43])
+    run = sc.score_directory(tmp_path / "res").runs[0]
+    got = {(j, s): r for j, s, r in run.per_rollout.select(["job_id", "seed", "receded"]).iter_rows()}
+    assert got == {
+        ("toward", 42): False,
+        ("toward", 43): True,
+        ("away", 42): True,
+        ("away", 43): True,
+        ("still", 42): False,  # ends where it started: dT == d0
+        ("still", 43): False,
+    }
+    aligned = run.groups["aligned"]  # seed 42: 1 of 2, seed 43: 2 of 2
+    assert aligned.receded == 75.0 and aligned.receded_std == pytest.approx(50.0 / math.sqrt(2.0))
+    assert run.groups["inconsistent"].receded == 0.0 and run.groups["inconsistent"].receded_std == 0.0
+    assert run.groups["geometry"].receded is None  # no rollout in the group
+    doc = sc.contract_json(sc.score_directory(tmp_path / "res"))["runs"]["run-a"]
+    assert doc["groups"]["aligned"]["receded"] == 75.0 and doc["jobs"]["away"]["43"]["receded"] is True
+    from io import StringIO
+
+    from eval.report import print_rich, score_command
+
+    assert score_command(tmp_path / "res", stdout=StringIO(), stderr=StringIO()) == 0
+    csv = (tmp_path / "res" / "scores.csv").read_text().splitlines()
+    head, row = csv[0].split(","), csv[1].split(",")
+    assert row[head.index("aligned_receded")] == "75.0" and row[head.index("geometry_receded")] == ""
+    md = (tmp_path / "res" / "scores.md").read_text()
+    assert "## Receded" in md and "| run-a | 75.00 ± 35.36 | 0.00 ± 0.00 |" in md
+    out = StringIO()
+    print_rich(sc.score_directory(tmp_path / "res"), False, out, width=80)
+    assert "Receded" in out.getvalue() and "75.00 ± 35.36" in out.getvalue()

@@ -115,14 +115,18 @@ def test_by_condition(results):
     assert res.exit_code == 0, res.output
     rows = (results / "scores_by_condition.csv").read_text().splitlines()
     assert rows[0] == (
-        "run,condition,group,factors,jobs,sr,sr_std,softspl,softspl_std,crossing,crossing_std,crossing_jobs"
+        "run,condition,group,factors,jobs,sr,sr_std,softspl,softspl_std,crossing,crossing_std,crossing_jobs,"
+        "receded,receded_std"
     )
     assert len(rows) == 1 + 2 * 6
     assert rows[1].startswith("run-a,aligned-canonical,aligned,0,1,")
     # The crossing rate is over a condition's deformable jobs: empty (null) for the others.
-    assert rows[1].endswith(",,,0")
-    curtain = next(r for r in rows if ",deformable+gaussian," in r)
-    assert curtain.endswith(",1") and not curtain.endswith(",,,1")
+    head = rows[0].split(",")
+    crossing = [head.index(c) for c in ("crossing", "crossing_std", "crossing_jobs")]
+    assert [rows[1].split(",")[i] for i in crossing] == ["", "", "0"]
+    curtain = next(r for r in rows if ",deformable+gaussian," in r).split(",")
+    assert curtain[crossing[2]] == "1" and curtain[crossing[0]] != ""
+    assert all(r.split(",")[head.index("receded")] != "" for r in rows[1:])  # every start reachable
     assert "surprise_dynamic_obstacle+deformable+occlusion" in (results / "scores.md").read_text()
     assert invoke(results, "--by", "layout").exit_code == 2
 
@@ -391,7 +395,7 @@ def _render(results: Path, width: int, wide: bool = False, by: str | None = None
     import io
     import re
 
-    from eval.report import print_rich, table_rows
+    from eval.report import print_rich, receded_rows, table_rows
     from eval.score import score_directory
 
     report = score_directory(results)
@@ -403,7 +407,7 @@ def _render(results: Path, width: int, wide: bool = False, by: str | None = None
         assert max(len(line) for line in out.splitlines()) <= width
     # Every number shown is whole: each printed "mean ± sd" is one of the table's cells.
     header, rows = table_rows(report)
-    cells = {c for r in rows for c in r[1:]}
+    cells = {c for r in rows + receded_rows(report)[1] for c in r[1:]}
     if by == "condition":
         from eval.report import condition_table
 
