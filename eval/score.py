@@ -727,12 +727,7 @@ def group_score(per_rollout: pl.DataFrame, job_ids: Iterable[str]) -> GroupScore
     crossing_jobs = deformable["job_id"].n_unique()
     crossing, crossing_sd, crossing_per_seed = None, None, ()
     if crossing_jobs:
-        rates = (
-            deformable.group_by("seed")
-            .agg((pl.col("crossed").cast(pl.Float64).mean() * 100.0).alias("crossing"))
-            .sort("seed")["crossing"]
-            .to_list()
-        )
+        rates = _percent_per_seed(deformable, "crossed")
         crossing, crossing_sd = mean_sd(rates)
         crossing_per_seed = tuple(rates)
     receded, receded_sd = _receded(sel)
@@ -760,13 +755,18 @@ def _receded(sel: pl.DataFrame) -> tuple[float | None, float | None]:
     reachable = sel.filter(pl.col("receded").is_not_null())
     if reachable.height == 0:
         return None, None
-    rates = (
-        reachable.group_by("seed")
-        .agg((pl.col("receded").cast(pl.Float64).mean() * 100.0).alias("receded"))
-        .sort("seed")["receded"]
+    return mean_sd(_percent_per_seed(reachable, "receded"))
+
+
+def _percent_per_seed(sel: pl.DataFrame, flag: str) -> list[float]:
+    """Percent of ``sel``'s rollouts with the boolean column ``flag`` true, per seed in seed order
+    (the crossing rate and the receded share; nulls already filtered out by the caller)."""
+    return (
+        sel.group_by("seed")
+        .agg((pl.col(flag).cast(pl.Float64).mean() * 100.0).alias(flag))
+        .sort("seed")[flag]
         .to_list()
     )
-    return mean_sd(rates)
 
 
 def score_groups(suite: Suite, per_rollout: pl.DataFrame) -> dict[str, GroupScore]:
