@@ -113,6 +113,9 @@ class PlanningModel(Protocol):
         :meth:`rollout`."""
         ...
 
+    # Optional: ``cost(z_H (E, N, ...), z_goal (E, ...)) -> (E, N)`` float64, the model's own ranking
+    # cost (eval.wm_adapter.WorldModelPlanning: planning_cost, A.7's targets); without it, 3.6's L2.
+
 
 @dataclass
 class CEMResult:
@@ -168,10 +171,16 @@ def _sample(cfg: CEMConfig, mean: torch.Tensor, std: torch.Tensor, noise: torch.
     return project_to_disk(cand, cfg.max_action)
 
 
-def _costs(z_h: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
+def terminal_cost(z_h: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
     """||z_H - z_goal||^2 in float64, summed over every latent dimension: (E, N, ...), (E, ...) -> (E, N)."""
     diff = z_h.to(torch.float64) - z_goal.to(torch.float64)[:, None]
     return (diff * diff).flatten(2).sum(-1)
+
+
+def _model_costs(model: Any, z_h: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
+    """The candidates' costs (E, N): the model's ``cost`` where it has one, else :func:`terminal_cost`."""
+    cost = getattr(model, "cost", None)
+    return terminal_cost(z_h, z_goal) if cost is None else cost(z_h, z_goal)
 
 
 def _refit(cfg: CEMConfig, cand: torch.Tensor, costs: torch.Tensor):
@@ -229,7 +238,7 @@ def solve(
     for it in range(cfg.iterations):
         noise = torch.stack([torch.randn(shape, generator=g, dtype=dtype) for g in generators])
         cand = _sample(cfg, mean, std, noise.to(device))
-        costs = _costs(model.rollout(state, cand), z_goal)
+        costs = _model_costs(model, model.rollout(state, cand), z_goal)
         elite_idx, mean, std, best = _refit(cfg, cand, costs)
         if trace is not None:
             trace(
@@ -269,7 +278,7 @@ def solve_naive(
             state = model.encode([obs[e]])
             noise = torch.randn(shape, generator=generators[e], dtype=dtype)[None]
             cand = _sample(cfg, mean, std, noise.to(device))
-            costs = _costs(model.rollout_naive(state, cand), zg)
+            costs = _model_costs(model, model.rollout_naive(state, cand), zg)
             elite_idx, mean, std, best = _refit(cfg, cand, costs)
             if trace is not None:
                 trace(

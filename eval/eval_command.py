@@ -56,6 +56,7 @@ def resolve_checkpoint(path: Path) -> Path:
 # Config fields that change only how a trained model is used in the loop, never its weights.
 PLANNING_KEYS = (
     "odometry.infer_radius", "odometry.sigma", "corrector.reset_state", "planning.goal_fusion", "planning.precision",
+    "planning.target",
 )  # fmt: skip
 
 

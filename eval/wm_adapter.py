@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from eval.cem import terminal_cost
 from goinav_sim.constants import MAX_ACTION
 
 
@@ -243,9 +244,16 @@ class WorldModelPlanning(PredictorPlanningModel):
     ``precision`` (default: the config's ``planning.precision``; ``geomamba.precision``: bfloat16
     autocast where the device has it, else fp32 with one logged line); latents and SSM states leave
     as float32 and :meth:`cost` is float64, so only the forward arithmetic changes.
+
+    Ranking target (``target``, default the config's ``planning.target``; A.7, Table 23): "fused" is
+    3.6's ``planning_cost`` against z_goal. "hidden" and "fused_hidden" also take the goal's SSM
+    summary H_goal (the goal image and map query with a fresh state, as z_goal) and add
+    ``||hidden_readout(zhat_H) - H_goal||^2``; the goal item is then ``[z_goal, H_goal]``.
     """
 
-    def __init__(self, wm: nn.Module, precision: str | None = None) -> None:
+    TARGETS = ("fused", "fused_hidden", "hidden")
+
+    def __init__(self, wm: nn.Module, precision: str | None = None, target: str | None = None) -> None:
         # no super().__init__: the rollouts go through wm.rollout, not through a bare predictor
         self.wm = wm.eval()
         p = next(wm.parameters())
@@ -266,6 +274,9 @@ class WorldModelPlanning(PredictorPlanningModel):
         self.geometry_input = str(getattr(geo, "input", "local"))
         self.drift_radius = float(getattr(odo, "infer_radius", 0.0))
         self.drift_sigma = float(getattr(odo, "sigma", 0.0))
+        self.target = str(target or getattr(getattr(cfg, "planning", None), "target", "fused"))
+        if self.target not in self.TARGETS:
+            raise ValueError(f"planning target {self.target!r}: expected one of {', '.join(self.TARGETS)}")
         # only a model that reads geometry gets the built inputs (DINO-WM ignores them)
         self.builds_geometry = bool(wm.reads_geometry) and (
             self.geometry_input != "local" or self.drift_radius > 0.0
@@ -304,11 +315,35 @@ class WorldModelPlanning(PredictorPlanningModel):
         return self._full(z).view(e, n, *z.shape[1:])
 
     def cost(self, z_h: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
-        """The model's planning cost of final latents (E, N, ...) against goals (E, ...): (E, N) in
-        float64, as ``eval.cem`` ranks candidates."""
+        """The planning cost of final latents (E, N, ...) against goal items (E, ...) at ``target``:
+        (E, N) in float64, as ``eval.cem`` ranks candidates."""
+        from geomamba.world_model import WorldModel
+
         e, n = z_h.shape[:2]
+        if self.target == "fused" and self.wm.planning_cost is WorldModel.planning_cost:  # not overridden
+            return terminal_cost(z_h, z_goal)  # 3.6's L2 by broadcasting: no goal copy per candidate
+        flat = z_h.flatten(0, 1)
         goal = self._repeat(z_goal.to(torch.float64), n)
-        return self.wm.planning_cost(z_h.to(torch.float64).flatten(0, 1), goal).view(e, n)
+        if self.target == "fused":
+            return self.wm.planning_cost(flat.to(torch.float64), goal).view(e, n)
+        width = z_h.shape[-1]  # the goal item is [z_goal, H_goal] along the last axis
+        with torch.no_grad():
+            readout = self.wm.hidden_readout(self._full(flat)).to(torch.float64)
+        total = (readout - goal[..., width:]).pow(2).flatten(1).sum(1)
+        if self.target == "fused_hidden":
+            total = total + self.wm.planning_cost(flat.to(torch.float64), goal[..., :width])
+        return total.view(e, n)
+
+    def _goal_hidden(self, rgb: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
+        """H_goal (1, d_h): the goal's SSM hidden summary, fresh state (A.7); a ValueError for a
+        model without an SSM or an aux head."""
+        parts = self.wm.diagnostic_parts(rgb, prior)
+        h = None if parts is None or parts.get("h") is None else self.wm.hidden_summary(parts["h"])
+        if h is None or self.wm.hidden_readout(parts["z_f"]) is None:
+            raise ValueError(
+                f"planning target {self.target}: the model has no SSM hidden state or aux head (A.7)"
+            )
+        return h
 
     def _images(self, arrays) -> torch.Tensor:
         import numpy as np
@@ -385,11 +420,12 @@ class WorldModelPlanning(PredictorPlanningModel):
                 int(key[1]), job, steps, self.drift_radius, self.drift_sigma
             )
         goal_prior = goal_prior_query(job, self.geometry_input if self.builds_geometry else "local")
+        rgb, prior = self._images([obs["goal_rgb"]]), self._floats([goal_prior])
         with self._autocast():
-            z_goal = self.wm.encode_goal(
-                self._images([obs["goal_rgb"]]), goal_prior=self._floats([goal_prior])
-            )
-        return self._full(z_goal)[0]
+            z_goal = self._full(self.wm.encode_goal(rgb, goal_prior=prior))
+            if self.target != "fused":
+                z_goal = torch.cat([z_goal, self._full(self._goal_hidden(rgb, prior))], -1)
+        return z_goal[0]
 
     def end_episode(self, key: Any) -> None:
         self._mem.pop(key, None)

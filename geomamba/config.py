@@ -305,6 +305,10 @@ class PlanningConfig:
     """Forward passes while planning (observation and goal encoding, CEM rollouts): "fp32" or "bf16"
     (bfloat16 autocast where the hardware has it, else fp32 with one logged line; the CEM cost stays
     float64). A planning-time key of ``goinav eval --set``. Measured: docs/evaluation.md, "Precision"."""
+    target: str = "fused"
+    """The CEM ranking target (A.7, Table 23): "fused" (3.6, the paper's default), "hidden" (the aux
+    head's read-out of the final latent against the goal's SSM summary) or "fused_hidden" (their
+    sum). A planning-time key of ``goinav eval --set``; the last two need the aux head and the SSM."""
 
 
 @dataclass
@@ -353,6 +357,7 @@ class GeoMambaConfig:
             "planning.goal_fusion": (self.planning.goal_fusion, ("online", "ema")),
             "train.precision": (self.train.precision, PRECISIONS),
             "planning.precision": (self.planning.precision, PRECISIONS),
+            "planning.target": (self.planning.target, ("fused", "fused_hidden", "hidden")),
         }
         for key, (value, allowed) in choices.items():
             if value not in allowed:
@@ -376,6 +381,9 @@ class GeoMambaConfig:
             raise ValueError("target.corrected needs corrector.enabled (the EMA SSM corrects the target)")
         if self.aux.enabled and not self.corrector.enabled:
             raise ValueError("aux.enabled needs corrector.enabled (the aux target is the SSM hidden state)")
+        if self.planning.target != "fused" and not self.aux.enabled:
+            raise ValueError(f"planning.target={self.planning.target} needs aux.enabled (A.7: the aux head "
+                             "reads the hidden state out of the final latent)")  # fmt: skip
         if self.predictor.window < 1 or self.train.clip_frames < 2:
             raise ValueError("predictor.window must be >= 1 and train.clip_frames >= 2")
         if self.predictor.rollout_weight < 0:
@@ -561,6 +569,8 @@ ABLATIONS: dict[str, list[str]] = {
     "direct_variational": ["train.curriculum=direct_variational"],
     "from_scratch_curriculum": ["train.curriculum=ladder"],
     "reset_state_ssm": ["corrector.reset_state=true"],  # Table 25 (planning-time)
+    "cem_target_fused_hidden": ["planning.target=fused_hidden"],  # Table 23 (planning-time)
+    "cem_target_hidden": ["planning.target=hidden"],  # Table 23 (planning-time)
     "dino_wm": ["model=dino_wm", "corrector.enabled=false", "aux.enabled=false"],  # Table 1, A.3.3
 }
 

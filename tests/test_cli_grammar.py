@@ -196,6 +196,7 @@ def test_listings_need_nothing_else():
         "corrector.reset_state",
         "planning.goal_fusion",
         "planning.precision",
+        "planning.target",
     ]
 
 

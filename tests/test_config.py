@@ -53,7 +53,7 @@ def test_help_survives_wrapped_values():
 
 def test_planning_holds_no_cem_protocol():
     names = {f.name for f in dataclasses.fields(PlanningConfig)}
-    assert names == {"max_action", "goal_fusion", "precision"}
+    assert names == {"max_action", "goal_fusion", "precision", "target"}
     assert not names & set(PlanningConfig.RETIRED)
     # The model-core benchmark times the paper's CEM protocol, which lives in eval.cem.
     paper = cem.PRESETS["paper"]

@@ -69,7 +69,7 @@ def test_no_model_name_branches_outside_the_registry():
 
 def test_the_adapter_cost_is_the_planner_cost():
     """``WorldModelPlanning.cost`` (the model's planning_cost) ranks candidates exactly as eval.cem."""
-    from eval.cem import _costs
+    from eval.cem import terminal_cost
     from eval.wm_adapter import WorldModelPlanning
 
     g = torch.Generator().manual_seed(0)
@@ -79,7 +79,11 @@ def test_the_adapter_cost_is_the_planner_cost():
         z_h = torch.randn(3, *shape, generator=g)
         z_goal = torch.randn(3, *shape[1:], generator=g)
         got = adapter.cost(z_h, z_goal)
-        assert got.dtype == torch.float64 and torch.equal(got, _costs(z_h, z_goal))
+        # the adapter's broadcast shortcut for the default cost is the model's planning_cost, bit for bit
+        flat_goal = z_goal.double()[:, None].expand(3, 16, *shape[1:]).flatten(0, 1)
+        own = adapter.wm.planning_cost(z_h.double().flatten(0, 1), flat_goal).view(3, 16)
+        assert got.dtype == torch.float64 and torch.equal(got, terminal_cost(z_h, z_goal))
+        assert torch.equal(own, got)
 
 
 TOY_MODULE = '''

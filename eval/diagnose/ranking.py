@@ -106,7 +106,9 @@ def ranking_study(
     chosen = _starts(jobs, starts)
     if not chosen:
         return {t: {k: M.Missing("the suite lists no jobs") for k in M.RANKING_KEYS} for t in TARGETS}
-    adapter = WorldModelPlanning(wm)
+    # explicit targets: each of TARGETS is ranked whatever planning.target the config plans with
+    adapter = WorldModelPlanning(wm, target="fused")
+    hidden_adapter = WorldModelPlanning(wm, target="hidden")
     cfg = replace(cem_cfg, iterations=1)
     oracle = GeodesicOracle()
     costs: dict[str, list] = {t: [] for t in TARGETS}
@@ -127,7 +129,7 @@ def ranking_study(
             cand = seen["candidates"][0]
             fused = seen["costs"][0].double().cpu().numpy()
             costs["fused"].append(fused)
-            hidden = _hidden_costs(wm, adapter, job, obs, z, cand)
+            hidden = _hidden_costs(hidden_adapter, adapter.rollout(z[None], cand[None]), key, job, obs, info)
             if isinstance(hidden, str):
                 hidden_reason = hidden
             else:
@@ -223,14 +225,13 @@ def _encoded_target(cfg, n: int, enc_costs, fused, dist, reached, reason) -> dic
     return {**M.ranking_metrics(np.stack(enc_costs), d, r, k), "candidates": n, "fused_spearman": own}
 
 
-def _hidden_costs(wm, adapter, job, obs, z, cand) -> np.ndarray | str:
-    """C_Hidden = ||A(zhat_H) - H_goal||^2 per candidate (A.7), or why the model has none."""
-    z_h = adapter.rollout(z[None], cand[None])[0]
-    readout = wm.hidden_readout(z_h)
-    if readout is None:
-        return "the model has no auxiliary hidden-state head (A.7's hidden targets need one)"
-    parts = L.goal_diagnostic_parts(adapter, job, obs["goal_rgb"])
-    h_goal = None if parts is None or parts.get("h") is None else wm.hidden_summary(parts["h"])
-    if h_goal is None:
-        return "the model has no SSM hidden state at the goal"
-    return (readout.double() - h_goal.double()).pow(2).flatten(1).sum(1).cpu().numpy()
+def _hidden_costs(hidden, z_h, key, job, obs, info) -> np.ndarray | str:
+    """C_Hidden = ||A(zhat_H) - H_goal||^2 per candidate (A.7) of the final latents ``z_h`` (1, N, d),
+    by the planner's own "hidden" target (``hidden``, an adapter), or why the model has none."""
+    try:
+        goal = hidden.goal_item(key, job, obs, info)
+    except ValueError as exc:
+        return str(exc)
+    finally:
+        hidden.end_episode(key)
+    return hidden.cost(z_h, goal[None])[0].cpu().numpy()

@@ -1,0 +1,128 @@
+"""The CEM ranking target switch ``planning.target`` (A.7, Table 23): "fused" is 3.6's cost, unchanged;
+"hidden" is ||A(zhat_H) - H_goal||^2 with H_goal the goal's SSM summary; "fused_hidden" their sum.
+Checked against the formula written out from the model's parts; ``goinav diagnose`` ranks its hidden
+targets through the same adapter."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from eval.cem import get_preset, seed_generator, solve, terminal_cost
+from eval.eval_command import planning_overrides
+from eval.wm_adapter import WorldModelPlanning
+from geomamba.aux import hidden_target
+from geomamba.config import apply_overrides, preset
+from geomamba.world_model import build_model
+
+torch.set_num_threads(1)
+
+
+def _tiny_wm(ablation=None):
+    torch.manual_seed(0)
+    wm = build_model(preset("tiny", ablation=ablation))
+    with torch.no_grad():  # zero-initialised gates would make the predictor and aux head trivial
+        g = torch.Generator().manual_seed(1)
+        for prm in wm.parameters():
+            if prm.abs().sum() == 0:
+                prm.copy_(torch.randn(prm.shape, generator=g) * 0.05)
+    return wm.eval()
+
+
+def _obs():
+    rng = np.random.default_rng(0)
+    prior = rng.standard_normal((1024, 5)).astype(np.float32)
+    prior[:, 3:] = prior[:, 3:] > 0
+    obs = {"rgb": rng.standard_normal((256, 384)).astype(np.float32), "prior": prior,
+           "goal_rgb": rng.standard_normal((256, 384)).astype(np.float32)}  # fmt: skip
+    return obs, {"goal_x": 0.5, "goal_z": -0.5, "map_boxes": []}
+
+
+def _goal_parts(wm, obs, job):
+    """(z_goal, H_goal) written out from the model's parts: the goal image and map query, fresh state."""
+    from eval.wm_adapter import goal_prior_query
+
+    rgb = torch.as_tensor(obs["goal_rgb"][None])
+    prior = torch.as_tensor(goal_prior_query(job)[None])
+    with torch.no_grad():
+        z_goal = wm.encode_goal(rgb, goal_prior=prior)
+        h = hidden_target(wm.diagnostic_parts(rgb, prior)["h"])
+    return z_goal[0], h[0]
+
+
+def test_each_target_is_its_formula():
+    wm = _tiny_wm()
+    obs, job = _obs()
+    z_goal, h_goal = _goal_parts(wm, obs, job)
+    z_h = torch.randn(2, 5, wm.cfg.dim, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        readout = wm.aux_head(z_h.flatten(0, 1)).view(2, 5, -1).double()
+    fused = (z_h.double() - z_goal.double()).pow(2).sum(-1)
+    hidden = (readout - h_goal.double()).pow(2).sum(-1)
+    want = {"fused": fused, "hidden": hidden, "fused_hidden": fused + hidden}
+    for target, expected in want.items():
+        ad = WorldModelPlanning(wm, target=target)
+        goal = ad.goal_item(("j", 0), job, obs, {})
+        width = wm.cfg.dim + (0 if target == "fused" else h_goal.shape[-1])
+        assert goal.shape == (width,)
+        got = ad.cost(z_h, goal[None].expand(2, -1))
+        assert got.dtype == torch.float64
+        torch.testing.assert_close(got, expected, rtol=1e-6, atol=1e-9)
+    # fused is 3.6's cost exactly, the one eval.cem ranks by
+    ad = WorldModelPlanning(wm)
+    assert ad.target == "fused"
+    goal = ad.goal_item(("j", 0), job, obs, {})
+    assert torch.equal(ad.cost(z_h, goal[None].expand(2, -1)), terminal_cost(z_h, goal[None].expand(2, -1)))
+
+
+def test_the_config_key_picks_the_target_and_changes_the_plan():
+    wm = _tiny_wm()
+    obs, job = _obs()
+    actions = {}
+    for target in ("fused", "fused_hidden", "hidden"):
+        wm.cfg = apply_overrides(preset("tiny"), planning_overrides([f"planning.target={target}"]))
+        ad = WorldModelPlanning(wm)
+        assert ad.target == target
+        g = ad.goal_item(("j", 0), job, obs, {})
+        z = ad.observation_item(("j", 0), obs, {"block": 0})
+        res = solve(ad, get_preset("tiny"), [z], None, [seed_generator(0, "j")], z_goal=g[None])
+        actions[target] = res.action
+    assert not torch.equal(actions["fused"], actions["hidden"])
+    assert not torch.equal(actions["fused"], actions["fused_hidden"])
+
+
+def test_a_target_without_its_parts_is_refused():
+    with pytest.raises(ValueError, match="planning.target='x'"):
+        preset("tiny", ["planning.target=x"])
+    with pytest.raises(ValueError, match="needs aux.enabled"):
+        preset("tiny", ["aux.enabled=false", "planning.target=fused_hidden"])
+    with pytest.raises(ValueError, match="planning target 'x'"):
+        WorldModelPlanning(_tiny_wm(), target="x")
+    obs, job = _obs()
+    for ablation in ("no_ssm", "dino_wm"):  # no SSM hidden state, no aux head
+        ad = WorldModelPlanning(_tiny_wm(ablation), target="hidden")
+        with pytest.raises(ValueError, match="no SSM hidden state or aux head"):
+            ad.goal_item(("j", 0), job, obs, {})
+    assert "planning.target=fused_hidden" in planning_overrides(["planning.target=fused_hidden"])
+
+
+def test_the_planner_ranks_by_a_model_s_own_planning_cost():
+    """A model that overrides planning_cost (here L1) is ranked by it in the CEM, not by 3.6's L2."""
+    wm = _tiny_wm()
+    obs, job = _obs()
+    l1 = lambda z, g: (z - g).abs().flatten(1).sum(1)  # noqa: E731
+    seen = {}
+    for name, fn in (("l2", None), ("l1", l1)):
+        if fn is not None:
+            wm.planning_cost = fn  # an instance attribute shadows the class's (a model overriding it)
+        ad = WorldModelPlanning(wm)
+        g = ad.goal_item(("j", 0), job, obs, {})
+        z = ad.observation_item(("j", 0), obs, {"block": 0})
+        trace = {}
+        solve(ad, get_preset("tiny"), [z], None, [seed_generator(0, "j")], z_goal=g[None],
+              trace=lambda it, _e, d, trace=trace: trace.setdefault(it, d))  # fmt: skip
+        seen[name] = (trace[0]["costs"][0], ad.rollout(z[None], trace[0]["candidates"])[0], g)
+    costs, z_h, g = seen["l1"]
+    torch.testing.assert_close(costs, l1(z_h.double(), g.double()[None]), rtol=1e-9, atol=1e-9)
+    assert not torch.allclose(seen["l1"][0], seen["l2"][0])
