@@ -182,3 +182,36 @@ def make_val_dataset(root: Path, features: bool = True) -> Path:
     if features:
         build_feature_cache(root, TINY_ENCODER, cache_root=root.parent / "features")
     return root
+
+
+# --- a tiny world model and observation for planning tests (adapter, CEM, precision, targets) ---------
+def tiny_planning_model(overrides=(), ablation: str | None = None):
+    """The tiny preset's world model (``ablation`` and ``overrides`` applied), in eval mode, seeded,
+    with its zero-initialised parameters filled: AdaLN-Zero and zero gates would make the predictor
+    ignore actions and the aux head read nothing."""
+    import torch
+
+    from geomamba.config import preset
+    from geomamba.world_model import build_model
+
+    torch.manual_seed(0)
+    wm = build_model(preset("tiny", list(overrides), ablation=ablation))
+    with torch.no_grad():
+        g = torch.Generator().manual_seed(1)
+        for prm in wm.parameters():
+            if prm.abs().sum() == 0:
+                prm.copy_(torch.randn(prm.shape, generator=g) * 0.05)
+    return wm.eval()
+
+
+def planning_observation():
+    """(observation with pre-encoded view tokens, a local prior and the goal's tokens; a job with an
+    empty map): what ``WorldModelPlanning`` reads, without a simulator."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    prior = rng.standard_normal((1024, 5)).astype(np.float32)
+    prior[:, 3:] = prior[:, 3:] > 0
+    obs = {"rgb": rng.standard_normal((256, 384)).astype(np.float32), "prior": prior,
+           "goal_rgb": rng.standard_normal((256, 384)).astype(np.float32)}  # fmt: skip
+    return obs, {"goal_x": 0.5, "goal_z": -0.5, "map_boxes": []}

@@ -5,7 +5,6 @@ targets through the same adapter."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 
@@ -14,29 +13,9 @@ from eval.eval_command import planning_overrides
 from eval.wm_adapter import WorldModelPlanning
 from geomamba.aux import hidden_target
 from geomamba.config import apply_overrides, preset
-from geomamba.world_model import build_model
+from tests.data_factories import planning_observation, tiny_planning_model
 
 torch.set_num_threads(1)
-
-
-def _tiny_wm(ablation=None):
-    torch.manual_seed(0)
-    wm = build_model(preset("tiny", ablation=ablation))
-    with torch.no_grad():  # zero-initialised gates would make the predictor and aux head trivial
-        g = torch.Generator().manual_seed(1)
-        for prm in wm.parameters():
-            if prm.abs().sum() == 0:
-                prm.copy_(torch.randn(prm.shape, generator=g) * 0.05)
-    return wm.eval()
-
-
-def _obs():
-    rng = np.random.default_rng(0)
-    prior = rng.standard_normal((1024, 5)).astype(np.float32)
-    prior[:, 3:] = prior[:, 3:] > 0
-    obs = {"rgb": rng.standard_normal((256, 384)).astype(np.float32), "prior": prior,
-           "goal_rgb": rng.standard_normal((256, 384)).astype(np.float32)}  # fmt: skip
-    return obs, {"goal_x": 0.5, "goal_z": -0.5, "map_boxes": []}
 
 
 def _goal_parts(wm, obs, job):
@@ -52,8 +31,8 @@ def _goal_parts(wm, obs, job):
 
 
 def test_each_target_is_its_formula():
-    wm = _tiny_wm()
-    obs, job = _obs()
+    wm = tiny_planning_model()
+    obs, job = planning_observation()
     z_goal, h_goal = _goal_parts(wm, obs, job)
     z_h = torch.randn(2, 5, wm.cfg.dim, generator=torch.Generator().manual_seed(2))
     with torch.no_grad():
@@ -77,8 +56,8 @@ def test_each_target_is_its_formula():
 
 
 def test_the_config_key_picks_the_target_and_changes_the_plan():
-    wm = _tiny_wm()
-    obs, job = _obs()
+    wm = tiny_planning_model()
+    obs, job = planning_observation()
     actions = {}
     for target in ("fused", "fused_hidden", "hidden"):
         wm.cfg = apply_overrides(preset("tiny"), planning_overrides([f"planning.target={target}"]))
@@ -98,10 +77,10 @@ def test_a_target_without_its_parts_is_refused():
     with pytest.raises(ValueError, match="needs aux.enabled"):
         preset("tiny", ["aux.enabled=false", "planning.target=fused_hidden"])
     with pytest.raises(ValueError, match="planning target 'x'"):
-        WorldModelPlanning(_tiny_wm(), target="x")
-    obs, job = _obs()
+        WorldModelPlanning(tiny_planning_model(), target="x")
+    obs, job = planning_observation()
     for ablation in ("no_ssm", "dino_wm"):  # no SSM hidden state, no aux head
-        ad = WorldModelPlanning(_tiny_wm(ablation), target="hidden")
+        ad = WorldModelPlanning(tiny_planning_model(ablation=ablation), target="hidden")
         with pytest.raises(ValueError, match="no SSM hidden state or aux head"):
             ad.goal_item(("j", 0), job, obs, {})
     assert "planning.target=fused_hidden" in planning_overrides(["planning.target=fused_hidden"])
@@ -109,8 +88,8 @@ def test_a_target_without_its_parts_is_refused():
 
 def test_the_planner_ranks_by_a_model_s_own_planning_cost():
     """A model that overrides planning_cost (here L1) is ranked by it in the CEM, not by 3.6's L2."""
-    wm = _tiny_wm()
-    obs, job = _obs()
+    wm = tiny_planning_model()
+    obs, job = planning_observation()
     l1 = lambda z, g: (z - g).abs().flatten(1).sum(1)  # noqa: E731
     seen = {}
     for name, fn in (("l2", None), ("l1", l1)):

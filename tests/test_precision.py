@@ -16,7 +16,7 @@ from eval.wm_adapter import WorldModelPlanning
 from geomamba import precision
 from geomamba.config import GeoMambaConfig, apply_overrides, describe_fields, preset, strip_retired
 from geomamba.train import train
-from geomamba.world_model import build_model
+from tests.data_factories import planning_observation, tiny_planning_model
 
 torch.set_num_threads(1)
 
@@ -99,7 +99,7 @@ def test_training_falls_back_to_fp32_bit_for_bit(monkeypatch, tmp_path):
 
 def test_planning_falls_back_to_fp32(monkeypatch, capsys):
     _unsupported(monkeypatch)
-    wm = _tiny_wm(["planning.precision=bf16"])
+    wm = tiny_planning_model(["planning.precision=bf16"])
     assert WorldModelPlanning(wm).precision == "fp32"
     assert WorldModelPlanning(wm).precision == "fp32"
     err = capsys.readouterr().err.splitlines()
@@ -120,9 +120,9 @@ def test_fp32_training_enters_no_autocast(monkeypatch, tmp_path):
 
 
 def test_fp32_planning_is_the_model_itself():
-    wm = _tiny_wm()
+    wm = tiny_planning_model()
     ad = WorldModelPlanning(wm)
-    obs, job = _obs()
+    obs, job = planning_observation()
     z = ad.observation_item(("j", 0), obs, {"block": 0})
     ref_z, _ = wm.encode_obs(torch.as_tensor(obs["rgb"][None]), prior=torch.as_tensor(obs["prior"][None]))
     assert torch.equal(z, ref_z[0])
@@ -147,8 +147,8 @@ def test_bf16_training_runs_close_with_fp32_weights(tmp_path):
 
 
 def test_bf16_planning_runs_close_and_returns_fp32():
-    wm = _tiny_wm()
-    obs, job = _obs()
+    wm = tiny_planning_model()
+    obs, job = planning_observation()
     out = {}
     for p in ("fp32", "bf16"):
         with precision.emulate_bf16():
@@ -169,26 +169,6 @@ def test_bf16_planning_runs_close_and_returns_fp32():
 
 
 # --- helpers ----------------------------------------------------------------------------------------
-def _tiny_wm(overrides=()):
-    torch.manual_seed(0)
-    wm = build_model(preset("tiny", list(overrides)))
-    with torch.no_grad():  # AdaLN-Zero and zero-initialised gates would make the predictor ignore actions
-        g = torch.Generator().manual_seed(1)
-        for prm in wm.parameters():
-            if prm.abs().sum() == 0:
-                prm.copy_(torch.randn(prm.shape, generator=g) * 0.05)
-    return wm.eval()
-
-
-def _obs():
-    rng = np.random.default_rng(0)
-    prior = rng.standard_normal((1024, 5)).astype(np.float32)
-    prior[:, 3:] = prior[:, 3:] > 0
-    obs = {"rgb": rng.standard_normal((256, 384)).astype(np.float32), "prior": prior,
-           "goal_rgb": rng.standard_normal((256, 384)).astype(np.float32)}  # fmt: skip
-    return obs, {"goal_x": 0.5, "goal_z": -0.5, "map_boxes": []}
-
-
 def _tensors(run, raw=False):
     path = next((run / "checkpoints").glob("*_last.safetensors"))
     with safe_open(str(path), framework="pt") as f:
