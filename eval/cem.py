@@ -129,8 +129,9 @@ class CEMResult:
 
 TraceFn = Callable[[int, int | None, dict[str, torch.Tensor]], None]
 """``trace(iteration, env_index or None for a batched round, tensors)``; tensors are ``candidates``
-(E, N, H, 2), ``costs`` (E, N), ``elite_idx`` (E, K), ``mean`` and ``std`` (E, H, 2) after the
-refit. For tests and diagnostics only."""
+(E, N, H, 2), ``finals`` (E, N, ...) the model's final predicted latents they were ranked by, ``costs``
+(E, N), ``elite_idx`` (E, K), ``mean`` and ``std`` (E, H, 2) after the refit. For tests and
+diagnostics only."""
 
 
 def seed_generator(*key: int | str) -> torch.Generator:
@@ -238,14 +239,12 @@ def solve(
     for it in range(cfg.iterations):
         noise = torch.stack([torch.randn(shape, generator=g, dtype=dtype) for g in generators])
         cand = _sample(cfg, mean, std, noise.to(device))
-        costs = _model_costs(model, model.rollout(state, cand), z_goal)
+        finals = model.rollout(state, cand)
+        costs = _model_costs(model, finals, z_goal)
         elite_idx, mean, std, best = _refit(cfg, cand, costs)
         if trace is not None:
-            trace(
-                it,
-                None,
-                {"candidates": cand, "costs": costs, "elite_idx": elite_idx, "mean": mean, "std": std},
-            )
+            trace(it, None, {"candidates": cand, "finals": finals, "costs": costs, "elite_idx": elite_idx,
+                             "mean": mean, "std": std})  # fmt: skip
     return CEMResult(plan=mean, action=mean[:, 0].clone(), cost=best.cpu())
 
 
@@ -278,14 +277,12 @@ def solve_naive(
             state = model.encode([obs[e]])
             noise = torch.randn(shape, generator=generators[e], dtype=dtype)[None]
             cand = _sample(cfg, mean, std, noise.to(device))
-            costs = _model_costs(model, model.rollout_naive(state, cand), zg)
+            finals = model.rollout_naive(state, cand)
+            costs = _model_costs(model, finals, zg)
             elite_idx, mean, std, best = _refit(cfg, cand, costs)
             if trace is not None:
-                trace(
-                    it,
-                    e,
-                    {"candidates": cand, "costs": costs, "elite_idx": elite_idx, "mean": mean, "std": std},
-                )
+                trace(it, e, {"candidates": cand, "finals": finals, "costs": costs, "elite_idx": elite_idx,
+                              "mean": mean, "std": std})  # fmt: skip
         plans.append(mean)
         costs_out.append(best.cpu())
     plan = torch.cat(plans)

@@ -101,6 +101,7 @@ def test_samples_in_disk_and_configured_rounds():
         assert env is None
         assert t["candidates"].shape == (2, cfg.num_candidates, cfg.horizon, 2)
         assert t["elite_idx"].shape == (2, cfg.num_elites)
+        assert t["finals"].shape[:2] == (2, cfg.num_candidates)
         assert (torch.linalg.vector_norm(t["candidates"], dim=-1) <= cfg.max_action + 1e-6).all()
         # Elites are exactly the K cheapest; the refit mean is their mean; sd is floored.
         for e in range(2):

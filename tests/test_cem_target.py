@@ -101,7 +101,35 @@ def test_the_planner_ranks_by_a_model_s_own_planning_cost():
         trace = {}
         solve(ad, get_preset("tiny"), [z], None, [seed_generator(0, "j")], z_goal=g[None],
               trace=lambda it, _e, d, trace=trace: trace.setdefault(it, d))  # fmt: skip
-        seen[name] = (trace[0]["costs"][0], ad.rollout(z[None], trace[0]["candidates"])[0], g)
+        seen[name] = (trace[0]["costs"][0], trace[0]["finals"][0], g)
+        assert torch.equal(trace[0]["finals"], ad.rollout(z[None], trace[0]["candidates"]))
     costs, z_h, g = seen["l1"]
     torch.testing.assert_close(costs, l1(z_h.double(), g.double()[None]), rtol=1e-9, atol=1e-9)
     assert not torch.allclose(seen["l1"][0], seen["l2"][0])
+
+
+class _CountingVision(torch.nn.Module):
+    """A stand-in frozen encoder: uint8 (B, 256, 256, 3) -> (B, 256, 384) tokens, counting its calls."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls = 0
+        self.proj = torch.randn(3 * 16 * 16, 384, generator=torch.Generator().manual_seed(3)) / 28
+
+    def forward(self, rgb):
+        self.calls += 1
+        patches = rgb.float().div(255).unfold(1, 16, 16).unfold(2, 16, 16)  # (B, 16, 16, 3, 16, 16)
+        return patches.flatten(3).flatten(1, 2) @ self.proj
+
+
+def test_a_hidden_target_encodes_the_goal_image_once():
+    wm = tiny_planning_model()
+    obs, job = planning_observation()
+    obs["goal_rgb"] = torch.randint(0, 256, (256, 256, 3), generator=torch.Generator().manual_seed(4),
+                                    dtype=torch.uint8).numpy()  # fmt: skip
+    wm.vision = _CountingVision()
+    goal = WorldModelPlanning(wm, target="fused_hidden").goal_item(("j", 0), job, obs, {})
+    assert wm.vision.calls == 1
+    tokens = wm.vision(torch.as_tensor(obs["goal_rgb"][None]))
+    want = WorldModelPlanning(wm, target="fused_hidden").goal_item(("j", 0), job, {"goal_rgb": tokens[0]}, {})
+    assert torch.equal(goal, want)

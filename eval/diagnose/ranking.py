@@ -129,7 +129,7 @@ def ranking_study(
             cand = seen["candidates"][0]
             fused = seen["costs"][0].double().cpu().numpy()
             costs["fused"].append(fused)
-            hidden = _hidden_costs(hidden_adapter, adapter.rollout(z[None], cand[None]), key, job, obs, info)
+            hidden = _hidden_costs(hidden_adapter, seen["finals"], key, job, obs, info)
             if isinstance(hidden, str):
                 hidden_reason = hidden
             else:
