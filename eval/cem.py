@@ -77,6 +77,11 @@ PRESETS: dict[str, CEMConfig] = {
     # 10 %) and three rounds: 3 x 64 x 8 = 1,536 predictions per action, 6.7x fewer than `paper`.
     # The horizon stays 8 so the planner still sees around the barrier.
     "cpu": CEMConfig(num_candidates=64, num_elites=8, iterations=3),
+    # `cpu` with half the horizon, 768 predictions per action: the `cpu` GeoMamba-WM's rollouts
+    # forget where they start by h = 8 but not by h = 4 (`goinav diagnose` context_use), so its
+    # terminal cost at h = 8 ranks action sequences the same at every state (docs/evaluation.md,
+    # "The h = 8 rollout forgets where it starts"). Chosen on the validation jobs.
+    "cpu-h4": CEMConfig(num_candidates=64, num_elites=8, iterations=3, horizon=4),
     # Smoke tests and the demo only: 2 x 32 x 8 = 512 predictions per action.
     "tiny": CEMConfig(num_candidates=32, num_elites=4, iterations=2),
 }

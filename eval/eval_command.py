@@ -203,7 +203,10 @@ def eval_command(
         None, "--checkpoint", help="Training run (checkpoint) of the world model to plan with."
     ),
     policy: str | None = typer.Option(
-        None, "--policy", help="Reference policy instead of a model: oracle (privileged A*) or random."
+        None,
+        "--policy",
+        help="Reference policy instead of a model: oracle (privileged A*), random, or straight "
+        "(straight at the goal, blind to the barrier).",
     ),
     jobs: str = typer.Option(
         "suite",
@@ -238,7 +241,8 @@ def eval_command(
     planner_preset: str | None = typer.Option(
         None,
         "--planner-preset",
-        help="The planner's preset; for cem: paper (A.2.6 exactly), cpu (2 cores, the default) or tiny.",
+        help="The planner's preset; for cem: paper (A.2.6 exactly), cpu (2 cores, the default), cpu-h4 (cpu "
+        "with horizon 4) or tiny.",
     ),
     resume: bool = typer.Option(
         False,
@@ -292,7 +296,7 @@ def eval_command(
     # one meaning per option (issue 17): --suite is a file (goinav score), the group selector --group
     suite = renamed(group, old_group, name="group", new="--group", old="--suite GROUP")
     if (checkpoint is None) == (policy is None):
-        fail("pass exactly one of --checkpoint RUN and --policy oracle|random")
+        fail(f"pass exactly one of --checkpoint RUN and --policy {'|'.join(POLICY_NAMES)}")
     if policy is not None and policy not in POLICY_NAMES:
         fail(f"unknown --policy {policy!r} (choose from {', '.join(POLICY_NAMES)})")
     if suite not in SUITES:

@@ -2,6 +2,7 @@
 
 - :class:`OraclePolicy`: privileged A* on the physical scene (a sanity check of the pipeline);
 - :class:`RandomPolicy`: uniform in the action disk, seeded per (seed, job) (the floor);
+- :class:`StraightPolicy`: straight at the goal, blind to the barrier (what ignoring it gets);
 - :class:`PlannerPolicy`: a registered planner (:mod:`eval.planners`, CEM by default) over a world model.
 
 A policy is batched: ``act`` gets several episodes at once, so a planner solves many jobs in one
@@ -155,6 +156,36 @@ class RandomPolicy:
         return {"policy": self.name}
 
 
+class StraightPolicy:
+    """Straight at the goal: each block the displacement towards the goal from the measured position,
+    at most 0.4 m (privileged goal position; no map, no view). What a planner that ignores the
+    barrier gets: it succeeds only where the straight line is open (a curtain it pushes through, a
+    barrier moved off the line). docs/evaluation.md, "The h = 8 rollout forgets where it starts"."""
+
+    name = "straight"
+
+    def __init__(self) -> None:
+        self._goal: dict[EpisodeKey, tuple[float, float]] = {}
+
+    def begin(self, key, job, obs, info):
+        self._goal[key] = (float(job["goal_x"]), float(job["goal_z"]))
+
+    def act(self, keys, obs, infos):
+        out = np.zeros((len(keys), 2))
+        for i, (k, info) in enumerate(zip(keys, infos, strict=True)):
+            (x, z), (gx, gz) = xz(info), self._goal[k]
+            d = np.array([gx - x, gz - z])
+            dist = float(np.hypot(*d))
+            out[i] = d if dist <= C.MAX_ACTION else d * (C.MAX_ACTION / dist)
+        return out
+
+    def end(self, key):
+        self._goal.pop(key, None)
+
+    def describe(self):
+        return {"policy": self.name}
+
+
 class PlannerPolicy:
     """A registered planner (:mod:`eval.planners`, CEM by default) over a world model (paper 3.6,
     A.2.6), receding horizon, batched over episodes.
@@ -229,15 +260,17 @@ class PlannerPolicy:
         }
 
 
-POLICY_NAMES = ("oracle", "random")
+POLICY_NAMES = ("oracle", "random", "straight")
 
 
 def make_reference_policy(name: str) -> Policy:
-    """``oracle`` or ``random``."""
+    """``oracle``, ``random`` or ``straight``."""
     if name == "oracle":
         return OraclePolicy()
     if name == "random":
         return RandomPolicy()
+    if name == "straight":
+        return StraightPolicy()
     raise ValueError(f"unknown reference policy {name!r} (choose from {', '.join(POLICY_NAMES)})")
 
 

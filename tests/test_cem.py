@@ -4,6 +4,7 @@ disk, the configured elites and iterations, and goal reaching with an analytic w
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -48,6 +49,8 @@ def test_paper_preset_is_a26():
     assert (cfg.init_std, cfg.min_std, cfg.max_action) == (0.15, 0.01, 0.40)
     assert cfg.model_evals_per_action == 10240  # A.2.7
     assert PRESETS["cpu"].model_evals_per_action < cfg.model_evals_per_action
+    # cpu-h4 is cpu with half the horizon and nothing else
+    assert PRESETS["cpu-h4"] == replace(PRESETS["cpu"], horizon=4)
     with pytest.raises(ValueError):
         get_preset("nope")
     with pytest.raises(ValueError):
@@ -187,7 +190,7 @@ def _closed_loop(model: PointMassModel, start, goal, cfg, max_blocks=30):
     return False, path
 
 
-@pytest.mark.parametrize("preset", ["cpu", "tiny"])
+@pytest.mark.parametrize("preset", ["cpu", "cpu-h4", "tiny"])
 def test_reaches_goal_open_room(preset):
     ok, path = _closed_loop(PointMassModel(), (0.1, -1.1), (-0.1, 1.1), get_preset(preset))
     assert ok

@@ -596,3 +596,22 @@ def test_checkpoint_of_a_training_run_loads(tmp_path):
     assert not wm.training
     with pytest.raises(CheckpointError, match="no checkpoints"):
         load_world_model(tmp_path, vision=PatchStub())
+
+
+def test_straight_policy_heads_at_the_goal_and_stops_at_the_barrier(tmp_path):
+    from eval.policies import StraightPolicy
+
+    job = dict(JOBS[0])
+    pol = StraightPolicy()
+    pol.begin(("j", 42), job, {}, {})
+    far = pol.act([("j", 42)], [{}], [{"position": (job["start_x"], job["start_z"])}])[0]
+    to_goal = np.array([job["goal_x"] - job["start_x"], job["goal_z"] - job["start_z"]])
+    assert np.hypot(*far) == pytest.approx(C.MAX_ACTION)
+    assert far[0] * to_goal[1] - far[1] * to_goal[0] == pytest.approx(0.0, abs=1e-12) and far @ to_goal > 0
+    near = pol.act([("j", 42)], [{}], [{"position": (job["goal_x"] - 0.1, job["goal_z"])}])[0]
+    assert near == pytest.approx([0.1, 0.0])  # the last step lands on the goal
+    # every aligned job puts a rigid barrier across the straight line (A.1): blocked there, through without it
+    open_job = dict(job, job_id=job["job_id"] + "-open", physical_boxes=[])
+    res = evaluate([job, open_job], [42], ReferencePolicyFactory("straight"), tmp_path / "s", env_factory=ToyEnv,
+                   progress=False, clock=zero_clock)  # fmt: skip
+    assert [r["success"] for r in res.rows] == [False, True]

@@ -250,3 +250,48 @@ def _toy_clips_for_stats():
     from eval.diagnose.collect import collect_clips
 
     return collect_clips(_toy_model(False), _toy_batches())
+
+
+def _windows(pred, swapped):
+    from eval.diagnose.collect import WindowLatents
+
+    n = len(pred)
+    return WindowLatents(
+        pred[:, :2], pred, pred[:, :2], None, None, None, {}, np.zeros(n), pred_swapped=swapped
+    )
+
+
+def test_context_use_is_zero_for_a_rollout_of_the_actions_alone_and_one_for_unrelated_starts():
+    from eval.diagnose import analyze as A
+    from eval.diagnose.collect import HORIZON
+
+    rng = np.random.default_rng(5)
+    pred = rng.normal(size=(4000, HORIZON, 6))
+    blind = A._context_use(_windows(pred, pred.copy()), "")
+    assert all(blind[f"h{h + 1}"] == 0.0 for h in range(HORIZON)) and blind["n"] == 4000
+    unrelated = A._context_use(_windows(pred, rng.normal(size=pred.shape)), "")
+    assert all(abs(unrelated[f"h{h + 1}"] - 1.0) < 0.05 for h in range(HORIZON))
+    half = pred.copy()
+    half[:, -1] = 0.5 * pred[:, -1] + 0.5 * rng.normal(size=pred[:, -1].shape)  # half of h8 from the start
+    assert 0.0 < A._context_use(_windows(pred, half), "")["h8"] < 1.0
+    swapped = pred.copy()
+    swapped[:10] = np.nan  # windows alone in their batch have no other start: left out
+    assert A._context_use(_windows(pred, swapped), "")["n"] == 3990
+    assert isinstance(A._context_use(None, "no windows")["h8"], A.Missing)
+    warned = A.warnings({"context_use": blind, "zg": {"feature_std": 1.0}, "zo": {"erank": None},
+                         "fused": {"erank": None}}, {}, {}, None)  # fmt: skip
+    assert any("hardly depends on where it starts" in w for w in warned), warned
+
+
+def test_collected_windows_roll_each_window_s_actions_out_from_another_start():
+    from eval.diagnose import analyze as A
+    from eval.diagnose.collect import HORIZON, collect_windows
+
+    wm = _toy_model(False)
+    w = collect_windows(wm, _toy_batches(b=4, t=1 + HORIZON))
+    assert w.pred_swapped.shape == w.pred.shape
+    own = A._context_use(w, "")
+    assert own["n"] == 12 and own["h1"] > 0.05  # the toy predictor reads its start
+    # a rollout of the actions alone
+    wm.predictor.rollout = lambda z, a, *rest: torch.cumsum(a, 1).repeat(1, 1, z.shape[-1] // 2)
+    assert A._context_use(collect_windows(wm, _toy_batches(b=4, t=1 + HORIZON)), "")["h1"] == 0.0

@@ -20,6 +20,9 @@ ERANK_FLOOR = 0.05
 """Warn when the effective rank of Z_o or the fused latent is below this share of its width (issue 15)."""
 DELTA_FUSED_FLOOR = 0.01
 """Warn when permuting the geometry moves the fused latent by less than this (Table 13's Delta_fused)."""
+CONTEXT_USE_FLOOR = 0.1
+"""Warn when the h = 8 prediction's ``context_use`` is below this: a tenth of the spread two unrelated
+starts would give, so the rollout is nearly a function of the actions alone."""
 ZG_SPREAD_FLOOR = 1e-3
 """Warn when Z_g's mean feature std is below this share of its RMS value: a constant geometry latent."""
 LATENT_USE_FLOOR = 0.01
@@ -62,8 +65,30 @@ def representation_stats(c: ClipLatents, w: WindowLatents | None, w_reason: str,
         "pred_h8": _stat(None if w is None else w.pred[:, HORIZON - 1], w_reason),
         "hidden": _stat(c.hidden, NO_SSM),
         "open_loop_h8": _open_loop(w, w_reason),
+        "context_use": _context_use(w, w_reason),
         "geometry_latent_use": latent_use,
     }
+
+
+def _context_use(w: WindowLatents | None, reason: str) -> dict:
+    """Per horizon h: E||p - p'||^2 / (2 tr Cov(p)), p the prediction from a window's own first frame, p'
+    from another window's with the same actions. About 1: two starts give predictions as far apart as
+    two unrelated ones; 0: the rollout is a function of the actions alone, so the CEM ranks action
+    sequences the same way wherever the agent is (docs/diagnostics.md)."""
+    keys = [f"h{h + 1}" for h in range(HORIZON)]
+    if w is None or w.pred_swapped is None:
+        return _missing_block((*keys, "n"), reason or "no swapped-context rollouts")
+    keep = ~np.isnan(w.pred_swapped).any(axis=(1, 2))
+    p, q = w.pred[keep].astype(np.float64), w.pred_swapped[keep].astype(np.float64)  # (n, H, d)
+    if len(p) < 2:
+        return _missing_block((*keys, "n"), "fewer than 2 windows with a swapped context")
+    out: dict = {}
+    for h, key in enumerate(keys):
+        var = float(np.var(p[:, h], axis=0).sum())
+        gap = float(np.mean(np.sum(np.square(p[:, h] - q[:, h]), axis=-1)))
+        out[key] = gap / (2 * var) if var > 0 else Missing("the predictions do not vary")
+    out["n"] = int(len(p))
+    return out
 
 
 def _open_loop(w: WindowLatents | None, reason: str) -> dict:
@@ -228,6 +253,11 @@ def warnings(stats: dict, pert: dict, rank: dict, zg_rms: float | None) -> list[
         if isinstance(s["erank"], float) and s["erank"] < ERANK_FLOOR * s["width"]:
             out.append(f"{label} has effective rank {s['erank']:.2f}, below {ERANK_FLOOR:.0%} of its width "
                        f"{s['width']}: a collapsed representation.")  # fmt: skip
+    h8 = stats.get("context_use", {}).get(f"h{HORIZON}")
+    if isinstance(h8, float) and h8 < CONTEXT_USE_FLOOR:
+        out.append(f"The h = {HORIZON} rollout hardly depends on where it starts (context_use.h{HORIZON} {h8:.3f} < "
+                   f"{CONTEXT_USE_FLOOR}): the CEM's terminal cost ranks action sequences by the actions alone, "
+                   "the same at every state.")  # fmt: skip
     df = pert.get("delta_fused")
     if isinstance(df, float) and df < DELTA_FUSED_FLOOR:
         out.append(f"The geometry does not move the fused latent: Delta_fused {df:.2%} < {DELTA_FUSED_FLOOR:.0%} "

@@ -269,14 +269,18 @@ class WindowLatents:
     targets: dict[str, np.ndarray]
     """(n, 1 + H) per target."""
     layout: np.ndarray
+    pred_swapped: np.ndarray | None = None
+    """(n, H, d): each window's actions rolled out from the previous window's first frame of its batch
+    (NaN for a batch of one): what ``context_use`` compares ``pred`` with."""
 
 
 @torch.no_grad()
 def collect_windows(wm, batches: Iterable[ClipBatch], device="cpu") -> WindowLatents:
     """Encode each window's first and last frame, each from a fresh state (as a CEM solve starts from
     an observation and is compared with an encoded goal), and roll the predictor out from the first
-    with the recorded actions: the prediction at h is compared with frame h (Table 22). Encoding
-    only two of the nine frames keeps the default run's geometry-encoder passes to 2 per window."""
+    with the recorded actions: the prediction at h is compared with frame h (Table 22); and with the
+    same actions from the batch's previous window's first frame (``pred_swapped``). Encoding only
+    two of the nine frames keeps the default run's geometry-encoder passes to 2 per window."""
     acc: dict[str, list] = {}
     targets: dict[str, list] = {}
     layouts = []
@@ -285,6 +289,10 @@ def collect_windows(wm, batches: Iterable[ClipBatch], device="cpu") -> WindowLat
         actions = _tensor(b.actions, device)
         pred = wm.rollout(s["z_f"][0], actions)
         acc.setdefault("pred", []).append(_pool(pred.flatten(0, 1)).reshape(pred.shape[0], pred.shape[1], -1))
+        # the same actions from another window's start: how much the rollout depends on where it starts
+        other = wm.rollout(s["z_f"][0].roll(1, 0), actions)
+        swapped = _pool(other.flatten(0, 1)).reshape(acc["pred"][-1].shape)
+        acc.setdefault("pred_swapped", []).append(swapped if len(pred) > 1 else np.full_like(swapped, np.nan))
         for k, name in (
             ("z_f", "fused"),
             ("z_o", "zo"),
@@ -306,7 +314,7 @@ def collect_windows(wm, batches: Iterable[ClipBatch], device="cpu") -> WindowLat
     return WindowLatents(
         fused=cat("fused"), pred=cat("pred"), zo=cat("zo"), zg=cat("zg"), zg_hat=cat("zg_hat"),
         hidden=cat("hidden"), targets={k: np.concatenate(v) for k, v in targets.items()},
-        layout=np.concatenate(layouts),
+        layout=np.concatenate(layouts), pred_swapped=cat("pred_swapped"),
     )  # fmt: skip
 
 

@@ -19,7 +19,7 @@ TOP_LEVEL = ("model", "checkpoint_sha256", "dataset_sha256", "clips", "stats", "
 """The contract's top-level keys, in order (issue 15)."""
 HEADLINES = (
     "stats.zg.erank", "stats.zg.feature_std", "stats.zo.erank", "stats.fused.erank", "stats.pred_h8.erank",
-    "stats.geometry_latent_use", "probes.zg.nearest_obstacle.r2", "probes.zg.nonwalkable_fraction.r2",
+    "stats.context_use.h8", "stats.geometry_latent_use", "probes.zg.nearest_obstacle.r2", "probes.zg.nonwalkable_fraction.r2",
     "probes.zo.agent_x.r2", "probes.zo.agent_z.r2", "probes.fused.wall_x.r", "probes.fused.wall_z.r",
     "perturbation.delta_fused", "ranking.fused.spearman",
 )  # fmt: skip
