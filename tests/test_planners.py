@@ -92,7 +92,7 @@ def test_unknown_names_list_the_choices():
     with pytest.raises(PlannerError, match=r"unknown planner 'nope' \(choose from .*cem.*toy"):
         get_planner("nope")
     with pytest.raises(
-        PlannerError, match=r"unknown preset 'huge' of planner 'cem' \(choose from paper, cpu, tiny\)"
+        PlannerError, match=r"unknown preset 'huge' of planner 'cem' \(choose from paper, cpu, cpu-h4, tiny\)"
     ):
         get_planner("cem").config("huge")
     with pytest.raises(PlannerError, match="already registered"):
