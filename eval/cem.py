@@ -75,7 +75,8 @@ PRESETS: dict[str, CEMConfig] = {
     "paper": CEMConfig(),
     # Two shared CPU cores: a quarter of the candidates (the elite fraction kept near the paper's
     # 10 %) and three rounds: 3 x 64 x 8 = 1,536 predictions per action, 6.7x fewer than `paper`.
-    # The horizon stays 8 so the planner still sees around the barrier.
+    # The horizon stays the paper's 8 (A.2.6); the `cpu` models' rollouts forget their start by then
+    # (see `cpu-h4`).
     "cpu": CEMConfig(num_candidates=64, num_elites=8, iterations=3),
     # `cpu` with half the horizon, 768 predictions per action: the `cpu` GeoMamba-WM's rollouts
     # forget where they start by h = 8 but not by h = 4 (`goinav diagnose` context_use), so its
