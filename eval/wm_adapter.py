@@ -334,12 +334,6 @@ class WorldModelPlanning(PredictorPlanningModel):
             total = total + self.wm.planning_cost(flat.to(torch.float64), goal[..., :width])
         return total.view(e, n)
 
-    def _frozen_tokens(self, rgb: torch.Tensor) -> torch.Tensor:
-        """The frozen vision encoder's tokens of uint8 images (B, N, 384), what ``encode_visual``
-        computes first; tokens pass through. Lets two encodings of one image share the encoder pass."""
-        vision = getattr(self.wm, "vision", None)
-        return vision(rgb) if rgb.dtype == torch.uint8 and vision is not None else rgb
-
     def _goal_hidden(self, rgb: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
         """H_goal (1, d_h): the goal's SSM hidden summary, fresh state (A.7); a ValueError for a
         model without an SSM or an aux head."""
@@ -429,7 +423,7 @@ class WorldModelPlanning(PredictorPlanningModel):
         rgb, prior = self._images([obs["goal_rgb"]]), self._floats([goal_prior])
         with self._autocast():
             if self.target != "fused":  # z_goal and H_goal read one set of the goal image's tokens
-                rgb = self._frozen_tokens(rgb)
+                rgb = self.wm.frozen_tokens(rgb)
             z_goal = self._full(self.wm.encode_goal(rgb, goal_prior=prior))
             if self.target != "fused":
                 z_goal = torch.cat([z_goal, self._full(self._goal_hidden(rgb, prior))], -1)

@@ -101,18 +101,23 @@ class WorldModel(nn.Module, ABC):
         return {"loaded": count_parameters(self), "trainable": count_parameters(self, trainable_only=True)}
 
     # --- inputs ----------------------------------------------------------------------------------
+    def frozen_tokens(self, obs: torch.Tensor) -> torch.Tensor:
+        """uint8 (..., 256, 256, 3) images -> the frozen encoder's (..., 256, 384) tokens; tokens pass
+        through as float. The first step of ``encode_visual``: two encodings of one image (z_goal and
+        H_goal, A.7) share the encoder pass by starting from its tokens."""
+        if obs.dtype != torch.uint8:
+            return obs.float()
+        if self.vision is None:
+            raise ValueError(
+                f"raw RGB needs a vision encoder: {type(self).__name__}(cfg, vision=load_vision_encoder())"
+            )
+        lead = obs.shape[:-3]
+        return self.vision(obs.reshape(-1, *obs.shape[-3:])).reshape(*lead, -1, VISION_DIM)
+
     def encode_visual(self, obs: torch.Tensor) -> torch.Tensor:
         """(..., 256, 384) tokens or uint8 (..., 256, 256, 3) images -> (..., N, d): the frozen
-        encoder (for RGB), ``vision.patch_pool`` and the frozen projection to ``cfg.dim``."""
-        if obs.dtype == torch.uint8:
-            if self.vision is None:
-                raise ValueError(
-                    f"raw RGB needs a vision encoder: {type(self).__name__}(cfg, vision=load_vision_encoder())"
-                )
-            lead = obs.shape[:-3]
-            tokens = self.vision(obs.reshape(-1, *obs.shape[-3:])).reshape(*lead, -1, VISION_DIM)
-        else:
-            tokens = obs.float()
+        encoder (for RGB, ``frozen_tokens``), ``vision.patch_pool`` and the frozen projection to ``cfg.dim``."""
+        tokens = self.frozen_tokens(obs)
         if tokens.shape[-1] != VISION_DIM:
             raise ValueError(f"visual tokens must be {VISION_DIM} wide, got {tuple(tokens.shape)}")
         return self.obs_proj(pool_patch_tokens(tokens, self.cfg.vision.patch_pool))
