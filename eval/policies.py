@@ -20,6 +20,7 @@ import numpy as np
 
 from eval.planners import DEFAULT_PLANNER
 from goinav_sim import constants as C
+from goinav_sim.agent import clip_action
 from goinav_sim.seeding import name_key
 
 RANDOM_SALT = 0x7A11D0
@@ -174,9 +175,7 @@ class StraightPolicy:
         out = np.zeros((len(keys), 2))
         for i, (k, info) in enumerate(zip(keys, infos, strict=True)):
             (x, z), (gx, gz) = xz(info), self._goal[k]
-            d = np.array([gx - x, gz - z])
-            dist = float(np.hypot(*d))
-            out[i] = d if dist <= C.MAX_ACTION else d * (C.MAX_ACTION / dist)
+            out[i] = clip_action((gx - x, gz - z))[0]  # the simulator's own projection onto the disk
         return out
 
     def end(self, key):
