@@ -290,9 +290,13 @@ def collect_windows(wm, batches: Iterable[ClipBatch], device="cpu") -> WindowLat
         pred = wm.rollout(s["z_f"][0], actions)
         acc.setdefault("pred", []).append(_pool(pred.flatten(0, 1)).reshape(pred.shape[0], pred.shape[1], -1))
         # the same actions from another window's start: how much the rollout depends on where it starts
-        other = wm.rollout(s["z_f"][0].roll(1, 0), actions)
-        swapped = _pool(other.flatten(0, 1)).reshape(acc["pred"][-1].shape)
-        acc.setdefault("pred_swapped", []).append(swapped if len(pred) > 1 else np.full_like(swapped, np.nan))
+        if len(pred) > 1:
+            swapped = _pool(wm.rollout(s["z_f"][0].roll(1, 0), actions).flatten(0, 1)).reshape(
+                acc["pred"][-1].shape
+            )
+        else:  # a window alone in its batch has no other start
+            swapped = np.full_like(acc["pred"][-1], np.nan)
+        acc.setdefault("pred_swapped", []).append(swapped)
         for k, name in (
             ("z_f", "fused"),
             ("z_o", "zo"),
