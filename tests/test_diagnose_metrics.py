@@ -178,18 +178,11 @@ def _toy_batches(b=6, t=4, seed=0):
 
 
 def _toy_model(constant_zg: bool):
-    from geomamba.config import preset
-    from geomamba.world_model import build_model
+    from tests.data_factories import tiny_planning_model
 
-    torch.manual_seed(0)
-    wm = build_model(preset("tiny")).eval()
-    with torch.no_grad():
-        for prm in (
-            wm.parameters()
-        ):  # zero-initialised gates would hide every input (as in a trained model they do not)
-            if prm.abs().sum() == 0:
-                prm.copy_(torch.randn(prm.shape) * 0.05)
-        if constant_zg:  # a collapsed geometry encoder: its final LayerNorm emits its bias only
+    wm = tiny_planning_model()  # zero-initialised gates filled: a trained model's are not zero
+    if constant_zg:  # a collapsed geometry encoder: its final LayerNorm emits its bias only
+        with torch.no_grad():
             wm.geometry.norm.weight.zero_()
     return wm
 
