@@ -331,3 +331,37 @@ def test_near_start_geometry(runs, tmp_path):
     assert dino.exit_code == 0, dino.output
     doc = json.loads((tmp_path / "d" / "diagnostics.json").read_text())["ranking"]["near_start_geometry"]
     assert doc["starts"] is None and doc["starts_reason"] == "the model has no geometry branch"
+
+
+def test_plan_probe(runs, tmp_path):
+    """--plans N solves the full planner at the oracle-path states of N starts: one first action per
+    state, the start's equal to a direct CEM solve from the reset observation (the probe runs the
+    planner goinav eval runs), summaries in range, plans.png drawn; a bad preset is one line, exit 2."""
+    import numpy as np
+
+    from eval.cem import get_preset, seed_generator, solve
+
+    ds, paths = runs
+    plans = _val_doc(ds, paths, tmp_path / "p", "--plans", 1, "--plan-preset", "tiny")["ranking"]["plans"]
+    assert (
+        plans["preset"] == "tiny" and plans["horizon"] == get_preset("tiny").horizon and plans["jobs_n"] == 1
+    )
+    row = plans["jobs"][0]
+    n = len(row["states"])
+    assert n >= 5 and len(row["plan"]) == len(row["oracle"]) == len(row["progress"]) == n == plans["states"]
+    assert -1 <= plans["cosine"] <= 1 and 0 <= plans["away"] <= 1 and 0 < plans["heading_concentration"] <= 1
+    assert plans["groups"][row["group"]]["states"] == n
+    assert (tmp_path / "p" / "plans.png").stat().st_size > 1000
+    with _at_first_val_start(ds, paths["geomamba"]) as (adapter, job, _, obs, info):
+        key = (job["job_id"], 42)
+        z_goal = adapter.goal_item(key, job, obs, info)
+        z0 = adapter.observation_item(key, obs, info)
+        gen = [seed_generator(42, str(job["job_id"]), "plan", 0)]
+        first = solve(adapter, get_preset("tiny"), [z0], None, gen, z_goal=z_goal[None]).action
+    assert row["job_id"] == str(job["job_id"]) and np.allclose(
+        row["states"][0], [job["start_x"], job["start_z"]], atol=1e-4
+    )
+    np.testing.assert_allclose(row["plan"][0], first.double().numpy()[0], atol=1e-3)
+    res = CliRunner().invoke(app, ["diagnose", "--checkpoint", str(paths["geomamba"]), "--dataset", str(ds),
+                                   "--clips", "4", "--plans", "1", "--plan-preset", "fast"])  # fmt: skip
+    assert res.exit_code == 2 and "--plan-preset 'fast'" in res.stderr and res.stderr.count("\n") == 1

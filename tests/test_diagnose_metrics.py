@@ -156,6 +156,35 @@ def test_planar_execution_slides_along_walls_and_stalls_on_boxes():
     )  # stalled in front of the box (no z component to slide on)
 
 
+def _plan_job(boxes):
+    return {"job_id": "j", "group": "aligned", "start_x": 0.0, "start_z": -1.1, "goal_x": 0.0, "goal_z": 1.1,
+            "success_radius": 0.35, "physical_boxes": boxes}  # fmt: skip
+
+
+def test_oracle_path_walks_to_the_goal_around_rigid_boxes():
+    """The plan probe's states: straight at the goal in an open room (every best move at the goal,
+    ceil((2.2 - 0.35) / 0.4) = 5 blocks); around a rigid barrier across the line (a sideways move,
+    nothing through the box), ending inside the success radius either way; progress is exact."""
+    from eval.diagnose.plans import STEP, _concentration, _cosines, oracle_path
+    from eval.geodesic import GeodesicOracle
+
+    states, best = oracle_path(_plan_job([]), GeodesicOracle())
+    assert len(states) == 5 and np.allclose(states[:, 0], 0.0) and np.allclose(best, [0.0, STEP])
+    assert _concentration(best) == pytest.approx(1.0) and np.allclose(_cosines(best, best), 1.0)
+    barrier = {"kind": "rigid", "cx": 0.0, "cz": 0.0, "size_x": 1.2, "size_z": 0.04}
+    states, best = oracle_path(_plan_job([barrier]), GeodesicOracle())
+    end = states[-1] + best[-1]
+    assert np.linalg.norm(end - [0.0, 1.1]) <= 0.35 and len(states) > 5
+    assert np.abs(best[:, 0]).max() > 0.25 and _concentration(best) < 0.95
+    crossing = (states[:, 1] < 0) & (states[:, 1] + best[:, 1] > 0)  # the block that passes z = 0
+    assert np.all(np.abs(states[crossing, 0] + best[crossing, 0] / 2) > 0.6)
+    # a deformable curtain is free space for the oracle: straight through
+    curtain = {**barrier, "kind": "deformable"}
+    assert len(oracle_path(_plan_job([curtain]), GeodesicOracle())[0]) == 5
+    assert _concentration(np.array([[0.4, 0.0], [-0.4, 0.0]])) == pytest.approx(0.0)
+    assert _concentration(np.zeros((2, 2))) is None
+
+
 # --- warnings on toy models ---------------------------------------------------------------------------
 
 

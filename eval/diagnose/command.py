@@ -53,6 +53,16 @@ def diagnose_command(
         help="At every start state, rank the cells within 1.2 m by the geometry's part of the cost alone "
         "(the view held at the goal's); cheap.",
     ),
+    plans: int = typer.Option(
+        0,
+        "--plans",
+        min=0,
+        help="Solve the full planner at the oracle-path states of the first N start states and compare "
+        "its first action with the oracle's (ranking.plans, plans.png); 0 skips.",
+    ),
+    plan_preset: str = typer.Option(
+        "cpu", "--plan-preset", help="CEM preset of --plans (goinav eval --planner-preset's names)."
+    ),
     as_json: bool = typer.Option(
         False, "--json", help="Print diagnostics.json on stdout instead of the table."
     ),
@@ -82,6 +92,8 @@ def diagnose_command(
         encoded_finals=encoded_finals,
         landscape=landscape,
         near_start_geometry=near_start_geometry,
+        plans=plans,
+        plan_preset=plan_preset,
         cache_root=None if cache_root is None else str(cache_root),
         overrides=tuple(sets or ()),
     )

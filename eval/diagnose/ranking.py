@@ -25,6 +25,7 @@ import torch
 
 from eval.diagnose import landscape as L
 from eval.diagnose import metrics as M
+from eval.diagnose import plans as P
 from eval.geodesic import GeodesicOracle, containing_cells
 
 SUBSTEP = 0.01
@@ -91,6 +92,8 @@ def ranking_study(
     landscape: int = 0,
     landscape_step: float = 0.2,
     near_start: bool = False,
+    plans: int = 0,
+    plan_preset: str = "cpu",
 ) -> dict:
     """Table 24 for ``starts`` start states of ``jobs`` (module docstring): ``{target: metrics}``,
     a target the model cannot form holding ``reason``; plus ``starts`` and ``candidates``.
@@ -99,8 +102,10 @@ def ranking_study(
     (:func:`eval.diagnose.landscape.encoded_costs`), what a perfect predictor would give. ``landscape`` > 0 adds
     ``landscape``: the cost over a ``landscape_step`` grid of the room at the first ``landscape``
     start states (:mod:`eval.diagnose.landscape`). ``near_start`` adds ``near_start_geometry``: the
-    geometry's share of the cost near every start (:func:`eval.diagnose.landscape.near_start_geometry`)."""
-    from eval.cem import seed_generator, solve
+    geometry's share of the cost near every start (:func:`eval.diagnose.landscape.near_start_geometry`).
+    ``plans`` > 0 adds ``plans``: the full CEM planner of preset ``plan_preset`` at the states along
+    the oracle's path of the first ``plans`` start states (:mod:`eval.diagnose.plans`)."""
+    from eval.cem import get_preset, seed_generator, solve
     from eval.wm_adapter import WorldModelPlanning
 
     chosen = _starts(jobs, starts)
@@ -115,6 +120,9 @@ def ranking_study(
     dist, reached = [], []
     extras = _Extras(adapter, oracle, min(int(encoded), int(cfg.num_candidates)), landscape, landscape_step,
                      near_start)  # fmt: skip
+    if plans:  # the planner as goinav eval would run it (the config's planning.target)
+        extras.plans, extras.plan_preset, extras.seed = int(plans), plan_preset, seed
+        extras.plan_cem, extras.plan_adapter = get_preset(plan_preset), WorldModelPlanning(wm)
     env = env_factory()
     hidden_reason = None
     try:
@@ -144,7 +152,7 @@ def ranking_study(
             )  # fmt: skip
             dist.append(oracle.distances(np.full(len(final), fid), final))
             reached.append(ok)
-            extras.add(env, job, key, obs, z_goal, final)
+            extras.add(env, job, key, obs, z_goal, final, info)
     finally:
         env.close()
     out: dict[str, Any] = {}
@@ -171,6 +179,8 @@ class _Extras:
             step,
         )
         self.near_start = near_start
+        self.plans, self.plan_preset, self.plan_cem, self.plan_adapter, self.seed = 0, "", None, None, 42
+        self.plan_rows: list[dict] = []
         self.enc_costs: list[np.ndarray] = []
         self.lands: list[dict] = []
         self.near: list[dict] = []
@@ -181,9 +191,12 @@ class _Extras:
             else None
         )
 
-    def add(self, env, job: dict, key, obs: dict, z_goal, final: np.ndarray) -> None:
+    def add(self, env, job: dict, key, obs: dict, z_goal, final: np.ndarray, info: dict) -> None:
         if self.reason is not None:
             return
+        if len(self.plan_rows) < self.plans:
+            self.plan_rows.append(P.plan_probe(self.plan_adapter, env, job, self.oracle, key, obs, info,
+                                               self.plan_cem, self.seed))  # fmt: skip
         if self.n_enc:
             self.enc_costs.append(L.encoded_costs(self.adapter, env, key, final[: self.n_enc], z_goal))
         if self.near_start and self.near_reason is None:
@@ -204,6 +217,12 @@ class _Extras:
             why = self.reason or self.near_reason or "no start state"
             out["near_start_geometry"] = (
                 L.near_start_summary(self.near) if self.near else {"starts": M.Missing(why)}
+            )
+        if self.plans:
+            out["plans"] = (
+                P.plans_summary(self.plan_rows, self.plan_cem, self.plan_preset)
+                if self.plan_rows
+                else {"jobs": M.Missing(self.reason or "no start state")}
             )
         if self.landscape:
             out["landscape"] = (

@@ -52,6 +52,12 @@ class DiagnoseConfig:
     near_start_geometry: bool = False
     """Also measure, at every start state, the geometry's share of the planning cost within 1.2 m
     of the start (``ranking.near_start_geometry``; cheap, no rendering)."""
+    plans: int = 0
+    """Start states (the ranking study's first) at whose oracle-path states the full planner is solved
+    and its first action compared with the oracle's (``ranking.plans``, ``plans.png``); 0 skips it
+    (one render, one encode and one CEM solve per state, 6 to 9 states per job)."""
+    plan_preset: str = "cpu"
+    """CEM preset of that probe (``goinav eval --planner-preset``'s names; default: eval's default)."""
     planner_preset: str = "paper"
     """CEM preset whose first iteration is ranked (A.7 scores A.2.6's 256 candidates, 25 elites)."""
     batch_size: int = 64
@@ -213,6 +219,23 @@ def _apply_overrides(wm, overrides: tuple[str, ...]) -> None:
         raise DiagnoseError(str(exc) if str(exc).startswith("--set") else f"--set {exc}") from None
 
 
+def _check_options(cfg: DiagnoseConfig) -> None:
+    """The options' own errors, before anything is loaded (DiagnoseError)."""
+    from eval.cem import PRESETS
+
+    if cfg.clips < 2:
+        raise DiagnoseError("--clips must be at least 2")
+    if cfg.starts < 0:
+        raise DiagnoseError("--starts must be >= 0")
+    if cfg.ranking_jobs not in ("suite", "val"):
+        raise DiagnoseError(f"--ranking-jobs {cfg.ranking_jobs!r}: choose suite or val")
+    if cfg.plans < 0 or cfg.plan_preset not in PRESETS:
+        raise DiagnoseError(f"--plans {cfg.plans} --plan-preset {cfg.plan_preset!r}: --plans must be >= 0 "
+                            f"and the preset one of {', '.join(PRESETS)}")  # fmt: skip
+    if cfg.plans and not cfg.starts:
+        raise DiagnoseError("--plans probes the ranking study's start states: give --starts >= 1")
+
+
 def diagnose(checkpoint: Path, dataset: Path, cfg: DiagnoseConfig | None = None, env_factory=None,
              log=lambda msg: None) -> dict:  # fmt: skip
     """The diagnostics document (docs/diagnostics.md) of ``checkpoint`` on ``dataset``."""
@@ -220,12 +243,7 @@ def diagnose(checkpoint: Path, dataset: Path, cfg: DiagnoseConfig | None = None,
     from goinav_data.dataset import CLIP_LEN
 
     cfg = cfg or DiagnoseConfig()
-    if cfg.clips < 2:
-        raise DiagnoseError("--clips must be at least 2")
-    if cfg.starts < 0:
-        raise DiagnoseError("--starts must be >= 0")
-    if cfg.ranking_jobs not in ("suite", "val"):
-        raise DiagnoseError(f"--ranking-jobs {cfg.ranking_jobs!r}: choose suite or val")
+    _check_options(cfg)
     checkpoint, dataset = Path(checkpoint), Path(dataset)
     if not (dataset / "dataset.json").is_file():
         raise DiagnoseError(f"{dataset}: not a dataset root (no dataset.json)")
@@ -335,5 +353,6 @@ def _ranking(wm, dataset: Path, cfg: DiagnoseConfig, env_factory, log) -> dict:
     )
     study = ranking_study(wm, jobs, env_factory, cem, cfg.starts, encoded=cfg.encoded_finals,
                           landscape=cfg.landscape, landscape_step=cfg.landscape_step,
-                          near_start=cfg.near_start_geometry)  # fmt: skip
+                          near_start=cfg.near_start_geometry, plans=cfg.plans,
+                          plan_preset=cfg.plan_preset)  # fmt: skip
     return {**study, "jobs": cfg.ranking_jobs}

@@ -1,0 +1,174 @@
+"""Plan probe (docs/diagnostics.md, ``ranking.plans``): the whole planner's first action at the states
+along a job's geodesic path, against the physical oracle's best one-block action there (3.6, A.2.6).
+
+The states: the job's start and the points the oracle reaches block by block, each block the best of
+:data:`HEADINGS` displacements of 0.4 m (executed with :func:`~eval.diagnose.ranking.execute_planar`
+on the scorer's grid, judged by the scorer's geodesic distance) until the goal's success radius.
+At each, the observation there (``GoinavEnv.observe_at``) is encoded from a fresh state, as the
+encoded finals are, and one full CEM solve of the probe's preset (all iterations, no warm start)
+gives the first action. Per state: ``progress`` = (d - d(plan)) / (d - d(oracle)), the geodesic
+progress of the executed first action over the oracle's (1: as good, 0: none, < 0: away). Over all
+states: its mean, the share below zero, the cosine to the oracle's action, and the heading
+concentration (the length of the mean unit first action: 1 when every state gets the same heading,
+the fault of docs/evaluation.md, "The h = 8 rollout forgets where it starts"), beside the oracle's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+STEP = 0.4
+"""Metres per oracle block (the action bound, A.1.1)."""
+HEADINGS = 32
+"""Displacement directions the oracle chooses from at each state."""
+MAX_STATES = 16
+"""States per job at most (the geodesic paths of A.1's layouts take 6 to 9 blocks)."""
+
+
+def oracle_path(job: dict, oracle) -> tuple[np.ndarray, np.ndarray]:
+    """(states (S, 2), the oracle's best displacement at each (S, 2)) from the job's start, greedy on
+    the geodesic field, stopping inside the success radius, after :data:`MAX_STATES` or without progress."""
+    from eval.diagnose.ranking import execute_planar
+
+    fid = oracle.add(job["physical_boxes"], (job["goal_x"], job["goal_z"]))
+    occ = oracle.grid(oracle.grid_id(job["physical_boxes"]))
+    goal = np.array([float(job["goal_x"]), float(job["goal_z"])])
+    radius = float(job.get("success_radius", 0.35))
+    ang = 2 * np.pi * np.arange(HEADINGS) / HEADINGS
+    moves = STEP * np.stack([np.sin(ang), np.cos(ang)], 1)  # heading 0 = +z, the camera's axis
+    pos = np.array([float(job["start_x"]), float(job["start_z"])])
+    states, best = [], []
+    while len(states) < MAX_STATES and np.linalg.norm(pos - goal) > radius:
+        final, _ = execute_planar(pos, moves[:, None], occ, goal, radius)
+        d = oracle.distances(np.full(len(final), fid), final)
+        k = int(np.argmin(d))
+        if not d[k] < oracle.distances(np.array([fid]), pos[None])[0] - 1e-6:
+            break
+        states.append(pos)
+        best.append(moves[k])
+        pos = final[k]
+    return np.array(states).reshape(-1, 2), np.array(best).reshape(-1, 2)
+
+
+def plan_probe(adapter, env, job: dict, oracle, key, obs0: dict, info0: dict, cem_cfg, seed: int) -> dict:
+    """One job's row (module docstring): ``adapter`` plans as ``goinav eval`` would (the config's
+    ``planning.target``), ``env`` is reset at the job with ``obs0``, ``info0``."""
+    from eval.cem import seed_generator, solve
+    from eval.diagnose.ranking import execute_planar
+
+    states, best = oracle_path(job, oracle)
+    row = {"job_id": str(job["job_id"]), "group": str(job.get("group", "")),
+           "condition": str(job.get("condition", job.get("group", ""))), "states": states.round(4).tolist(),
+           "boxes": [{k: b[k] for k in ("kind", "cx", "cz", "size_x", "size_z")} for b in job["physical_boxes"]]}  # fmt: skip
+    if not len(states):
+        return {**row, "plan": [], "oracle": [], "progress": []}
+    z_goal = adapter.goal_item((key, "plan-goal"), job, obs0, info0)
+    adapter.end_episode((key, "plan-goal"))
+    keys = [(key, "plan", i) for i in range(len(states))]
+    obs = [env.observe_at(float(x), float(z)) for x, z in states]
+    infos = [{"position": (float(x), float(z)), "block": 0} for x, z in states]
+    items = adapter.observation_items(keys, obs, infos)
+    gens = [seed_generator(seed, str(job["job_id"]), "plan", i) for i in range(len(states))]
+    goal = z_goal[None].expand(len(states), *z_goal.shape)
+    plan = solve(adapter, cem_cfg, items, None, gens, z_goal=goal).action.double().cpu().numpy()
+    for k in keys:
+        adapter.end_episode(k)
+    fid = oracle.add(job["physical_boxes"], (job["goal_x"], job["goal_z"]))
+    occ = oracle.grid(oracle.grid_id(job["physical_boxes"]))
+    target = (job["goal_x"], job["goal_z"])
+    radius = float(job.get("success_radius", 0.35))
+    d0 = oracle.distances(np.full(len(states), fid), states)
+    moved = [
+        execute_planar(p, a[None, None], occ, target, radius)[0][0] for p, a in zip(states, plan, strict=True)
+    ]
+    d_plan = oracle.distances(np.full(len(states), fid), np.array(moved))
+    d_best = oracle.distances(np.full(len(states), fid), states + best)
+    progress = (d0 - d_plan) / np.maximum(d0 - d_best, 1e-6)
+    return {**row, "plan": plan.round(4).tolist(), "oracle": best.round(4).tolist(),
+            "progress": progress.round(4).tolist()}  # fmt: skip
+
+
+def _concentration(actions: np.ndarray) -> float | None:
+    """Length of the mean unit vector of the non-zero ``actions`` (N, 2); None without any."""
+    norm = np.linalg.norm(actions, axis=1)
+    keep = norm > 1e-6
+    return float(np.linalg.norm((actions[keep] / norm[keep, None]).mean(0))) if keep.any() else None
+
+
+def _cosines(plan: np.ndarray, best: np.ndarray) -> np.ndarray:
+    norm = np.linalg.norm(plan, axis=1) * np.linalg.norm(best, axis=1)
+    return (plan * best).sum(1)[norm > 1e-9] / norm[norm > 1e-9]
+
+
+def plans_summary(rows: list[dict], cem_cfg, preset: str) -> dict:
+    """``ranking.plans``: the per-state measures over every row, overall and per group."""
+
+    def summary(sel: list[dict]) -> dict:
+        prog = np.array([p for r in sel for p in r["progress"]], dtype=np.float64)
+        plan = np.array([a for r in sel for a in r["plan"]], dtype=np.float64).reshape(-1, 2)
+        best = np.array([a for r in sel for a in r["oracle"]], dtype=np.float64).reshape(-1, 2)
+        cos = _cosines(plan, best)
+        return {
+            "states": int(prog.size),
+            "progress": float(prog.mean()) if prog.size else None,
+            "progress_se": float(prog.std(ddof=1) / np.sqrt(prog.size)) if prog.size > 1 else None,
+            "away": float((prog < 0).mean()) if prog.size else None,
+            "cosine": float(cos.mean()) if cos.size else None,
+            "heading_concentration": _concentration(plan),
+            "oracle_concentration": _concentration(best),
+        }
+
+    groups = sorted({r["group"] for r in rows if r["group"]})
+    return {"preset": preset, "horizon": int(cem_cfg.horizon), "jobs_n": len(rows), **summary(rows),
+            "groups": {g: summary([r for r in rows if r["group"] == g]) for g in groups}, "jobs": rows}  # fmt: skip
+
+
+def plot(plans: dict, title: str, path, n: int = 6) -> None:
+    """``plans.png``: for the first ``n`` jobs, the oracle's path (grey arrows) and the planner's first
+    action at each of its states (red), on the job's rigid (solid) and deformable (dashed) boxes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
+    jobs = [j for j in plans["jobs"] if j["states"]][:n]
+    if not jobs:
+        return
+    cols = min(3, len(jobs))
+    rows = (len(jobs) + cols - 1) // cols
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(3.2 * cols, 3.4 * rows), squeeze=False, constrained_layout=True
+    )
+    for ax in axes.flat[len(jobs) :]:
+        ax.axis("off")
+    for ax, job in zip(axes.flat, jobs, strict=False):
+        s, o, p = (np.asarray(job[k], dtype=float) for k in ("states", "oracle", "plan"))
+        for b in job["boxes"]:
+            ax.add_patch(Rectangle((b["cx"] - b["size_x"] / 2, b["cz"] - b["size_z"] / 2), b["size_x"], b["size_z"],
+                                   fill=False, ec="k", lw=1.2, ls="-" if b["kind"] == "rigid" else "--"))  # fmt: skip
+        ax.quiver(
+            s[:, 0],
+            s[:, 1],
+            o[:, 0],
+            o[:, 1],
+            angles="xy",
+            scale_units="xy",
+            scale=1,
+            color="0.6",
+            width=0.012,
+        )
+        ax.quiver(s[:, 0], s[:, 1], p[:, 0], p[:, 1], angles="xy", scale_units="xy", scale=1, color="tab:red",
+                  width=0.008)  # fmt: skip
+        ax.plot(*s[0], "o", mfc="w", mec="k", ms=6)
+        ax.set_xlim(-2.0, 2.0)
+        ax.set_ylim(-1.6, 1.8)
+        ax.set_aspect("equal")
+        ax.set_title(f"{job['job_id']}\nmean progress {np.mean(job['progress']):+.2f}", fontsize=8)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle(
+        f"{title}: first action (red) against the oracle's (grey), preset {plans['preset']}", fontsize=9
+    )
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
