@@ -168,13 +168,21 @@ def test_oracle_path_walks_to_the_goal_around_rigid_boxes():
     from eval.diagnose.plans import STEP, _concentration, _cosines, oracle_path
     from eval.geodesic import GeodesicOracle
 
-    states, best = oracle_path(_plan_job([]), GeodesicOracle())
-    assert len(states) == 5 and np.allclose(states[:, 0], 0.0) and np.allclose(best, [0.0, STEP])
+    states, best, ends = oracle_path(_plan_job([]), GeodesicOracle())
+    assert (
+        np.allclose(ends, states + best)
+        and len(states) == 5
+        and np.allclose(states[:, 0], 0.0)
+        and np.allclose(best, [0.0, STEP])
+    )
     assert _concentration(best) == pytest.approx(1.0) and np.allclose(_cosines(best, best), 1.0)
     barrier = {"kind": "rigid", "cx": 0.0, "cz": 0.0, "size_x": 1.2, "size_z": 0.04}
-    states, best = oracle_path(_plan_job([barrier]), GeodesicOracle())
-    end = states[-1] + best[-1]
-    assert np.linalg.norm(end - [0.0, 1.1]) <= 0.35 and len(states) > 5
+    states, best, ends = oracle_path(_plan_job([barrier]), GeodesicOracle())
+    assert (
+        np.allclose(ends[:-1], states[1:])
+        and np.linalg.norm(ends[-1] - [0.0, 1.1]) <= 0.35
+        and len(states) > 5
+    )
     assert np.abs(best[:, 0]).max() > 0.25 and _concentration(best) < 0.95
     crossing = (states[:, 1] < 0) & (states[:, 1] + best[:, 1] > 0)  # the block that passes z = 0
     assert np.all(np.abs(states[crossing, 0] + best[crossing, 0] / 2) > 0.6)
@@ -183,6 +191,14 @@ def test_oracle_path_walks_to_the_goal_around_rigid_boxes():
     assert len(oracle_path(_plan_job([curtain]), GeodesicOracle())[0]) == 5
     assert _concentration(np.array([[0.4, 0.0], [-0.4, 0.0]])) == pytest.approx(0.0)
     assert _concentration(np.zeros((2, 2))) is None
+    # progress: the oracle's own moves score 1, standing still 0, the reverse move below 0
+    from eval.diagnose.plans import step_progress
+
+    job, oracle = _plan_job([barrier]), GeodesicOracle()
+    states, best, ends = oracle_path(job, oracle)
+    np.testing.assert_allclose(step_progress(job, oracle, states, best, ends), 1.0)
+    assert np.all(step_progress(job, oracle, states, 0 * best, ends) == 0.0)
+    assert np.all(step_progress(job, oracle, states[:1], -best[:1], ends[:1]) < 0)
 
 
 # --- warnings on toy models ---------------------------------------------------------------------------

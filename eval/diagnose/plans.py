@@ -25,9 +25,10 @@ MAX_STATES = 16
 """States per job at most (the geodesic paths of A.1's layouts take 6 to 9 blocks)."""
 
 
-def oracle_path(job: dict, oracle) -> tuple[np.ndarray, np.ndarray]:
-    """(states (S, 2), the oracle's best displacement at each (S, 2)) from the job's start, greedy on
-    the geodesic field, stopping inside the success radius, after :data:`MAX_STATES` or without progress."""
+def oracle_path(job: dict, oracle) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(states (S, 2), the oracle's best displacement at each (S, 2), where executing it ends (S, 2))
+    from the job's start, greedy on the geodesic field, stopping inside the success radius, after
+    :data:`MAX_STATES` or without progress."""
     from eval.diagnose.ranking import execute_planar
 
     fid = oracle.add(job["physical_boxes"], (job["goal_x"], job["goal_z"]))
@@ -37,7 +38,7 @@ def oracle_path(job: dict, oracle) -> tuple[np.ndarray, np.ndarray]:
     ang = 2 * np.pi * np.arange(HEADINGS) / HEADINGS
     moves = STEP * np.stack([np.sin(ang), np.cos(ang)], 1)  # heading 0 = +z, the camera's axis
     pos = np.array([float(job["start_x"]), float(job["start_z"])])
-    states, best = [], []
+    states, best, ends = [], [], []
     while len(states) < MAX_STATES and np.linalg.norm(pos - goal) > radius:
         final, _ = execute_planar(pos, moves[:, None], occ, goal, radius)
         d = oracle.distances(np.full(len(final), fid), final)
@@ -46,17 +47,36 @@ def oracle_path(job: dict, oracle) -> tuple[np.ndarray, np.ndarray]:
             break
         states.append(pos)
         best.append(moves[k])
+        ends.append(final[k])
         pos = final[k]
-    return np.array(states).reshape(-1, 2), np.array(best).reshape(-1, 2)
+    return tuple(np.array(v).reshape(-1, 2) for v in (states, best, ends))
+
+
+def step_progress(job: dict, oracle, states: np.ndarray, actions: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Per state (S, 2): the geodesic progress of executing ``actions`` (S, 2) there, over the progress
+    of the oracle's moves that end at ``ends`` (S, 2) (module docstring)."""
+    from eval.diagnose.ranking import execute_planar
+
+    fid = oracle.add(job["physical_boxes"], (job["goal_x"], job["goal_z"]))
+    occ = oracle.grid(oracle.grid_id(job["physical_boxes"]))
+    target = (job["goal_x"], job["goal_z"])
+    radius = float(job.get("success_radius", 0.35))
+    d0 = oracle.distances(np.full(len(states), fid), states)
+    moved = [
+        execute_planar(p, a[None, None], occ, target, radius)[0][0]
+        for p, a in zip(states, actions, strict=True)
+    ]
+    d_plan = oracle.distances(np.full(len(states), fid), np.array(moved))
+    d_best = oracle.distances(np.full(len(states), fid), ends)  # where the oracle's move really ends
+    return (d0 - d_plan) / np.maximum(d0 - d_best, 1e-6)
 
 
 def plan_probe(adapter, env, job: dict, oracle, key, obs0: dict, info0: dict, cem_cfg, seed: int) -> dict:
     """One job's row (module docstring): ``adapter`` plans as ``goinav eval`` would (the config's
     ``planning.target``), ``env`` is reset at the job with ``obs0``, ``info0``."""
     from eval.cem import seed_generator, solve
-    from eval.diagnose.ranking import execute_planar
 
-    states, best = oracle_path(job, oracle)
+    states, best, ends = oracle_path(job, oracle)
     row = {"job_id": str(job["job_id"]), "group": str(job.get("group", "")),
            "condition": str(job.get("condition", job.get("group", ""))), "states": states.round(4).tolist(),
            "boxes": [{k: b[k] for k in ("kind", "cx", "cz", "size_x", "size_z")} for b in job["physical_boxes"]]}  # fmt: skip
@@ -73,17 +93,7 @@ def plan_probe(adapter, env, job: dict, oracle, key, obs0: dict, info0: dict, ce
     plan = solve(adapter, cem_cfg, items, None, gens, z_goal=goal).action.double().cpu().numpy()
     for k in keys:
         adapter.end_episode(k)
-    fid = oracle.add(job["physical_boxes"], (job["goal_x"], job["goal_z"]))
-    occ = oracle.grid(oracle.grid_id(job["physical_boxes"]))
-    target = (job["goal_x"], job["goal_z"])
-    radius = float(job.get("success_radius", 0.35))
-    d0 = oracle.distances(np.full(len(states), fid), states)
-    moved = [
-        execute_planar(p, a[None, None], occ, target, radius)[0][0] for p, a in zip(states, plan, strict=True)
-    ]
-    d_plan = oracle.distances(np.full(len(states), fid), np.array(moved))
-    d_best = oracle.distances(np.full(len(states), fid), states + best)
-    progress = (d0 - d_plan) / np.maximum(d0 - d_best, 1e-6)
+    progress = step_progress(job, oracle, states, plan, ends)
     return {**row, "plan": plan.round(4).tolist(), "oracle": best.round(4).tolist(),
             "progress": progress.round(4).tolist()}  # fmt: skip
 
