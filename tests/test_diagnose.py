@@ -340,6 +340,7 @@ def test_plan_probe(runs, tmp_path):
     import numpy as np
 
     from eval.cem import get_preset, seed_generator, solve
+    from eval.diagnose.plans import SOLVES
 
     ds, paths = runs
     plans = _val_doc(ds, paths, tmp_path / "p", "--plans", 1, "--plan-preset", "tiny")["ranking"]["plans"]
@@ -357,11 +358,15 @@ def test_plan_probe(runs, tmp_path):
         z_goal = adapter.goal_item(key, job, obs, info)
         z0 = adapter.observation_item(key, obs, info)
         gen = [seed_generator(42, str(job["job_id"]), "plan", 0)]
-        first = solve(adapter, get_preset("tiny"), [z0], None, gen, z_goal=z_goal[None]).action
-    assert row["job_id"] == str(job["job_id"]) and np.allclose(
-        row["states"][0], [job["start_x"], job["start_z"]], atol=1e-4
-    )
-    np.testing.assert_allclose(row["plan"][0], first.double().numpy()[0], atol=1e-3)
+        runs_ = [solve(adapter, get_preset("tiny"), [z0], None, gen, z_goal=z_goal[None])]
+        for _ in range(SOLVES - 1):  # warm-started from the last plan, unshifted
+            runs_.append(solve(adapter, get_preset("tiny"), [z0], None, gen, z_goal=z_goal[None],
+                               init_mean=runs_[-1].plan))  # fmt: skip
+    assert row["job_id"] == str(job["job_id"])
+    assert np.allclose(row["states"][0], [job["start_x"], job["start_z"]], atol=1e-4)
+    np.testing.assert_allclose(row["plan_fresh"][0], runs_[0].action.double().numpy()[0], atol=1e-3)
+    np.testing.assert_allclose(row["plan"][0], runs_[-1].action.double().numpy()[0], atol=1e-3)
+    assert plans["fresh"]["states"] == n and 0 < plans["step"] <= 0.4 + 1e-9
     res = CliRunner().invoke(app, ["diagnose", "--checkpoint", str(paths["geomamba"]), "--dataset", str(ds),
                                    "--clips", "4", "--plans", "1", "--plan-preset", "fast"])  # fmt: skip
     assert res.exit_code == 2 and "--plan-preset 'fast'" in res.stderr and res.stderr.count("\n") == 1

@@ -4,23 +4,31 @@ along a job's geodesic path, against the physical oracle's best one-block action
 The states: the job's start and the points the oracle reaches block by block, each block the best of
 :data:`HEADINGS` displacements of 0.4 m (executed with :func:`~eval.diagnose.ranking.execute_planar`
 on the scorer's grid, judged by the scorer's geodesic distance) until the goal's success radius.
-At each, the observation there (``GoinavEnv.observe_at``) is encoded from a fresh state, as the
-encoded finals are, and one full CEM solve of the probe's preset (all iterations, no warm start)
-gives the first action. Per state: ``progress`` = (d - d(plan)) / (d - d(oracle)), the geodesic
-progress of the executed first action over the oracle's (1: as good, 0: none, < 0: away). Over all
-states: its mean, the share below zero, the cosine to the oracle's action, and the heading
-concentration (the length of the mean unit first action: 1 when every state gets the same heading,
-the fault of docs/evaluation.md, "The h = 8 rollout forgets where it starts"), beside the oracle's.
+The observations there (``GoinavEnv.observe_at``, under the episode's block-0 condition) are
+encoded in order, each after the oracle's move to it: the latent an agent that had followed the
+oracle would hold (GeoMamba-WM's SSM state carries the path so far). At each, the probe's CEM preset
+is solved :data:`SOLVES` times, each warm-started from the last plan (unshifted), as the closed
+loop's blocks start from the previous plan; the last solve's first action is the plan (the first
+solve's, from the zero mean, is kept as ``fresh``). Per state: ``progress`` = (d - d(plan)) /
+(d - d(oracle)), the geodesic progress of the executed first action over the oracle's (1: as good,
+0: none, < 0: away). Over all states: its mean, the share below zero, the cosine to the oracle's
+action, the mean step, and the heading concentration (the length of the mean unit first action: 1
+when every state gets the same heading, the fault of docs/evaluation.md, "The h = 8 rollout forgets
+where it starts"), beside the oracle's.
 """
 
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 STEP = 0.4
 """Metres per oracle block (the action bound, A.1.1)."""
 HEADINGS = 32
 """Displacement directions the oracle chooses from at each state."""
+SOLVES = 4
+"""Solves per state: one from the zero mean, three warm-started (a fresh `cpu` solve of three rounds
+barely leaves the zero mean, so it says little about the plan the closed loop converges to)."""
 MAX_STATES = 16
 """States per job at most (the geodesic paths of A.1's layouts take 6 to 9 blocks)."""
 
@@ -81,21 +89,26 @@ def plan_probe(adapter, env, job: dict, oracle, key, obs0: dict, info0: dict, ce
            "condition": str(job.get("condition", job.get("group", ""))), "states": states.round(4).tolist(),
            "boxes": [{k: b[k] for k in ("kind", "cx", "cz", "size_x", "size_z")} for b in job["physical_boxes"]]}  # fmt: skip
     if not len(states):
-        return {**row, "plan": [], "oracle": [], "progress": []}
+        return {**row, "plan": [], "oracle": [], "progress": [], "plan_fresh": [], "progress_fresh": []}
     z_goal = adapter.goal_item((key, "plan-goal"), job, obs0, info0)
     adapter.end_episode((key, "plan-goal"))
-    keys = [(key, "plan", i) for i in range(len(states))]
-    obs = [env.observe_at(float(x), float(z)) for x, z in states]
-    infos = [{"position": (float(x), float(z)), "block": 0} for x, z in states]
-    items = adapter.observation_items(keys, obs, infos)
+    items, path = [], (key, "plan-path")
+    for i, (x, z) in enumerate(states):  # the observations of an agent that follows the oracle
+        info = {"position": (float(x), float(z)), "block": i}
+        items.append(adapter.observation_item(path, env.observe_at(float(x), float(z)), info))
+        adapter.observe_action(path, torch.as_tensor(best[i], dtype=torch.float32))
+    adapter.end_episode(path)
     gens = [seed_generator(seed, str(job["job_id"]), "plan", i) for i in range(len(states))]
     goal = z_goal[None].expand(len(states), *z_goal.shape)
-    plan = solve(adapter, cem_cfg, items, None, gens, z_goal=goal).action.double().cpu().numpy()
-    for k in keys:
-        adapter.end_episode(k)
-    progress = step_progress(job, oracle, states, plan, ends)
+    plans = []
+    for _ in range(SOLVES):
+        init = plans[-1].plan if plans else None
+        plans.append(solve(adapter, cem_cfg, items, None, gens, z_goal=goal, init_mean=init))
+    plan, fresh = (r.action.double().cpu().numpy() for r in (plans[-1], plans[0]))
+    progress, progress_fresh = (step_progress(job, oracle, states, a, ends) for a in (plan, fresh))
     return {**row, "plan": plan.round(4).tolist(), "oracle": best.round(4).tolist(),
-            "progress": progress.round(4).tolist()}  # fmt: skip
+            "progress": progress.round(4).tolist(), "plan_fresh": fresh.round(4).tolist(),
+            "progress_fresh": progress_fresh.round(4).tolist()}  # fmt: skip
 
 
 def _concentration(actions: np.ndarray) -> float | None:
@@ -113,20 +126,22 @@ def _cosines(plan: np.ndarray, best: np.ndarray) -> np.ndarray:
 def plans_summary(rows: list[dict], cem_cfg, preset: str) -> dict:
     """``ranking.plans``: the per-state measures over every row, overall and per group."""
 
-    def summary(sel: list[dict]) -> dict:
-        prog = np.array([p for r in sel for p in r["progress"]], dtype=np.float64)
-        plan = np.array([a for r in sel for a in r["plan"]], dtype=np.float64).reshape(-1, 2)
+    def summary(sel: list[dict], suffix: str = "") -> dict:
+        prog = np.array([p for r in sel for p in r["progress" + suffix]], dtype=np.float64)
+        plan = np.array([a for r in sel for a in r["plan" + suffix]], dtype=np.float64).reshape(-1, 2)
         best = np.array([a for r in sel for a in r["oracle"]], dtype=np.float64).reshape(-1, 2)
         cos = _cosines(plan, best)
-        return {
+        out = {
             "states": int(prog.size),
             "progress": float(prog.mean()) if prog.size else None,
             "progress_se": float(prog.std(ddof=1) / np.sqrt(prog.size)) if prog.size > 1 else None,
             "away": float((prog < 0).mean()) if prog.size else None,
             "cosine": float(cos.mean()) if cos.size else None,
+            "step": float(np.linalg.norm(plan, axis=1).mean()) if prog.size else None,
             "heading_concentration": _concentration(plan),
-            "oracle_concentration": _concentration(best),
         }
+        return out if suffix else {**out, "oracle_concentration": _concentration(best),
+                                   "fresh": summary(sel, "_fresh")}  # fmt: skip
 
     groups = sorted({r["group"] for r in rows if r["group"]})
     return {"preset": preset, "horizon": int(cem_cfg.horizon), "jobs_n": len(rows), **summary(rows),
