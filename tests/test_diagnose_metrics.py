@@ -199,6 +199,14 @@ def test_oracle_path_walks_to_the_goal_around_rigid_boxes():
     np.testing.assert_allclose(step_progress(job, oracle, states, best, ends), 1.0)
     assert np.all(step_progress(job, oracle, states, 0 * best, ends) == 0.0)
     assert np.all(step_progress(job, oracle, states[:1], -best[:1], ends[:1]) < 0)
+    # the whole plan: the oracle's next H moves (zeros past its end) score 1, their reverse below 0
+    from eval.diagnose.plans import horizon_progress
+
+    h = 4
+    padded = np.concatenate([best, np.zeros((h, 2))])
+    plans = np.stack([padded[i : i + h] for i in range(len(states))])
+    np.testing.assert_allclose(horizon_progress(job, oracle, states, plans, ends), 1.0, atol=1e-6)
+    assert np.all(horizon_progress(job, oracle, states[:1], -plans[:1], ends[:1]) < 0)
 
 
 # --- warnings on toy models ---------------------------------------------------------------------------

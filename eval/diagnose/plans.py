@@ -79,6 +79,25 @@ def step_progress(job: dict, oracle, states: np.ndarray, actions: np.ndarray, en
     return (d0 - d_plan) / np.maximum(d0 - d_best, 1e-6)
 
 
+def horizon_progress(
+    job: dict, oracle, states: np.ndarray, plans: np.ndarray, ends: np.ndarray
+) -> np.ndarray:
+    """Per state: the geodesic progress of executing the whole plan (S, H, 2) there, over the oracle's
+    progress in as many blocks along its path (its end ``ends`` H - 1 states on, or its last)."""
+    from eval.diagnose.ranking import execute_planar
+
+    fid = oracle.add(job["physical_boxes"], (job["goal_x"], job["goal_z"]))
+    occ = oracle.grid(oracle.grid_id(job["physical_boxes"]))
+    target, radius = (job["goal_x"], job["goal_z"]), float(job.get("success_radius", 0.35))
+    h = plans.shape[1]
+    moved = np.array(
+        [execute_planar(p, a[None], occ, target, radius)[0][0] for p, a in zip(states, plans, strict=True)]
+    )
+    ref = ends[np.minimum(np.arange(len(states)) + h - 1, len(states) - 1)]
+    d0, d_plan, d_ref = (oracle.distances(np.full(len(states), fid), q) for q in (states, moved, ref))
+    return (d0 - d_plan) / np.maximum(d0 - d_ref, 1e-6)
+
+
 def plan_probe(adapter, env, job: dict, oracle, key, obs0: dict, info0: dict, cem_cfg, seed: int) -> dict:
     """One job's row (module docstring): ``adapter`` plans as ``goinav eval`` would (the config's
     ``planning.target``), ``env`` is reset at the job with ``obs0``, ``info0``."""
@@ -89,7 +108,8 @@ def plan_probe(adapter, env, job: dict, oracle, key, obs0: dict, info0: dict, ce
            "condition": str(job.get("condition", job.get("group", ""))), "states": states.round(4).tolist(),
            "boxes": [{k: b[k] for k in ("kind", "cx", "cz", "size_x", "size_z")} for b in job["physical_boxes"]]}  # fmt: skip
     if not len(states):
-        return {**row, "plan": [], "oracle": [], "progress": [], "plan_fresh": [], "progress_fresh": []}
+        return {**row, "plan": [], "oracle": [], **{k + sfx: [] for k in ("progress", "horizon_progress", "plan")
+                                                    for sfx in ("", "_fresh")}}  # fmt: skip
     z_goal = adapter.goal_item((key, "plan-goal"), job, obs0, info0)
     adapter.end_episode((key, "plan-goal"))
     items, path = [], (key, "plan-path")
@@ -104,11 +124,13 @@ def plan_probe(adapter, env, job: dict, oracle, key, obs0: dict, info0: dict, ce
     for _ in range(SOLVES):
         init = plans[-1].plan if plans else None
         plans.append(solve(adapter, cem_cfg, items, None, gens, z_goal=goal, init_mean=init))
-    plan, fresh = (r.action.double().cpu().numpy() for r in (plans[-1], plans[0]))
-    progress, progress_fresh = (step_progress(job, oracle, states, a, ends) for a in (plan, fresh))
-    return {**row, "plan": plan.round(4).tolist(), "oracle": best.round(4).tolist(),
-            "progress": progress.round(4).tolist(), "plan_fresh": fresh.round(4).tolist(),
-            "progress_fresh": progress_fresh.round(4).tolist()}  # fmt: skip
+    row["oracle"] = best.round(4).tolist()
+    for sfx, res in (("", plans[-1]), ("_fresh", plans[0])):
+        whole = res.plan.double().cpu().numpy()
+        row["plan" + sfx] = whole[:, 0].round(4).tolist()
+        row["progress" + sfx] = step_progress(job, oracle, states, whole[:, 0], ends).round(4).tolist()
+        row["horizon_progress" + sfx] = horizon_progress(job, oracle, states, whole, ends).round(4).tolist()
+    return row
 
 
 def _concentration(actions: np.ndarray) -> float | None:
@@ -131,8 +153,11 @@ def plans_summary(rows: list[dict], cem_cfg, preset: str) -> dict:
         plan = np.array([a for r in sel for a in r["plan" + suffix]], dtype=np.float64).reshape(-1, 2)
         best = np.array([a for r in sel for a in r["oracle"]], dtype=np.float64).reshape(-1, 2)
         cos = _cosines(plan, best)
+        horizon = np.array([p for r in sel for p in r["horizon_progress" + suffix]], dtype=np.float64)
         out = {
             "states": int(prog.size),
+            "horizon_progress": float(horizon.mean()) if horizon.size else None,
+            "horizon_away": float((horizon < 0).mean()) if horizon.size else None,
             "progress": float(prog.mean()) if prog.size else None,
             "progress_se": float(prog.std(ddof=1) / np.sqrt(prog.size)) if prog.size > 1 else None,
             "away": float((prog < 0).mean()) if prog.size else None,
