@@ -109,7 +109,7 @@ def plan_probe(adapter, env, job: dict, oracle, key, obs0: dict, info0: dict, ce
            "boxes": [{k: b[k] for k in ("kind", "cx", "cz", "size_x", "size_z")} for b in job["physical_boxes"]]}  # fmt: skip
     if not len(states):
         return {**row, "plan": [], "oracle": [], **{k + sfx: [] for k in ("progress", "horizon_progress", "plan")
-                                                    for sfx in ("", "_fresh")}}  # fmt: skip
+                                                    for sfx in ("", "_fresh")}, "straight_progress": []}  # fmt: skip
     z_goal = adapter.goal_item((key, "plan-goal"), job, obs0, info0)
     adapter.end_episode((key, "plan-goal"))
     items, path = [], (key, "plan-path")
@@ -125,6 +125,10 @@ def plan_probe(adapter, env, job: dict, oracle, key, obs0: dict, info0: dict, ce
         init = plans[-1].plan if plans else None
         plans.append(solve(adapter, cem_cfg, items, None, gens, z_goal=goal, init_mean=init))
     row["oracle"] = best.round(4).tolist()
+    to_goal = np.array([float(job["goal_x"]), float(job["goal_z"])]) - states  # --policy straight's move
+    dist = np.linalg.norm(to_goal, axis=1, keepdims=True)
+    straight = to_goal / np.maximum(dist, 1e-9) * np.minimum(dist, STEP)
+    row["straight_progress"] = step_progress(job, oracle, states, straight, ends).round(4).tolist()
     for sfx, res in (("", plans[-1]), ("_fresh", plans[0])):
         whole = res.plan.double().cpu().numpy()
         row["plan" + sfx] = whole[:, 0].round(4).tolist()
@@ -165,8 +169,11 @@ def plans_summary(rows: list[dict], cem_cfg, preset: str) -> dict:
             "step": float(np.linalg.norm(plan, axis=1).mean()) if prog.size else None,
             "heading_concentration": _concentration(plan),
         }
-        return out if suffix else {**out, "oracle_concentration": _concentration(best),
-                                   "fresh": summary(sel, "_fresh")}  # fmt: skip
+        if suffix:
+            return out
+        straight = np.array([p for r in sel for p in r["straight_progress"]], dtype=np.float64)
+        return {**out, "oracle_concentration": _concentration(best), "fresh": summary(sel, "_fresh"),
+                "straight_progress": float(straight.mean()) if straight.size else None}  # fmt: skip
 
     groups = sorted({r["group"] for r in rows if r["group"]})
     return {"preset": preset, "horizon": int(cem_cfg.horizon), "jobs_n": len(rows), **summary(rows),
