@@ -368,7 +368,8 @@ def test_plan_probe(runs, tmp_path):
     np.testing.assert_allclose(row["plan"][0], runs_[-1].action.double().numpy()[0], atol=1e-3)
     assert plans["fresh"]["states"] == n and 0 < plans["step"] <= 0.4 + 1e-9
     assert len(row["horizon_progress"]) == n and plans["horizon_progress"] == np.mean(row["horizon_progress"])
-    assert len(row["straight_progress"]) == n and -1 <= plans["straight_progress"] <= 1.1  # straight can beat the 32 headings by a hair
+    # straight at the goal can beat the best of 32 headings by a hair
+    assert len(row["straight_progress"]) == n and -1 <= plans["straight_progress"] <= 1.1
     res = CliRunner().invoke(app, ["diagnose", "--checkpoint", str(paths["geomamba"]), "--dataset", str(ds),
                                    "--clips", "4", "--plans", "1", "--plan-preset", "fast"])  # fmt: skip
     assert res.exit_code == 2 and "--plan-preset 'fast'" in res.stderr and res.stderr.count("\n") == 1
