@@ -63,7 +63,7 @@ def _bounds(job: dict, paths: Sequence[np.ndarray]) -> tuple[float, float, float
     return x0, x1, z0, z1
 
 
-def _draw_boxes(ax, job: dict) -> None:
+def draw_boxes(ax, job: dict) -> None:
     """The physical boxes (with the dynamic obstacle's sweep), the map's boxes and the room."""
     from matplotlib.patches import Rectangle
 
@@ -194,7 +194,7 @@ def draw_job(
     (blocks 0..K) is solid; what the agent did after the first success or past ``max_blocks`` is thin
     and dotted, since the score ignores it.
     """
-    _draw_boxes(ax, job)
+    draw_boxes(ax, job)
     paths = _draw_paths(ax, runs)
     _draw_start_goal(ax, job)
     x0, x1, z0, z1 = _bounds(job, paths)

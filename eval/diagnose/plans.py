@@ -33,16 +33,25 @@ MAX_STATES = 16
 """States per job at most (the geodesic paths of A.1's layouts take 6 to 9 blocks)."""
 
 
+def _scene(job: dict, oracle) -> tuple[int, np.ndarray, np.ndarray, float]:
+    """(the job's geodesic field key, its occupancy grid, the goal (2,), the success radius)."""
+    fid = oracle.add(job["physical_boxes"], (job["goal_x"], job["goal_z"]))
+    occ = oracle.grid(oracle.grid_id(job["physical_boxes"]))
+    return (
+        fid,
+        occ,
+        np.array([float(job["goal_x"]), float(job["goal_z"])]),
+        float(job.get("success_radius", 0.35)),
+    )
+
+
 def oracle_path(job: dict, oracle) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(states (S, 2), the oracle's best displacement at each (S, 2), where executing it ends (S, 2))
     from the job's start, greedy on the geodesic field, stopping inside the success radius, after
     :data:`MAX_STATES` or without progress."""
     from eval.diagnose.ranking import execute_planar
 
-    fid = oracle.add(job["physical_boxes"], (job["goal_x"], job["goal_z"]))
-    occ = oracle.grid(oracle.grid_id(job["physical_boxes"]))
-    goal = np.array([float(job["goal_x"]), float(job["goal_z"])])
-    radius = float(job.get("success_radius", 0.35))
+    fid, occ, goal, radius = _scene(job, oracle)
     ang = 2 * np.pi * np.arange(HEADINGS) / HEADINGS
     moves = STEP * np.stack([np.sin(ang), np.cos(ang)], 1)  # heading 0 = +z, the camera's axis
     pos = np.array([float(job["start_x"]), float(job["start_z"])])
@@ -65,10 +74,7 @@ def step_progress(job: dict, oracle, states: np.ndarray, actions: np.ndarray, en
     of the oracle's moves that end at ``ends`` (S, 2) (module docstring)."""
     from eval.diagnose.ranking import execute_planar
 
-    fid = oracle.add(job["physical_boxes"], (job["goal_x"], job["goal_z"]))
-    occ = oracle.grid(oracle.grid_id(job["physical_boxes"]))
-    target = (job["goal_x"], job["goal_z"])
-    radius = float(job.get("success_radius", 0.35))
+    fid, occ, target, radius = _scene(job, oracle)
     d0 = oracle.distances(np.full(len(states), fid), states)
     moved = [
         execute_planar(p, a[None, None], occ, target, radius)[0][0]
@@ -86,9 +92,7 @@ def horizon_progress(
     progress in as many blocks along its path (its end ``ends`` H - 1 states on, or its last)."""
     from eval.diagnose.ranking import execute_planar
 
-    fid = oracle.add(job["physical_boxes"], (job["goal_x"], job["goal_z"]))
-    occ = oracle.grid(oracle.grid_id(job["physical_boxes"]))
-    target, radius = (job["goal_x"], job["goal_z"]), float(job.get("success_radius", 0.35))
+    fid, occ, target, radius = _scene(job, oracle)
     h = plans.shape[1]
     moved = np.array(
         [execute_planar(p, a[None], occ, target, radius)[0][0] for p, a in zip(states, plans, strict=True)]
@@ -106,7 +110,8 @@ def plan_probe(adapter, env, job: dict, oracle, key, obs0: dict, info0: dict, ce
     states, best, ends = oracle_path(job, oracle)
     row = {"job_id": str(job["job_id"]), "group": str(job.get("group", "")),
            "condition": str(job.get("condition", job.get("group", ""))), "states": states.round(4).tolist(),
-           "boxes": [{k: b[k] for k in ("kind", "cx", "cz", "size_x", "size_z")} for b in job["physical_boxes"]]}  # fmt: skip
+           **{f"{m}_boxes": [{k: b[k] for k in ("kind", "cx", "cz", "size_x", "size_z")} for b in job[f"{m}_boxes"]]
+              for m in ("physical", "map")}}  # fmt: skip
     if not len(states):
         return {**row, "plan": [], "oracle": [], **{k + sfx: [] for k in ("progress", "horizon_progress", "plan")
                                                     for sfx in ("", "_fresh")}, "straight_progress": []}  # fmt: skip
@@ -182,12 +187,13 @@ def plans_summary(rows: list[dict], cem_cfg, preset: str) -> dict:
 
 def plot(plans: dict, title: str, path, n: int = 6) -> None:
     """``plans.png``: for the first ``n`` jobs, the oracle's path (grey arrows) and the planner's first
-    action at each of its states (red), on the job's rigid (solid) and deformable (dashed) boxes."""
+    action at each of its states (red), over the job's boxes and its map (``eval.plots.draw_boxes``)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Rectangle
+
+    from eval.plots import draw_boxes
 
     jobs = [j for j in plans["jobs"] if j["states"]][:n]
     if not jobs:
@@ -201,22 +207,10 @@ def plot(plans: dict, title: str, path, n: int = 6) -> None:
         ax.axis("off")
     for ax, job in zip(axes.flat, jobs, strict=False):
         s, o, p = (np.asarray(job[k], dtype=float) for k in ("states", "oracle", "plan"))
-        for b in job["boxes"]:
-            ax.add_patch(Rectangle((b["cx"] - b["size_x"] / 2, b["cz"] - b["size_z"] / 2), b["size_x"], b["size_z"],
-                                   fill=False, ec="k", lw=1.2, ls="-" if b["kind"] == "rigid" else "--"))  # fmt: skip
-        ax.quiver(
-            s[:, 0],
-            s[:, 1],
-            o[:, 0],
-            o[:, 1],
-            angles="xy",
-            scale_units="xy",
-            scale=1,
-            color="0.6",
-            width=0.012,
-        )
-        ax.quiver(s[:, 0], s[:, 1], p[:, 0], p[:, 1], angles="xy", scale_units="xy", scale=1, color="tab:red",
-                  width=0.008)  # fmt: skip
+        draw_boxes(ax, job)
+        for v, colour, width in ((o, "0.6", 0.012), (p, "tab:red", 0.008)):
+            ax.quiver(s[:, 0], s[:, 1], v[:, 0], v[:, 1], angles="xy", scale_units="xy", scale=1, color=colour,
+                      width=width, zorder=4)  # fmt: skip
         ax.plot(*s[0], "o", mfc="w", mec="k", ms=6)
         ax.set_xlim(-2.0, 2.0)
         ax.set_ylim(-1.6, 1.8)
