@@ -110,6 +110,7 @@ def plan_probe(adapter, env, job: dict, oracle, key, obs0: dict, info0: dict, ce
     states, best, ends = oracle_path(job, oracle)
     row = {"job_id": str(job["job_id"]), "group": str(job.get("group", "")),
            "condition": str(job.get("condition", job.get("group", ""))), "states": states.round(4).tolist(),
+           "goal": [float(job["goal_x"]), float(job["goal_z"])],
            **{f"{m}_boxes": [{k: b[k] for k in ("kind", "cx", "cz", "size_x", "size_z")} for b in job[f"{m}_boxes"]]
               for m in ("physical", "map")}}  # fmt: skip
     if not len(states):
@@ -187,7 +188,8 @@ def plans_summary(rows: list[dict], cem_cfg, preset: str) -> dict:
 
 def plot(plans: dict, title: str, path, n: int = 6) -> None:
     """``plans.png``: for the first ``n`` jobs, the oracle's path (grey arrows) and the planner's first
-    action at each of its states (red), over the job's boxes and its map (``eval.plots.draw_boxes``)."""
+    action at each of its states (red), start o, goal *, over the job's boxes and its map
+    (``eval.plots.draw_boxes``)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -212,6 +214,7 @@ def plot(plans: dict, title: str, path, n: int = 6) -> None:
             ax.quiver(s[:, 0], s[:, 1], v[:, 0], v[:, 1], angles="xy", scale_units="xy", scale=1, color=colour,
                       width=width, zorder=4)  # fmt: skip
         ax.plot(*s[0], "o", mfc="w", mec="k", ms=6)
+        ax.plot(*job["goal"], "*", mfc="w", mec="k", ms=11)
         ax.set_xlim(-2.0, 2.0)
         ax.set_ylim(-1.6, 1.8)
         ax.set_aspect("equal")
