@@ -139,7 +139,7 @@ def test_ranking_metrics_on_hand_built_candidates():
 
 
 def test_planar_execution_slides_along_walls_and_stalls_on_boxes():
-    from eval.diagnose.ranking import execute_planar
+    from eval.diagnose.planar import execute_planar
     from eval.geodesic import occupancy, rigid_box_array
 
     free = occupancy(np.zeros((0, 4)))

@@ -2,7 +2,7 @@
 along a job's geodesic path, against the physical oracle's best one-block action there (3.6, A.2.6).
 
 The states: the job's start and the points the oracle reaches block by block, each block the best of
-:data:`HEADINGS` displacements of 0.4 m (executed with :func:`~eval.diagnose.ranking.execute_planar`
+:data:`HEADINGS` displacements of 0.4 m (executed with :func:`~eval.diagnose.planar.execute_planar`
 on the scorer's grid, judged by the scorer's geodesic distance) until the goal's success radius.
 The observations there (``GoinavEnv.observe_at``, under the episode's block-0 condition) are
 encoded in order, each after the oracle's move to it: the latent an agent that had followed the
@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+
+from eval.diagnose.planar import execute_planar
 
 STEP = 0.4
 """Metres per oracle block (the action bound, A.1.1)."""
@@ -49,8 +51,6 @@ def oracle_path(job: dict, oracle) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(states (S, 2), the oracle's best displacement at each (S, 2), where executing it ends (S, 2))
     from the job's start, greedy on the geodesic field, stopping inside the success radius, after
     :data:`MAX_STATES` or without progress."""
-    from eval.diagnose.ranking import execute_planar
-
     fid, occ, goal, radius = _scene(job, oracle)
     ang = 2 * np.pi * np.arange(HEADINGS) / HEADINGS
     moves = STEP * np.stack([np.sin(ang), np.cos(ang)], 1)  # heading 0 = +z, the camera's axis
@@ -72,8 +72,6 @@ def oracle_path(job: dict, oracle) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def step_progress(job: dict, oracle, states: np.ndarray, actions: np.ndarray, ends: np.ndarray) -> np.ndarray:
     """Per state (S, 2): the geodesic progress of executing ``actions`` (S, 2) there, over the progress
     of the oracle's moves that end at ``ends`` (S, 2) (module docstring)."""
-    from eval.diagnose.ranking import execute_planar
-
     fid, occ, target, radius = _scene(job, oracle)
     d0 = oracle.distances(np.full(len(states), fid), states)
     moved = [
@@ -90,8 +88,6 @@ def horizon_progress(
 ) -> np.ndarray:
     """Per state: the geodesic progress of executing the whole plan (S, H, 2) there, over the oracle's
     progress in as many blocks along its path (its end ``ends`` H - 1 states on, or its last)."""
-    from eval.diagnose.ranking import execute_planar
-
     fid, occ, target, radius = _scene(job, oracle)
     h = plans.shape[1]
     moved = np.array(
