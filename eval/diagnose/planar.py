@@ -1,9 +1,10 @@
 """Kinematic execution of planar displacements on the scorer's occupancy grid, for the diagnostics'
 physical oracle (``goinav diagnose``'s ranking study and plan probe; docs/diagnostics.md).
 
-A kinematic stand-in for the drive: each displacement is walked in sub-steps of at most 1 cm on the scorer's occupancy grid (rigid boxes inflated by the agent radius,
-walls at |x|, |z| > 3.84; deformable and dynamic boxes free, as for the scorer); a blocked sub-step
-slides along x, else z, else stays; a candidate within the success radius after a block stops there.
+A kinematic stand-in for the drive: each displacement is walked in sub-steps of at most 1 cm on the
+scorer's occupancy grid (rigid boxes inflated by the agent radius, walls at |x|, |z| > 3.84;
+deformable and dynamic boxes free, as for the scorer); a blocked sub-step slides along x, else z,
+else stays; a candidate within the success radius after a block stops there.
 """
 
 from __future__ import annotations
