@@ -71,16 +71,9 @@ def oracle_path(job: dict, oracle) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def step_progress(job: dict, oracle, states: np.ndarray, actions: np.ndarray, ends: np.ndarray) -> np.ndarray:
     """Per state (S, 2): the geodesic progress of executing ``actions`` (S, 2) there, over the progress
-    of the oracle's moves that end at ``ends`` (S, 2) (module docstring)."""
-    fid, occ, target, radius = _scene(job, oracle)
-    d0 = oracle.distances(np.full(len(states), fid), states)
-    moved = [
-        execute_planar(p, a[None, None], occ, target, radius)[0][0]
-        for p, a in zip(states, actions, strict=True)
-    ]
-    d_plan = oracle.distances(np.full(len(states), fid), np.array(moved))
-    d_best = oracle.distances(np.full(len(states), fid), ends)  # where the oracle's move really ends
-    return (d0 - d_plan) / np.maximum(d0 - d_best, 1e-6)
+    of the oracle's moves that end at ``ends`` (S, 2) (module docstring): a one-block plan's
+    :func:`horizon_progress`."""
+    return horizon_progress(job, oracle, states, np.asarray(actions)[:, None], ends)
 
 
 def horizon_progress(
