@@ -70,7 +70,7 @@ def ranking_study(
     geometry's share of the cost near every start (:func:`eval.diagnose.landscape.near_start_geometry`).
     ``plans`` > 0 adds ``plans``: the full CEM planner of preset ``plan_preset`` at the states along
     the oracle's path of the first ``plans`` start states (:mod:`eval.diagnose.plans`)."""
-    from eval.cem import get_preset, seed_generator, solve
+    from eval.cem import seed_generator, solve
     from eval.wm_adapter import WorldModelPlanning
 
     chosen = _starts(jobs, starts)
@@ -84,10 +84,7 @@ def ranking_study(
     costs: dict[str, list] = {t: [] for t in TARGETS}
     dist, reached = [], []
     extras = _Extras(adapter, oracle, min(int(encoded), int(cfg.num_candidates)), landscape, landscape_step,
-                     near_start)  # fmt: skip
-    if plans:  # the planner as goinav eval would run it (the config's planning.target)
-        extras.plans, extras.plan_preset, extras.seed = int(plans), plan_preset, seed
-        extras.plan_cem, extras.plan_adapter = get_preset(plan_preset), WorldModelPlanning(wm)
+                     near_start, plans=int(plans), plan_preset=plan_preset, seed=seed)  # fmt: skip
     env = env_factory()
     hidden_reason = None
     try:
@@ -135,7 +132,8 @@ class _Extras:
     """The optional studies at each start (``encoded``, ``near_start_geometry``, ``landscape``):
     :meth:`add` per start, :meth:`results` the keys they add to ``ranking``."""
 
-    def __init__(self, adapter, oracle, n_enc: int, landscape: int, step: float, near_start: bool) -> None:
+    def __init__(self, adapter, oracle, n_enc: int, landscape: int, step: float, near_start: bool,
+                 plans: int = 0, plan_preset: str = "cpu", seed: int = 42) -> None:  # fmt: skip
         self.adapter, self.oracle, self.n_enc, self.landscape, self.step = (
             adapter,
             oracle,
@@ -144,7 +142,13 @@ class _Extras:
             step,
         )
         self.near_start = near_start
-        self.plans, self.plan_preset, self.plan_cem, self.plan_adapter, self.seed = 0, "", None, None, 42
+        self.plans, self.plan_preset, self.seed = plans, plan_preset, seed
+        self.plan_cem = self.plan_adapter = None
+        if plans:  # the planner as goinav eval would run it (the config's planning.target)
+            from eval.cem import get_preset
+            from eval.wm_adapter import WorldModelPlanning
+
+            self.plan_cem, self.plan_adapter = get_preset(plan_preset), WorldModelPlanning(adapter.wm)
         self.plan_rows: list[dict] = []
         self.enc_costs: list[np.ndarray] = []
         self.lands: list[dict] = []
