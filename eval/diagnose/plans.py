@@ -175,10 +175,10 @@ def plans_summary(rows: list[dict], cem_cfg, preset: str) -> dict:
             "groups": {g: summary([r for r in rows if r["group"] == g]) for g in groups}, "jobs": rows}  # fmt: skip
 
 
-def plot(plans: dict, title: str, path, n: int = 6) -> None:
+def plot(plans: dict, title: str, path, n: int = 6) -> bool:
     """``plans.png``: for the first ``n`` jobs, the oracle's path (grey arrows) and the planner's first
     action at each of its states (red), start o, goal *, over the job's boxes and its map
-    (``eval.plots.draw_boxes``)."""
+    (``eval.plots.draw_boxes``). Returns whether it wrote one (False when no job has a state)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -188,7 +188,7 @@ def plot(plans: dict, title: str, path, n: int = 6) -> None:
 
     jobs = [j for j in plans["jobs"] if j["states"]][:n]
     if not jobs:
-        return
+        return False
     cols = min(3, len(jobs))
     rows = (len(jobs) + cols - 1) // cols
     fig, axes = plt.subplots(
@@ -215,3 +215,4 @@ def plot(plans: dict, title: str, path, n: int = 6) -> None:
     )
     fig.savefig(path, dpi=90)
     plt.close(fig)
+    return True

@@ -170,15 +170,11 @@ def plots(doc: dict, out: Path) -> list[Path]:
         files.append(out / "landscape.png")
         plot(land, doc["model"]["name"], files[-1])
     plans = doc["ranking"].get("plans") if isinstance(doc.get("ranking"), dict) else None
-    if (
-        isinstance(plans, dict)
-        and isinstance(plans.get("jobs"), list)
-        and any(j["states"] for j in plans["jobs"])
-    ):
+    if isinstance(plans, dict) and isinstance(plans.get("jobs"), list):
         from eval.diagnose.plans import plot as plot_plans
 
-        files.append(out / "plans.png")
-        plot_plans(plans, doc["model"]["name"], files[-1])
+        if plot_plans(plans, doc["model"]["name"], out / "plans.png"):
+            files.append(out / "plans.png")
     return files
 
 
