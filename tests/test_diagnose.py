@@ -373,3 +373,38 @@ def test_plan_probe(runs, tmp_path):
     res = CliRunner().invoke(app, ["diagnose", "--checkpoint", str(paths["geomamba"]), "--dataset", str(ds),
                                    "--clips", "4", "--plans", "1", "--plan-preset", "fast"])  # fmt: skip
     assert res.exit_code == 2 and "--plan-preset 'fast'" in res.stderr and res.stderr.count("\n") == 1
+
+
+def test_blocked_probe(runs, tmp_path):
+    """--blocked N: at the first blocked start, the predicted cost of standing still is the model's
+    rollout of zero actions from the observation there, its encoded cost that observation's own cost
+    (``encoded_costs``); summaries in range; --blocked without --starts is one line, exit 2."""
+    import numpy as np
+
+    from eval.cem import get_preset
+    from eval.diagnose.blocked import FAMILIES, blocked_state
+    from eval.diagnose.landscape import encoded_costs, encoded_latents
+    from eval.geodesic import GeodesicOracle
+
+    ds, paths = runs
+    got = _val_doc(ds, paths, tmp_path / "b", "--blocked", 1, "--plan-preset", "tiny")["ranking"]["blocked"]
+    assert got["states"] == 1 and got["horizon"] == get_preset("tiny").horizon and got["preset"] == "tiny"
+    row = got["jobs"][0]
+    assert row["families"] == list(FAMILIES) and len(row["predicted"]) == len(row["encoded"]) == len(FAMILIES)
+    assert -1 <= got["spearman_encoded"] <= 1 and got["spread"] > 0 and got["action_effect"] >= 0
+    assert 0 <= got["through"] <= 1 and got["chosen_stays_encoded"] in (0.0, 1.0)
+    stay = FAMILIES.index("stay")
+    with _at_first_val_start(ds, paths["geomamba"]) as (adapter, job, env, obs, info):
+        assert row["job_id"] == str(job["job_id"])
+        state = blocked_state(job, GeodesicOracle())
+        np.testing.assert_allclose(row["state"], state, atol=1e-4)
+        z_goal = adapter.goal_item(("g", 0), job, obs, info)
+        z0 = encoded_latents(adapter, env, ("s", 0), state[None])[0]
+        zeros = torch.zeros(1, 1, get_preset("tiny").horizon, 2)
+        want = adapter.cost(adapter.rollout(z0[None], zeros), z_goal[None]).double().numpy()[0, 0]
+        assert abs(row["predicted"][stay] - want) <= 1e-4 * abs(want)
+        own = encoded_costs(adapter, env, ("s", 1), state[None], z_goal)[0]
+        assert abs(row["encoded"][stay] - own) <= 1e-4 * abs(own)
+    res = CliRunner().invoke(app, ["diagnose", "--checkpoint", str(paths["geomamba"]), "--dataset", str(ds),
+                                   "--clips", "4", "--starts", "0", "--blocked", "2"])  # fmt: skip
+    assert res.exit_code == 2 and "--blocked probes" in res.stderr and res.stderr.count("\n") == 1

@@ -209,6 +209,29 @@ def test_oracle_path_walks_to_the_goal_around_rigid_boxes():
     assert np.all(horizon_progress(job, oracle, states[:1], -plans[:1], ends[:1]) < 0)
 
 
+def test_blocked_state_is_where_the_straight_drive_stops():
+    """The blocked probe's state: in front of a rigid barrier across the line (the agent's radius plus
+    the grid's cell before z = -0.02, on the start's x); none in an open room or through a curtain;
+    its plans: push at the goal, stay, the oracle's next moves from there, constant headings."""
+    from eval.diagnose.blocked import FAMILIES, HEADINGS, blocked_state, family_plans
+    from eval.diagnose.plans import STEP, oracle_path
+    from eval.geodesic import GeodesicOracle
+
+    oracle = GeodesicOracle()
+    barrier = {"kind": "rigid", "cx": 0.0, "cz": 0.0, "size_x": 1.2, "size_z": 0.04}
+    state = blocked_state(_plan_job([barrier]), oracle)
+    assert state is not None and state[0] == 0.0 and -0.02 - 0.16 - 0.1 < state[1] < -0.02 - 0.16
+    assert blocked_state(_plan_job([]), oracle) is None
+    assert blocked_state(_plan_job([{**barrier, "kind": "deformable"}]), oracle) is None
+    job = _plan_job([barrier])
+    plans = family_plans(job, oracle, state, 4)
+    _, best, _ = oracle_path({**job, "start_x": 0.0, "start_z": float(state[1])}, oracle)
+    assert plans.shape == (len(FAMILIES), 4, 2) == (3 + HEADINGS, 4, 2)
+    np.testing.assert_allclose(plans[0], [[0.0, STEP]] * 4, atol=1e-12)  # the goal is straight ahead
+    assert not plans[1].any() and np.allclose(plans[2], best[:4])
+    assert np.allclose(np.linalg.norm(plans[3:], axis=2), STEP) and np.allclose(plans[3, 0], [0.0, STEP])
+
+
 # --- warnings on toy models ---------------------------------------------------------------------------
 
 

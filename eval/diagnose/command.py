@@ -60,8 +60,17 @@ def diagnose_command(
         help="Solve the full planner at the oracle-path states of the first N start states and compare "
         "its first action with the oracle's (ranking.plans, plans.png); 0 skips.",
     ),
+    blocked: int = typer.Option(
+        0,
+        "--blocked",
+        min=0,
+        help="Where driving straight at the goal stops at the first N blocked start states: the plans' "
+        "predicted costs against their observed ends' (ranking.blocked); 0 skips.",
+    ),
     plan_preset: str = typer.Option(
-        "cpu", "--plan-preset", help="CEM preset of --plans (goinav eval --planner-preset's names)."
+        "cpu",
+        "--plan-preset",
+        help="CEM preset of --plans (goinav eval --planner-preset's names); its horizon for --blocked.",
     ),
     as_json: bool = typer.Option(
         False, "--json", help="Print diagnostics.json on stdout instead of the table."
@@ -94,6 +103,7 @@ def diagnose_command(
         near_start_geometry=near_start_geometry,
         plans=plans,
         plan_preset=plan_preset,
+        blocked=blocked,
         cache_root=None if cache_root is None else str(cache_root),
         overrides=tuple(sets or ()),
     )

@@ -25,10 +25,10 @@ EXTENT = 3.6
 """Half side of the square grid, metres (the room is 3.84 inside its walls)."""
 
 
-def encoded_costs(adapter, env, key, finals: np.ndarray, z_goal: torch.Tensor, seen=None) -> np.ndarray:
-    """The planning cost of the observation rendered at each final position (N, 2), encoded from a
-    fresh state at the episode's block 0 (as a goal is), against ``z_goal``: (N,). ``seen``, if
-    given, is called with each batch of rendered observations (the landscape's latent parts)."""
+def encoded_latents(adapter, env, key, finals: np.ndarray, seen=None) -> torch.Tensor:
+    """The latent of the observation rendered at each final position (N, 2), encoded from a fresh
+    state at the episode's block 0 (as a goal is): (N, ...). ``seen``, if given, is called with each
+    batch of rendered observations (the landscape's latent parts)."""
     out = []
     for lo in range(0, len(finals), 64):
         part = finals[lo : lo + 64]
@@ -37,11 +37,21 @@ def encoded_costs(adapter, env, key, finals: np.ndarray, z_goal: torch.Tensor, s
         if seen is not None:
             seen(obs)
         infos = [{"position": (float(x), float(z)), "block": 0} for x, z in part]
-        z = torch.stack(adapter.observation_items(keys, obs, infos))
+        out.append(torch.stack(adapter.observation_items(keys, obs, infos)))
         for k in keys:
             adapter.end_episode(k)
-        out.append(adapter.cost(z[None], z_goal[None]).double().cpu().numpy()[0])
-    return np.concatenate(out)
+    return torch.cat(out)
+
+
+def encoded_costs(adapter, env, key, finals: np.ndarray, z_goal: torch.Tensor, seen=None) -> np.ndarray:
+    """The planning cost against ``z_goal`` of :func:`encoded_latents` at ``finals`` (N, 2): (N,)."""
+    z = encoded_latents(adapter, env, key, finals, seen)
+    return np.concatenate(
+        [
+            adapter.cost(z[lo : lo + 64][None], z_goal[None]).double().cpu().numpy()[0]
+            for lo in range(0, len(z), 64)
+        ]
+    )
 
 
 def _free_cells(oracle, job: dict, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

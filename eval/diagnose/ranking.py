@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from eval.diagnose import blocked as B
 from eval.diagnose import landscape as L
 from eval.diagnose import metrics as M
 from eval.diagnose import plans as P
@@ -59,6 +60,7 @@ def ranking_study(
     near_start: bool = False,
     plans: int = 0,
     plan_preset: str = "cpu",
+    blocked: int = 0,
 ) -> dict:
     """Table 24 for ``starts`` start states of ``jobs`` (module docstring): ``{target: metrics}``,
     a target the model cannot form holding ``reason``; plus ``starts`` and ``candidates``.
@@ -69,7 +71,10 @@ def ranking_study(
     start states (:mod:`eval.diagnose.landscape`). ``near_start`` adds ``near_start_geometry``: the
     geometry's share of the cost near every start (:func:`eval.diagnose.landscape.near_start_geometry`).
     ``plans`` > 0 adds ``plans``: the full CEM planner of preset ``plan_preset`` at the states along
-    the oracle's path of the first ``plans`` start states (:mod:`eval.diagnose.plans`)."""
+    the oracle's path of the first ``plans`` start states (:mod:`eval.diagnose.plans`). ``blocked`` > 0
+    adds ``blocked``: the plans' predicted and encoded costs where driving straight at the goal stops,
+    at the first ``blocked`` start states that have one (:mod:`eval.diagnose.blocked`, horizon of
+    ``plan_preset``)."""
     from eval.cem import seed_generator, solve
     from eval.wm_adapter import WorldModelPlanning
 
@@ -84,7 +89,8 @@ def ranking_study(
     costs: dict[str, list] = {t: [] for t in TARGETS}
     dist, reached = [], []
     extras = _Extras(adapter, oracle, min(int(encoded), int(cfg.num_candidates)), landscape, landscape_step,
-                     near_start, plans=int(plans), plan_preset=plan_preset, seed=seed)  # fmt: skip
+                     near_start, plans=int(plans), plan_preset=plan_preset, seed=seed,
+                     blocked=int(blocked))  # fmt: skip
     env = env_factory()
     hidden_reason = None
     try:
@@ -133,7 +139,7 @@ class _Extras:
     :meth:`add` per start, :meth:`results` the keys they add to ``ranking``."""
 
     def __init__(self, adapter, oracle, n_enc: int, landscape: int, step: float, near_start: bool,
-                 plans: int = 0, plan_preset: str = "cpu", seed: int = 42) -> None:  # fmt: skip
+                 plans: int = 0, plan_preset: str = "cpu", seed: int = 42, blocked: int = 0) -> None:  # fmt: skip
         self.adapter, self.oracle, self.n_enc, self.landscape, self.step = (
             adapter,
             oracle,
@@ -144,7 +150,8 @@ class _Extras:
         self.near_start = near_start
         self.plans, self.plan_preset, self.seed = plans, plan_preset, seed
         self.plan_cem = self.plan_adapter = None
-        if plans:  # the planner as goinav eval would run it (the config's planning.target)
+        self.blocked, self.blocked_rows = blocked, []
+        if plans or blocked:  # the planner as goinav eval would run it (the config's planning.target)
             from eval.cem import get_preset
             from eval.wm_adapter import WorldModelPlanning
 
@@ -166,6 +173,9 @@ class _Extras:
         if len(self.plan_rows) < self.plans:
             self.plan_rows.append(P.plan_probe(self.plan_adapter, env, job, self.oracle, key, obs, info,
                                                self.plan_cem, self.seed))  # fmt: skip
+        if len(self.blocked_rows) < self.blocked:
+            row = B.blocked_probe(self.adapter, env, job, self.oracle, key, obs, info, self.plan_cem.horizon)
+            self.blocked_rows += [row] if row is not None else []
         if self.n_enc:
             self.enc_costs.append(L.encoded_costs(self.adapter, env, key, final[: self.n_enc], z_goal))
         if self.near_start and self.near_reason is None:
@@ -192,6 +202,16 @@ class _Extras:
                 P.plans_summary(self.plan_rows, self.plan_cem, self.plan_preset)
                 if self.plan_rows
                 else {"jobs": M.Missing(self.reason or "no start state")}
+            )
+        if self.blocked:
+            out["blocked"] = (
+                B.blocked_summary(self.blocked_rows, self.plan_cem.horizon, self.plan_preset)
+                if self.blocked_rows
+                else {
+                    "states": M.Missing(
+                        self.reason or "no start state is blocked driving straight at the goal"
+                    )
+                }
             )
         if self.landscape:
             out["landscape"] = (

@@ -56,6 +56,10 @@ class DiagnoseConfig:
     """Start states (the ranking study's first) at whose oracle-path states the full planner is solved
     and its first action compared with the oracle's (``ranking.plans``, ``plans.png``); 0 skips it
     (one render, one encode and one CEM solve per state, 6 to 9 states per job)."""
+    blocked: int = 0
+    """Start states (the ranking study's first that are blocked driving straight at the goal, so the
+    aligned jobs) where the plans' predicted costs are set against the costs of the observations they
+    really reach (``ranking.blocked``); 0 skips it (about 20 renders and encodes per state)."""
     plan_preset: str = "cpu"
     """CEM preset of that probe (``goinav eval --planner-preset``'s names; default: eval's default)."""
     planner_preset: str = "paper"
@@ -232,8 +236,11 @@ def _check_options(cfg: DiagnoseConfig) -> None:
     if cfg.plans < 0 or cfg.plan_preset not in PRESETS:
         raise DiagnoseError(f"--plans {cfg.plans} --plan-preset {cfg.plan_preset!r}: --plans must be >= 0 "
                             f"and the preset one of {', '.join(PRESETS)}")  # fmt: skip
-    if cfg.plans and not cfg.starts:
-        raise DiagnoseError("--plans probes the ranking study's start states: give --starts >= 1")
+    if cfg.blocked < 0:
+        raise DiagnoseError(f"--blocked {cfg.blocked}: must be >= 0")
+    for name, n in (("--plans", cfg.plans), ("--blocked", cfg.blocked)):
+        if n and not cfg.starts:
+            raise DiagnoseError(f"{name} probes the ranking study's start states: give --starts >= 1")
 
 
 def diagnose(checkpoint: Path, dataset: Path, cfg: DiagnoseConfig | None = None, env_factory=None,
@@ -354,5 +361,5 @@ def _ranking(wm, dataset: Path, cfg: DiagnoseConfig, env_factory, log) -> dict:
     study = ranking_study(wm, jobs, env_factory, cem, cfg.starts, encoded=cfg.encoded_finals,
                           landscape=cfg.landscape, landscape_step=cfg.landscape_step,
                           near_start=cfg.near_start_geometry, plans=cfg.plans,
-                          plan_preset=cfg.plan_preset)  # fmt: skip
+                          plan_preset=cfg.plan_preset, blocked=cfg.blocked)  # fmt: skip
     return {**study, "jobs": cfg.ranking_jobs}
