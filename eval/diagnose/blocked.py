@@ -28,6 +28,7 @@ from eval.diagnose import landscape as L
 from eval.diagnose import metrics as M
 from eval.diagnose.planar import execute_planar
 from eval.diagnose.plans import STEP, _scene, oracle_path
+from eval.geodesic import WALL_LIMIT
 
 PUSH_BLOCKS = 12
 """Blocks of the straight drive that finds the blocked state (the geodesic paths take 6 to 9)."""
@@ -85,7 +86,8 @@ def blocked_probe(adapter, env, job: dict, oracle, key, obs0: dict, info0: dict,
     pred = adapter.rollout(z0[None], torch.as_tensor(plans, dtype=torch.float32)[None])[0]
     c_pred = adapter.cost(pred[None], z_goal[None]).double().cpu().numpy()[0]
     ends, _ = execute_planar(state, plans, occ, goal, radius)
-    beyond = state + plans[0].sum(0)  # where push would end with nothing in the way
+    # where push would end with nothing in the way, kept inside the walls (a view from inside one is no view)
+    beyond = np.clip(state + plans[0].sum(0), -WALL_LIMIT, WALL_LIMIT)
     enc = L.encoded_latents(adapter, env, (key, "blocked-ends"), np.concatenate([ends, beyond[None]]))
     enc, z_beyond = enc[:-1], enc[-1]
     c_enc = adapter.cost(enc[None], z_goal[None]).double().cpu().numpy()[0]
