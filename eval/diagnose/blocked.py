@@ -27,7 +27,7 @@ import torch
 from eval.diagnose import landscape as L
 from eval.diagnose import metrics as M
 from eval.diagnose.planar import execute_planar
-from eval.diagnose.plans import STEP, _scene, oracle_path
+from eval.diagnose.plans import _scene, headings, oracle_path, straight_moves
 from eval.geodesic import WALL_LIMIT
 
 PUSH_BLOCKS = 12
@@ -49,9 +49,7 @@ def blocked_state(job: dict, oracle) -> np.ndarray | None:
     _, occ, goal, radius = _scene(job, oracle)
     path = [np.array([float(job["start_x"]), float(job["start_z"])])]
     for _ in range(PUSH_BLOCKS):
-        to_goal = goal - path[-1]
-        step = to_goal / max(float(np.linalg.norm(to_goal)), 1e-9) * STEP
-        end, done = execute_planar(path[-1], step[None, None], occ, goal, radius)
+        end, done = execute_planar(path[-1], straight_moves(path[-1][None], goal)[:, None], occ, goal, radius)
         if done[0]:
             return None
         path.append(end[0])
@@ -61,14 +59,12 @@ def blocked_state(job: dict, oracle) -> np.ndarray | None:
 def family_plans(job: dict, oracle, state: np.ndarray, horizon: int) -> np.ndarray:
     """The :data:`FAMILIES` plans (F, horizon, 2) at ``state``."""
     goal = np.array([float(job["goal_x"]), float(job["goal_z"])])
-    push = (goal - state) / max(float(np.linalg.norm(goal - state)), 1e-9) * STEP
+    push = straight_moves(state[None], goal)[0]  # a full block: the blocked state is short of the goal
     _, best, _ = oracle_path({**job, "start_x": float(state[0]), "start_z": float(state[1])}, oracle)
     around = np.zeros((horizon, 2))
     around[: min(horizon, len(best))] = best[:horizon]
-    ang = 2 * np.pi * np.arange(HEADINGS) / HEADINGS
-    headings = STEP * np.stack([np.sin(ang), np.cos(ang)], 1)  # heading 0 = +z, the camera's axis
     plans = np.zeros((len(FAMILIES), horizon, 2))
-    plans[0], plans[2], plans[3:] = push, around, headings[:, None]  # plans[1]: stay
+    plans[0], plans[2], plans[3:] = push, around, headings(HEADINGS)[:, None]  # plans[1]: stay
     return plans
 
 

@@ -47,13 +47,25 @@ def _scene(job: dict, oracle) -> tuple[int, np.ndarray, np.ndarray, float]:
     )
 
 
+def headings(n: int) -> np.ndarray:
+    """``n`` displacements of :data:`STEP` (n, 2), evenly spread; heading 0 = +z, the camera's axis."""
+    ang = 2 * np.pi * np.arange(n) / n
+    return STEP * np.stack([np.sin(ang), np.cos(ang)], 1)
+
+
+def straight_moves(states: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """``--policy straight``'s move at each state (S, 2): at the goal, at most :data:`STEP`."""
+    to_goal = np.asarray(goal, np.float64) - states
+    dist = np.linalg.norm(to_goal, axis=1, keepdims=True)
+    return to_goal / np.maximum(dist, 1e-9) * np.minimum(dist, STEP)
+
+
 def oracle_path(job: dict, oracle) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(states (S, 2), the oracle's best displacement at each (S, 2), where executing it ends (S, 2))
     from the job's start, greedy on the geodesic field, stopping inside the success radius, after
     :data:`MAX_STATES` or without progress."""
     fid, occ, goal, radius = _scene(job, oracle)
-    ang = 2 * np.pi * np.arange(HEADINGS) / HEADINGS
-    moves = STEP * np.stack([np.sin(ang), np.cos(ang)], 1)  # heading 0 = +z, the camera's axis
+    moves = headings(HEADINGS)
     pos = np.array([float(job["start_x"]), float(job["start_z"])])
     states, best, ends = [], [], []
     while len(states) < MAX_STATES and np.linalg.norm(pos - goal) > radius:
@@ -120,9 +132,7 @@ def plan_probe(adapter, env, job: dict, oracle, key, obs0: dict, info0: dict, ce
         init = plans[-1].plan if plans else None
         plans.append(solve(adapter, cem_cfg, items, None, gens, z_goal=goal, init_mean=init))
     row["oracle"] = best.round(4).tolist()
-    to_goal = np.array([float(job["goal_x"]), float(job["goal_z"])]) - states  # --policy straight's move
-    dist = np.linalg.norm(to_goal, axis=1, keepdims=True)
-    straight = to_goal / np.maximum(dist, 1e-9) * np.minimum(dist, STEP)
+    straight = straight_moves(states, np.array([float(job["goal_x"]), float(job["goal_z"])]))
     row["straight_progress"] = step_progress(job, oracle, states, straight, ends).round(4).tolist()
     for sfx, res in (("", plans[-1]), ("_fresh", plans[0])):
         whole = res.plan.double().cpu().numpy()
