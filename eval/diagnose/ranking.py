@@ -151,11 +151,14 @@ class _Extras:
         self.plans, self.plan_preset, self.seed = plans, plan_preset, seed
         self.plan_cem = self.plan_adapter = None
         self.blocked, self.blocked_rows = blocked, []
-        if plans or blocked:  # the planner as goinav eval would run it (the config's planning.target)
+        if plans or blocked:  # the probes' preset (--blocked takes only its horizon)
             from eval.cem import get_preset
+
+            self.plan_cem = get_preset(plan_preset)
+        if plans:  # the planner as goinav eval would run it (the config's planning.target)
             from eval.wm_adapter import WorldModelPlanning
 
-            self.plan_cem, self.plan_adapter = get_preset(plan_preset), WorldModelPlanning(adapter.wm)
+            self.plan_adapter = WorldModelPlanning(adapter.wm)
         self.plan_rows: list[dict] = []
         self.enc_costs: list[np.ndarray] = []
         self.lands: list[dict] = []
