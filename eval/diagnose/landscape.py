@@ -46,12 +46,7 @@ def encoded_latents(adapter, env, key, finals: np.ndarray, seen=None) -> torch.T
 def encoded_costs(adapter, env, key, finals: np.ndarray, z_goal: torch.Tensor, seen=None) -> np.ndarray:
     """The planning cost against ``z_goal`` of :func:`encoded_latents` at ``finals`` (N, 2): (N,)."""
     z = encoded_latents(adapter, env, key, finals, seen)
-    return np.concatenate(
-        [
-            adapter.cost(z[lo : lo + 64][None], z_goal[None]).double().cpu().numpy()[0]
-            for lo in range(0, len(z), 64)
-        ]
-    )
+    return adapter.cost(z[None], z_goal[None]).double().cpu().numpy()[0]
 
 
 def _free_cells(oracle, job: dict, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
