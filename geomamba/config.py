@@ -205,6 +205,21 @@ class EMAConfig:
 
 
 @dataclass
+class FloorConfig:
+    """Variance and covariance floor on the pooled fused latent z_f during the world-model phases
+    (VICReg; not in the paper, whose reading is off: both weights 0). Why and what it measured:
+    docs/model.md, "Latent floor"; the terms: ``geomamba.floor``."""
+
+    variance: float = 0.0
+    """Weight of the variance hinge on z_f over a batch's B x T latents (0 = off; VICReg: 25 against
+    an invariance weight of 25, i.e. 1 against the prediction loss's 1)."""
+    covariance: float = 0.0
+    """Weight of the off-diagonal covariance penalty on z_f (0 = off; VICReg: 1 against 25, i.e. 0.04)."""
+    std: float = 1.0
+    """Per-feature standard deviation the variance hinge keeps z_f at or above (VICReg's gamma)."""
+
+
+@dataclass
 class TargetConfig:
     """World-model target (3.4, A.9)."""
 
@@ -328,6 +343,7 @@ class GeoMambaConfig:
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
     aux: AuxConfig = field(default_factory=AuxConfig)
     ema: EMAConfig = field(default_factory=EMAConfig)
+    floor: FloorConfig = field(default_factory=FloorConfig)
     target: TargetConfig = field(default_factory=TargetConfig)
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
@@ -388,6 +404,13 @@ class GeoMambaConfig:
             raise ValueError("predictor.window must be >= 1 and train.clip_frames >= 2")
         if self.predictor.rollout_weight < 0:
             raise ValueError("predictor.rollout_weight must be >= 0")
+        f = self.floor
+        if f.variance < 0 or f.covariance < 0 or f.std <= 0:
+            raise ValueError(f"floor.variance={f.variance} and floor.covariance={f.covariance} must be >= 0 "
+                             f"and floor.std={f.std} > 0")  # fmt: skip
+        if (f.variance > 0 or f.covariance > 0) and self.model != "geomamba":
+            raise ValueError(f"floor.* acts on GeoMamba-WM's pooled fused latent (model=geomamba and its "
+                             f"ablations, DINO-WM + Geometry included), not model={self.model}")  # fmt: skip
         return self
 
     def stages(self) -> list[dict]:

@@ -5,7 +5,8 @@ and the planning interface (paper 3, 5.1, A.2.1-A.2.6). Pure torch: it sees tens
 Batch: visual ``tokens`` (B, T, 256, 384) or ``rgb`` (B, T, 256, 256, 3); geometry ``prior``
 (B, T, P, 5) or cached ``z_g`` (B, T, K, d); ``actions`` (B, T - 1, 2), metres; ``aligned`` (B,)
 in stage 2. Loss: L = ||zhat_{t+1} - z_target_{t+1}||^2 + 0.05 L_aux^pred + L_aux^enc
-(+ L_teacher in stage 2), the target an EMA fusion of observation and uncorrected geometry.
+(+ L_teacher in stage 2; + the latent floor of ``geomamba.floor`` where ``floor.*`` > 0, not in the
+paper), the target an EMA fusion of observation and uncorrected geometry.
 
 The batch contract and the objective in full: docs/model.md, section "GeoMamba-WM".
 """
@@ -20,6 +21,7 @@ from geomamba.aux import AuxHead, hidden_target
 from geomamba.config import GeoMambaConfig
 from geomamba.corrector import GeometryCorrector
 from geomamba.ema import EMA
+from geomamba.floor import covariance_penalty, variance_floor
 from geomamba.fusion import build_fusion, pool
 from geomamba.pointenc import GeometryEncoder, encoder_state, select_points
 from geomamba.predictor import KVCache, Predictor, open_loop_loss
@@ -211,6 +213,13 @@ class GeoMambaWM(WorldModel):
                 coupled = self.aux_head.predicted_loss(out["z_f"], hbar)  # head stopped, reaches fusion + SSM
                 total_extra = total_extra + self.cfg.aux.coupled_weight * coupled
                 losses["aux_coupled"] = coupled
+        floor = self.cfg.floor
+        if floor.variance > 0 or floor.covariance > 0:
+            # over the clip's frames too: B x T latents, the encoded states the planner compares
+            z = out["z_f"].flatten(0, 1)
+            lf = floor.variance * variance_floor(z, floor.std) + floor.covariance * covariance_penalty(z)
+            total_extra = total_extra + lf
+            losses["floor"] = lf
         losses["wm"] = wm
         total = wm + total_extra
         if teacher is not None:
