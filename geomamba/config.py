@@ -355,7 +355,11 @@ class GeoMambaConfig:
 
     def validate(self) -> GeoMambaConfig:
         """Raise ValueError on inconsistent settings; returns self."""
-        from geomamba.world_model import available_models, is_model_name  # the registry imports torch
+        from geomamba.world_model import (  # the registry imports torch
+            available_models,
+            get_model_class,
+            is_model_name,
+        )
 
         if not is_model_name(self.model):
             raise ValueError(f"model={self.model!r}: expected one of {', '.join(available_models())}")
@@ -408,9 +412,9 @@ class GeoMambaConfig:
         if f.variance < 0 or f.covariance < 0 or f.std <= 0:
             raise ValueError(f"floor.variance={f.variance} and floor.covariance={f.covariance} must be >= 0 "
                              f"and floor.std={f.std} > 0")  # fmt: skip
-        if (f.variance > 0 or f.covariance > 0) and self.model != "geomamba":
-            raise ValueError(f"floor.* acts on GeoMamba-WM's pooled fused latent (model=geomamba and its "
-                             f"ablations, DINO-WM + Geometry included), not model={self.model}")  # fmt: skip
+        if (f.variance > 0 or f.covariance > 0) and not get_model_class(self.model).has_pooled_latent:
+            raise ValueError(f"floor.* acts on a pooled fused latent (GeoMamba-WM and its ablations, "
+                             f"DINO-WM + Geometry included); model={self.model} has none")  # fmt: skip
         return self
 
     def stages(self) -> list[dict]:

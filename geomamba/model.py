@@ -68,6 +68,7 @@ class GeoMambaWM(WorldModel):
     DINO-WM + Geometry is the ``no_ssm`` ablation."""
 
     reads_geometry = True
+    has_pooled_latent = True
 
     def __init__(self, cfg: GeoMambaConfig, vision: VisionEncoder | None = None) -> None:
         super().__init__(cfg, vision)  # the frozen visual path first: parameter order = RNG draw order

@@ -11,7 +11,7 @@ in a lab's own ``pyproject.toml``::
     my_wm = "my_lab.wm:MyWM"
 
 Nothing outside this module branches on ``cfg.model``: callers ask the class (``reads_geometry``,
-``frozen_geometry``, ``uses_cached_geometry``).
+``has_pooled_latent``, ``frozen_geometry``, ``uses_cached_geometry``).
 """
 
 from __future__ import annotations
@@ -51,6 +51,10 @@ class WorldModel(nn.Module, ABC):
     reads_geometry: ClassVar[bool] = False
     """True when ``encode_obs``/``encode_goal`` use the prior query: the planning adapter then builds
     the drifted / full-map geometry inputs of the config's ablations for it."""
+
+    has_pooled_latent: ClassVar[bool] = False
+    """True when the model plans on one pooled fused latent per frame, the latent ``floor.*``
+    regularises (``geomamba.floor``); False for patch-token models such as DINO-WM."""
 
     def __init__(self, cfg: GeoMambaConfig, vision: VisionEncoder | None = None) -> None:
         super().__init__()
