@@ -27,7 +27,7 @@ import torch
 from eval.diagnose import landscape as L
 from eval.diagnose import metrics as M
 from eval.diagnose.planar import execute_planar
-from eval.diagnose.plans import _scene, headings, oracle_path, straight_moves
+from eval.diagnose.plans import headings, job_scene, oracle_path, straight_moves
 from eval.geodesic import WALL_LIMIT
 
 PUSH_BLOCKS = 12
@@ -46,7 +46,7 @@ def blocked_state(job: dict, oracle) -> np.ndarray | None:
     """Where driving straight at the goal from the start (re-aimed every block, as ``--policy
     straight``) stops (2,), or None when that drive reaches the goal or still moves in its last
     block by :data:`STALL` or more (nothing rigid across the line)."""
-    _, occ, goal, radius = _scene(job, oracle)
+    _, occ, goal, radius = job_scene(job, oracle)
     path = [np.array([float(job["start_x"]), float(job["start_z"])])]
     for _ in range(PUSH_BLOCKS):
         end, done = execute_planar(path[-1], straight_moves(path[-1][None], goal)[:, None], occ, goal, radius)
@@ -74,7 +74,7 @@ def blocked_probe(adapter, env, job: dict, oracle, key, obs0: dict, info0: dict,
     state = blocked_state(job, oracle)
     if state is None:
         return None
-    fid, occ, goal, radius = _scene(job, oracle)
+    fid, occ, goal, radius = job_scene(job, oracle)
     plans = family_plans(job, oracle, state, horizon)
     z_goal = adapter.goal_item((key, "blocked-goal"), job, obs0, info0)
     adapter.end_episode((key, "blocked-goal"))

@@ -35,7 +35,7 @@ MAX_STATES = 16
 """States per job at most (the geodesic paths of A.1's layouts take 6 to 9 blocks)."""
 
 
-def _scene(job: dict, oracle) -> tuple[int, np.ndarray, np.ndarray, float]:
+def job_scene(job: dict, oracle) -> tuple[int, np.ndarray, np.ndarray, float]:
     """(the job's geodesic field key, its occupancy grid, the goal (2,), the success radius)."""
     fid = oracle.add(job["physical_boxes"], (job["goal_x"], job["goal_z"]))
     occ = oracle.grid(oracle.grid_id(job["physical_boxes"]))
@@ -64,7 +64,7 @@ def oracle_path(job: dict, oracle) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(states (S, 2), the oracle's best displacement at each (S, 2), where executing it ends (S, 2))
     from the job's start, greedy on the geodesic field, stopping inside the success radius, after
     :data:`MAX_STATES` or without progress."""
-    fid, occ, goal, radius = _scene(job, oracle)
+    fid, occ, goal, radius = job_scene(job, oracle)
     moves = headings(HEADINGS)
     pos = np.array([float(job["start_x"]), float(job["start_z"])])
     states, best, ends = [], [], []
@@ -93,7 +93,7 @@ def horizon_progress(
 ) -> np.ndarray:
     """Per state: the geodesic progress of executing the whole plan (S, H, 2) there, over the oracle's
     progress in as many blocks along its path (its end ``ends`` H - 1 states on, or its last)."""
-    fid, occ, target, radius = _scene(job, oracle)
+    fid, occ, target, radius = job_scene(job, oracle)
     h = plans.shape[1]
     moved = np.array(
         [execute_planar(p, a[None], occ, target, radius)[0][0] for p, a in zip(states, plans, strict=True)]
