@@ -1137,17 +1137,43 @@ def merge_parts(loaded: list[tuple], partial: bool) -> tuple[list[tuple], list[s
     return merged, problems
 
 
+def _identity(meta: dict) -> dict:
+    """What parts of one run must share: run.json less its jobs and seeds."""
+    return {k: v for k, v in meta.items() if k not in PART_KEYS | {"seeds"}}
+
+
+def _same_run(a: dict, b: dict) -> bool:
+    """Two parts' identities agree, ``model_config`` read as this build reads it: a part recorded
+    before a config field existed (so with that field's default, the behaviour its build had)
+    equals one that records the default. geomamba.config is torch-free, and is read only when the
+    configs differ as written, so plain scoring never loads the model package."""
+    if a == b:
+        return True
+    ca, cb = a.get("model_config"), b.get("model_config")
+    if not (isinstance(ca, dict) and isinstance(cb, dict)):
+        return False
+    from geomamba.config import with_defaults
+
+    try:
+        ca, cb = with_defaults(ca), with_defaults(cb)
+    except (ValueError, TypeError):
+        return False  # a config this build cannot read: compared as written
+    return {**a, "model_config": ca} == {**b, "model_config": cb}
+
+
 def _part_problems(name: str, parts: list[tuple]) -> list[str]:
     """Why the folders named ``name`` cannot be parts of one run: a field other than the jobs and
     seeds differs, or two parts play the same (job, seed)."""
     (d0, m0, st0, _, _) = parts[0]
-    ident = {k: v for k, v in m0.items() if k not in PART_KEYS | {"seeds"}}
+    ident = _identity(m0)
     seen: dict[tuple[str, int], Path] = {}
     problems = []
     for d, m, st, ro, _ in parts:
-        other = {k: v for k, v in m.items() if k not in PART_KEYS | {"seeds"}}
-        if other != ident or st.sha256 != st0.sha256:
-            keys = sorted(k for k in set(ident) | set(other) if ident.get(k) != other.get(k))
+        other = _identity(m)
+        if not _same_run(ident, other) or st.sha256 != st0.sha256:
+            keys = sorted(
+                k for k in set(ident) | set(other) if not _same_run({k: ident.get(k)}, {k: other.get(k)})
+            )
             problems.append(
                 f"{d / 'run.json'}: run name {name!r} is also used by {d0 / 'run.json'}, and the two differ "
                 f"in {', '.join(keys) or 'their suite'} (parts of one run differ only in their jobs and seeds)"

@@ -502,6 +502,14 @@ def _from_dict(cls, data: dict):
     return cls(**kwargs)
 
 
+def with_defaults(data: dict) -> dict:
+    """A recorded config (a checkpoint's config.json, a run.json's ``model_config``) as this build
+    reads it: the fields its build did not write filled in (defaults, ``ABSENT`` values, migrations).
+    Not validated, so it needs no torch (the scorer compares run parts with it). Raises ValueError
+    for keys this build does not know."""
+    return dataclasses.asdict(_from_dict(GeoMambaConfig, data))
+
+
 def paper() -> GeoMambaConfig:
     """The paper's configuration (A.2.1-A.2.6)."""
     return GeoMambaConfig().validate()

@@ -801,6 +801,27 @@ def test_parts_that_differ_in_more_than_their_jobs_are_refused(tree):
     assert leftovers(tree.results) == []
 
 
+def test_parts_recorded_before_a_config_field_existed_merge(tree):
+    """A part whose model_config lacks a field (written by an older build: the field's default) is
+    the same run as one that records the default; a real difference in the config still refuses."""
+    from geomamba.config import preset
+
+    ids = [j["job_id"] for j in _jobs()]
+    _split_run(tree, {"aligned": ids[:2], "inconsistent": ids[2:]})
+    config = preset("cpu").to_dict()
+    older = {k: v for k, v in config.items() if k != "floor"}
+    for part, model_config in (("aligned", config), ("inconsistent", older)):
+        meta_path = tree.results / "parts" / part / "run.json"
+        meta_path.write_text(json.dumps({**json.loads(meta_path.read_text()), "model_config": model_config}))
+    res = invoke(tree.results / "parts")
+    assert res.exit_code == 0, res.stderr
+    changed = {**older, "ema": {**older["ema"], "fusion_rate": 0.99}}
+    meta_path = tree.results / "parts" / "inconsistent" / "run.json"
+    meta_path.write_text(json.dumps({**json.loads(meta_path.read_text()), "model_config": changed}))
+    res = invoke(tree.results / "parts")
+    assert res.exit_code == 2 and "differ in model_config" in res.stderr
+
+
 def test_a_resume_with_other_seeds_says_how_to_add_them(tmp_path):
     """Seeds are part of a run's identity: a resume with others is refused, and the message names
     the way to add seeds (another --out under the same --name, merged by goinav score)."""
