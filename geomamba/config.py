@@ -524,10 +524,12 @@ def cpu() -> GeoMambaConfig:
     autoencoder's decoder is 128 wide (it is dropped after stage 0) and is pretrained for 4 epochs
     of batch 32 on all stored training queries (about 600 updates; the paper: 20 epochs) at 5e-4
     with a cosine schedule; batch 32; stage 1 runs 6 epochs and stage 2 one. The world model's
-    widths, depths, heads, EMA rates and loss weights stay at the paper's values: a faster EMA (0.99)
-    and the open-loop predictor term (``predictor.rollout_weight``) give predicted latents that
-    keep their spread but rank CEM candidates worse on the validation layouts (docs/model.md,
-    "Predictor"). Measured costs: docs/facts.md.
+    widths, depths, heads, EMA rates and loss weights stay at the paper's values. A faster EMA
+    (0.99, ``--set ema.fusion_rate=0.99 --set ema.hidden_rate=0.99``) plans better on the
+    validation jobs with the ``cpu-h4`` planner for two GeoMamba-WM seeds and DINO-WM + Geometry
+    and is what the README's headline rows use; it is not the default because it helps only with
+    ``cpu-h4`` and rests on three runs (docs/evaluation.md, "The targets' EMA rate, by model and
+    training seed"). Measured costs: docs/facts.md.
     """
     cfg = paper()
     cfg.name = "cpu"

@@ -546,7 +546,7 @@ def test_config_overrides_and_errors():
     cpu = preset("cpu")  # reduced schedule and tokens, the paper's widths (checkpoint shapes unchanged)
     assert cpu.visual_tokens == 16 and cpu.dim == 384 and cpu.predictor == preset("paper").predictor
     assert preset("tiny").visual_tokens == 16 and preset("paper").visual_tokens == 256
-    # the paper's EMA rates and teacher forcing: the faster EMA and the open-loop term ranked worse
+    # the paper's EMA rates and teacher forcing stay the default (0.99 is an override; config.cpu says why)
     assert cpu.ema == preset("paper").ema and (cpu.ema.fusion_rate, cpu.ema.hidden_rate) == (0.999, 0.999)
     assert cpu.predictor.rollout_weight == 0.0
 
