@@ -4,6 +4,7 @@ floor"): hand-computed values, its place in GeoMamba-WM's loss, and that it lift
 import pytest
 import torch
 
+from eval.diagnose.metrics import effective_rank
 from geomamba.config import preset
 from geomamba.floor import covariance_penalty, variance_floor
 from geomamba.model import GeoMambaWM
@@ -39,19 +40,13 @@ def test_floor_lifts_a_collapsed_batch():
     g = torch.Generator().manual_seed(0)
     z = torch.randn(64, 1, generator=g) * torch.ones(1, 8) + 1e-3 * torch.randn(64, 8, generator=g)
     z.requires_grad_(True)
-
-    def erank(x):
-        s = torch.linalg.svdvals(x - x.mean(0))
-        p = s / s.sum()
-        return float(torch.exp(-(p * p.clamp_min(1e-12).log()).sum()))
-
-    before = erank(z.detach())
+    before = effective_rank(z.detach().numpy())  # the erank goinav diagnose reports (A.2.9)
     opt = torch.optim.Adam([z], lr=0.05)
     for _ in range(200):
         opt.zero_grad()
         (variance_floor(z) + covariance_penalty(z)).backward()
         opt.step()
-    assert before < 1.1 and erank(z.detach()) > 6.0
+    assert before < 1.1 and effective_rank(z.detach().numpy()) > 6.0
     assert float(variance_floor(z.detach())) < 0.05
 
 
