@@ -1142,23 +1142,20 @@ def _identity(meta: dict) -> dict:
     return {k: v for k, v in meta.items() if k not in PART_KEYS | {"seeds"}}
 
 
-def _same_run(a: dict, b: dict) -> bool:
-    """Two parts' identities agree, ``model_config`` read as this build reads it: a part recorded
-    before a config field existed (so with that field's default, the behaviour its build had)
-    equals one that records the default. geomamba.config is torch-free, and is read only when the
-    configs differ as written, so plain scoring never loads the model package."""
-    if a == b:
-        return True
+def _comparable(a: dict, b: dict) -> tuple[dict, dict]:
+    """Two parts' identities, their ``model_config`` read as this build reads it where the two
+    differ as written: a part recorded before a config field existed (so with that field's default,
+    the behaviour its build had) then equals one that records the default. geomamba.config is
+    torch-free, and is read only in that case, so plain scoring never loads the model package."""
     ca, cb = a.get("model_config"), b.get("model_config")
-    if not (isinstance(ca, dict) and isinstance(cb, dict)):
-        return False
+    if ca == cb or not (isinstance(ca, dict) and isinstance(cb, dict)):
+        return a, b
     from geomamba.config import with_defaults
 
     try:
-        ca, cb = with_defaults(ca), with_defaults(cb)
+        return {**a, "model_config": with_defaults(ca)}, {**b, "model_config": with_defaults(cb)}
     except (ValueError, TypeError):
-        return False  # a config this build cannot read: compared as written
-    return {**a, "model_config": ca} == {**b, "model_config": cb}
+        return a, b  # a config this build cannot read: compared as written
 
 
 def _part_problems(name: str, parts: list[tuple]) -> list[str]:
@@ -1169,11 +1166,9 @@ def _part_problems(name: str, parts: list[tuple]) -> list[str]:
     seen: dict[tuple[str, int], Path] = {}
     problems = []
     for d, m, st, ro, _ in parts:
-        other = _identity(m)
-        if not _same_run(ident, other) or st.sha256 != st0.sha256:
-            keys = sorted(
-                k for k in set(ident) | set(other) if not _same_run({k: ident.get(k)}, {k: other.get(k)})
-            )
+        first, other = _comparable(ident, _identity(m))
+        if other != first or st.sha256 != st0.sha256:
+            keys = sorted(k for k in set(first) | set(other) if first.get(k) != other.get(k))
             problems.append(
                 f"{d / 'run.json'}: run name {name!r} is also used by {d0 / 'run.json'}, and the two differ "
                 f"in {', '.join(keys) or 'their suite'} (parts of one run differ only in their jobs and seeds)"
