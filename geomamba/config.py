@@ -218,6 +218,11 @@ class FloorConfig:
     std: float = 1.0
     """Per-feature standard deviation the variance hinge keeps z_f at or above (VICReg's gamma)."""
 
+    @property
+    def active(self) -> bool:
+        """Whether either term is on (the loss computes the floor only then)."""
+        return self.variance > 0 or self.covariance > 0
+
 
 @dataclass
 class TargetConfig:
@@ -412,7 +417,7 @@ class GeoMambaConfig:
         if f.variance < 0 or f.covariance < 0 or f.std <= 0:
             raise ValueError(f"floor.variance={f.variance} and floor.covariance={f.covariance} must be >= 0 "
                              f"and floor.std={f.std} > 0")  # fmt: skip
-        if (f.variance > 0 or f.covariance > 0) and not get_model_class(self.model).has_pooled_latent:
+        if f.active and not get_model_class(self.model).has_pooled_latent:
             raise ValueError(f"floor.* acts on a pooled fused latent (GeoMamba-WM and its ablations, "
                              f"DINO-WM + Geometry included); model={self.model} has none")  # fmt: skip
         return self

@@ -215,7 +215,7 @@ class GeoMambaWM(WorldModel):
                 total_extra = total_extra + self.cfg.aux.coupled_weight * coupled
                 losses["aux_coupled"] = coupled
         floor = self.cfg.floor
-        if floor.variance > 0 or floor.covariance > 0:
+        if floor.active:
             # over the clip's frames too: B x T latents, the encoded states the planner compares
             z = out["z_f"].flatten(0, 1)
             lf = floor.variance * variance_floor(z, floor.std) + floor.covariance * covariance_penalty(z)
