@@ -50,10 +50,16 @@ def score(
     wide: bool = typer.Option(
         False, "--wide", help="Show every column (all marginals, costs), however wide the terminal."
     ),
+    paired: bool = typer.Option(
+        False,
+        "--paired",
+        help="Also compare every two runs on the (job, seed) episodes both played: the episodes only one "
+        "succeeds in and the exact McNemar p, per group (scores.md, scores_paired.csv).",
+    ),
 ) -> None:
     """Score stored rollouts: SR, SoftSPL and the barrier crossing rate per group, mean ± sd over seeds (paper A.1.7, Table 3, docs/contracts.md).
 
-    Writes DIR/scores.md, DIR/scores.csv and DIR/scores.json (and scores_by_condition.csv, plots/).
+    Writes DIR/scores.md, DIR/scores.csv and DIR/scores.json (and scores_by_condition.csv, scores_paired.csv, plots/).
 
     Bad input (a missing or unknown format tag, mistyped columns, bad positions or seeds, a start off the job's, blocks against the positions, files outside DIR, a suite hash mismatch, missing suite jobs without --partial; docs/contracts.md, "Scoring") prints one line per problem on stderr, writes nothing and exits with code 2. A score file that cannot be written (full disk, no permission) is one line and exit 1, and leaves no temporary.
 
@@ -69,7 +75,7 @@ def score(
     err = io.StringIO()
     try:
         code = score_command(directory, suite=suite, as_json=as_json, by=by, partial=partial, plots=plots,
-                             wide=wide, stderr=err)  # fmt: skip
+                             wide=wide, paired=paired, stderr=err)  # fmt: skip
     finally:
         for line in err.getvalue().splitlines():
             say(line)

@@ -8,8 +8,9 @@ deformable job); run.json ``costs`` become extra columns. Files written next to 
 :func:`eval.score.contract_json`); ``scores.csv`` (per run ``<group>_sr``, ``_sr_std``, ``_softspl``,
 ``_softspl_std``, ``_jobs``, ``_crossing``, ``_crossing_std``, ``_crossing_jobs``, ``_receded``,
 ``_receded_std``, coverage, costs);
-``scores.md`` (the same in Markdown, with ``--by condition`` the per-condition tables); with ``--by
-condition`` ``scores_by_condition.csv``. All or none is written; a failed write is one line
+``scores.md`` (the same in Markdown, with ``--by condition`` the per-condition tables, with ``--paired``
+the paired comparison of every two runs); with ``--by condition`` ``scores_by_condition.csv``, with
+``--paired`` ``scores_paired.csv`` (eval/paired.py). All or none is written; a failed write is one line
 (:func:`score_command`). The terminal table fits the terminal: Aligned and Inconsistent always, more
 columns while whole ones fit, the rest named with how to see them; the crossing rate, the receded
 share (rollouts ending farther from the goal than they started) and the costs are tables of their
@@ -30,6 +31,7 @@ from typing import TextIO
 
 import polars as pl
 
+from eval.paired import paired_frame, paired_scores
 from eval.rollouts import write_failure
 from eval.score import (
     COST_KEYS,
@@ -263,13 +265,50 @@ def receded_rows(report: ScoreReport) -> tuple[list[str], list[list[str]]]:
     return header, rows
 
 
+PAIRED_NOTE = (
+    "Every two runs over the (job, seed) episodes both played: SR over those episodes, the episodes "
+    "only one of them succeeds in, and the two-sided exact McNemar p of that split (a small p: the two "
+    'success rates differ on these episodes; docs/evaluation.md, "Paired comparison").'
+)
+PAIRED_GROUPS = ("aligned", "inconsistent")
+"""The groups the terminal's paired table shows (scores.md and scores_paired.csv hold all six)."""
+
+
+def fmt_p(p: float) -> str:
+    """A p-value to three significant digits, ``<0.001`` below."""
+    return "<0.001" if p < 1e-3 else f"{p:.3g}"
+
+
+def paired_rows(report: ScoreReport, groups: Sequence[str]) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of the paired table: one row per two runs and group, with episodes."""
+    header = [
+        "First",
+        "Second",
+        "Group",
+        "Episodes",
+        "First SR",
+        "Second SR",
+        "Only first",
+        "Only second",
+        "p",
+    ]
+    rows = [
+        [p.first, p.second, GROUP_LABELS[p.group], str(p.episodes), f"{p.first_sr:.2f}", f"{p.second_sr:.2f}",
+         str(p.first_only), str(p.second_only), fmt_p(p.p_value)]
+        for p in paired_scores(report, groups)[0]
+        if p.episodes
+    ]  # fmt: skip
+    return header, rows
+
+
 def seeds_text(report: ScoreReport) -> str:
     seeds = sorted({s for r in report.runs for s in r.per_rollout["seed"].to_list()})
     return ", ".join(str(s) for s in seeds)
 
 
-def markdown(report: ScoreReport, by_condition: bool = False) -> str:
-    """``scores.md``: the Table 1 layout, coverage and notes, and optionally the per-condition table."""
+def markdown(report: ScoreReport, by_condition: bool = False, paired: bool = False) -> str:
+    """``scores.md``: the Table 1 layout, coverage and notes, and optionally the per-condition table
+    and the paired comparison."""
     header, rows = table_rows(report)
     out = [
         "# GOI-NAV scores",
@@ -291,6 +330,8 @@ def markdown(report: ScoreReport, by_condition: bool = False) -> str:
     if by_condition:
         h, r = condition_table(report)
         out += ["", "## By condition", "", _md_table(h, r)]
+    if paired:
+        out += ["", "## Paired", "", PAIRED_NOTE, "", _md_table(*paired_rows(report, GROUPS))]
     return "\n".join(out) + "\n"
 
 
@@ -315,17 +356,23 @@ class WriteFailure(Exception):
     writing <path>``."""
 
 
-def write_outputs(report: ScoreReport, out_dir: Path, by_condition: bool = False) -> list[Path]:
-    """Write scores.json, scores.csv, scores.md (and scores_by_condition.csv) into ``out_dir``, all
-    or none (:func:`_write_all`)."""
+def write_outputs(
+    report: ScoreReport, out_dir: Path, by_condition: bool = False, paired: bool = False
+) -> list[Path]:
+    """Write scores.json, scores.csv, scores.md (and scores_by_condition.csv, scores_paired.csv) into
+    ``out_dir``, all or none (:func:`_write_all`)."""
     payload = json.dumps(contract_json(report), indent=2, allow_nan=False) + "\n"
     files = [
         (out_dir / "scores.json", payload.encode()),
         (out_dir / "scores.csv", scores_frame(report).write_csv().encode()),
-        (out_dir / "scores.md", markdown(report, by_condition).encode()),
+        (out_dir / "scores.md", markdown(report, by_condition, paired).encode()),
     ]
     if by_condition:
         files.append((out_dir / "scores_by_condition.csv", conditions_frame(report).write_csv().encode()))
+    if paired:
+        files.append(
+            (out_dir / "scores_paired.csv", paired_frame(paired_scores(report)[0]).write_csv().encode())
+        )
     _write_all(files)
     return [p for p, _ in files]
 
@@ -458,9 +505,18 @@ def _receded_table(report: ScoreReport) -> _TermTable:
     return _TermTable("Receded (% of rollouts ending farther from the goal)", cols[:1], [cols[1:]], 1)
 
 
-def _terminal_tables(report: ScoreReport, by_condition: bool, width: int | None) -> list[_TermTable]:
-    """The scores (Aligned and Inconsistent always), the crossing rate, the costs and the conditions
-    (every run)."""
+def _paired_table(report: ScoreReport) -> _TermTable:
+    """The paired comparison of every two runs, Aligned and Inconsistent."""
+    header, rows = paired_rows(report, PAIRED_GROUPS)
+    cols = _columns(header, rows, lambda h: h.replace(" ", "\n", 1) if h.count(" ") else h)
+    return _TermTable("Paired (episodes both runs played; exact McNemar p)", cols[:1], [cols[1:]], 1)
+
+
+def _terminal_tables(
+    report: ScoreReport, by_condition: bool, width: int | None, paired: bool = False
+) -> list[_TermTable]:
+    """The scores (Aligned and Inconsistent always), the crossing rate, the costs, the conditions
+    (every run) and the paired comparison."""
     header, rows = table_rows(report)
     n_groups = 1 + 2 * len(GROUPS)  # Method and the group pairs; the crossing rate follows them
     cut = len(header) - len(cost_keys_present(report))
@@ -477,11 +533,18 @@ def _terminal_tables(report: ScoreReport, by_condition: bool, width: int | None)
         out.append(_TermTable("Costs per action (run.json)", costs[:1], [[c] for c in costs[1:]], 0))
     if by_condition:
         out += _condition_tables(report, width)
+    if paired and len(report.runs) > 1:
+        out.append(_paired_table(report))
     return out
 
 
 def print_rich(
-    report: ScoreReport, by_condition: bool, file: TextIO, width: int | None = None, wide: bool = False
+    report: ScoreReport,
+    by_condition: bool,
+    file: TextIO,
+    width: int | None = None,
+    wide: bool = False,
+    paired: bool = False,
 ) -> None:
     """The Table 1 layout, the crossing rate and the costs (own tables) and the conditions, fitted to
     ``width`` (default: the terminal's; 240 in a file or a pipe): columns that do not fit are left out
@@ -489,7 +552,7 @@ def print_rich(
     from rich.console import Console
 
     width = width or (shutil.get_terminal_size().columns if file.isatty() else 240)
-    tables = _terminal_tables(report, by_condition, None if wide else width)
+    tables = _terminal_tables(report, by_condition, None if wide else width, paired)
     if wide:
         width = max([width] + [_table_width(t.columns(len(t.blocks)), False) for t in tables])
     console = Console(file=file, width=width)
@@ -518,6 +581,7 @@ def score_command(
     partial: bool = False,
     plots: bool = False,
     wide: bool = False,
+    paired: bool = False,
     stdout: TextIO | None = None,
     stderr: TextIO | None = None,
     width: int | None = None,
@@ -536,8 +600,10 @@ def score_command(
             print(line, file=stderr)
         return 2
     by_condition = by == "condition"
+    if paired:  # runs of two suites are not compared: say so wherever the notes go
+        report.notes += paired_scores(report)[1]
     try:
-        written = write_outputs(report, Path(directory), by_condition)
+        written = write_outputs(report, Path(directory), by_condition, paired)
         if plots:
             from eval.plots import write_plots
 
@@ -556,7 +622,7 @@ def score_command(
         for n in report.notes:
             print(f"note: {n}", file=stderr)
     else:
-        print_rich(report, by_condition, stdout, width=width, wide=wide)
+        print_rich(report, by_condition, stdout, width=width, wide=wide, paired=paired)
         stdout.write(
             f"wrote {', '.join(str(p) for p in written[:4])}"
             + (f" and {len(written) - 4} more" if len(written) > 4 else "")
