@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import polars as pl
 
-from eval.score import GROUPS, ScoreReport, group_masks
+from eval.score import GROUPS, RunScore, ScoreReport, group_masks
 
 
 @dataclass(frozen=True)
@@ -69,20 +69,19 @@ def _successes(per_rollout: pl.DataFrame, job_ids: pl.Series) -> pl.DataFrame:
     return per_rollout.filter(pl.col("job_id").is_in(job_ids.implode())).select("job_id", "seed", "success")
 
 
-def pair_score(first, second, group: str, job_ids: pl.Series) -> PairedScore:
-    """The paired comparison of two :class:`eval.score.RunScore` over ``job_ids`` (one group)."""
+def pair_score(first: RunScore, second: RunScore, group: str, job_ids: pl.Series) -> PairedScore:
+    """The paired comparison of two runs over ``job_ids`` (one group)."""
     a = _successes(first.per_rollout, job_ids).rename({"success": "a"})
     b = _successes(second.per_rollout, job_ids).rename({"success": "b"})
-    j = a.join(b, on=["job_id", "seed"], how="inner")
-    count = lambda expr: int(j.filter(expr).height)  # noqa: E731
+    n = a.join(b, on=["job_id", "seed"], how="inner").select(
+        (pl.col("a") & ~pl.col("b")).sum().alias("first_only"),
+        (~pl.col("a") & pl.col("b")).sum().alias("second_only"),
+        (pl.col("a") & pl.col("b")).sum().alias("both"),
+        pl.len().alias("episodes"),
+    )
+    row = n.row(0, named=True)
     return PairedScore(
-        first.name,
-        second.name,
-        group,
-        j.height,
-        count(pl.col("a") & ~pl.col("b")),
-        count(~pl.col("a") & pl.col("b")),
-        count(pl.col("a") & pl.col("b")),
+        first.name, second.name, group, row["episodes"], row["first_only"], row["second_only"], row["both"]
     )
 
 

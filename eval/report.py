@@ -31,7 +31,7 @@ from typing import TextIO
 
 import polars as pl
 
-from eval.paired import paired_frame, paired_scores
+from eval.paired import PairedScore, paired_frame, paired_scores
 from eval.rollouts import write_failure
 from eval.score import (
     COST_KEYS,
@@ -279,8 +279,8 @@ def fmt_p(p: float) -> str:
     return "<0.001" if p < 1e-3 else f"{p:.3g}"
 
 
-def paired_rows(report: ScoreReport, groups: Sequence[str]) -> tuple[list[str], list[list[str]]]:
-    """Header and rows of the paired table: one row per two runs and group, with episodes."""
+def paired_rows(pairs: Sequence[PairedScore], groups: Sequence[str]) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of the paired table: one row per two runs and group of ``groups``, with episodes."""
     header = [
         "First",
         "Second",
@@ -295,8 +295,8 @@ def paired_rows(report: ScoreReport, groups: Sequence[str]) -> tuple[list[str], 
     rows = [
         [p.first, p.second, GROUP_LABELS[p.group], str(p.episodes), f"{p.first_sr:.2f}", f"{p.second_sr:.2f}",
          str(p.first_only), str(p.second_only), fmt_p(p.p_value)]
-        for p in paired_scores(report, groups)[0]
-        if p.episodes
+        for p in pairs
+        if p.group in groups and p.episodes
     ]  # fmt: skip
     return header, rows
 
@@ -306,9 +306,11 @@ def seeds_text(report: ScoreReport) -> str:
     return ", ".join(str(s) for s in seeds)
 
 
-def markdown(report: ScoreReport, by_condition: bool = False, paired: bool = False) -> str:
+def markdown(
+    report: ScoreReport, by_condition: bool = False, pairs: Sequence[PairedScore] | None = None
+) -> str:
     """``scores.md``: the Table 1 layout, coverage and notes, and optionally the per-condition table
-    and the paired comparison."""
+    and the paired comparison (``pairs``, :func:`eval.paired.paired_scores`)."""
     header, rows = table_rows(report)
     out = [
         "# GOI-NAV scores",
@@ -330,8 +332,8 @@ def markdown(report: ScoreReport, by_condition: bool = False, paired: bool = Fal
     if by_condition:
         h, r = condition_table(report)
         out += ["", "## By condition", "", _md_table(h, r)]
-    if paired:
-        out += ["", "## Paired", "", PAIRED_NOTE, "", _md_table(*paired_rows(report, GROUPS))]
+    if pairs is not None:
+        out += ["", "## Paired", "", PAIRED_NOTE, "", _md_table(*paired_rows(pairs, GROUPS))]
     return "\n".join(out) + "\n"
 
 
@@ -357,7 +359,10 @@ class WriteFailure(Exception):
 
 
 def write_outputs(
-    report: ScoreReport, out_dir: Path, by_condition: bool = False, paired: bool = False
+    report: ScoreReport,
+    out_dir: Path,
+    by_condition: bool = False,
+    pairs: Sequence[PairedScore] | None = None,
 ) -> list[Path]:
     """Write scores.json, scores.csv, scores.md (and scores_by_condition.csv, scores_paired.csv) into
     ``out_dir``, all or none (:func:`_write_all`)."""
@@ -365,14 +370,12 @@ def write_outputs(
     files = [
         (out_dir / "scores.json", payload.encode()),
         (out_dir / "scores.csv", scores_frame(report).write_csv().encode()),
-        (out_dir / "scores.md", markdown(report, by_condition, paired).encode()),
+        (out_dir / "scores.md", markdown(report, by_condition, pairs).encode()),
     ]
     if by_condition:
         files.append((out_dir / "scores_by_condition.csv", conditions_frame(report).write_csv().encode()))
-    if paired:
-        files.append(
-            (out_dir / "scores_paired.csv", paired_frame(paired_scores(report)[0]).write_csv().encode())
-        )
+    if pairs is not None:
+        files.append((out_dir / "scores_paired.csv", paired_frame(pairs).write_csv().encode()))
     _write_all(files)
     return [p for p, _ in files]
 
@@ -505,15 +508,15 @@ def _receded_table(report: ScoreReport) -> _TermTable:
     return _TermTable("Receded (% of rollouts ending farther from the goal)", cols[:1], [cols[1:]], 1)
 
 
-def _paired_table(report: ScoreReport) -> _TermTable:
+def _paired_table(pairs: Sequence[PairedScore]) -> _TermTable:
     """The paired comparison of every two runs, Aligned and Inconsistent."""
-    header, rows = paired_rows(report, PAIRED_GROUPS)
+    header, rows = paired_rows(pairs, PAIRED_GROUPS)
     cols = _columns(header, rows, lambda h: h.replace(" ", "\n", 1) if h.count(" ") else h)
     return _TermTable("Paired (episodes both runs played; exact McNemar p)", cols[:1], [cols[1:]], 1)
 
 
 def _terminal_tables(
-    report: ScoreReport, by_condition: bool, width: int | None, paired: bool = False
+    report: ScoreReport, by_condition: bool, width: int | None, pairs: Sequence[PairedScore] | None = None
 ) -> list[_TermTable]:
     """The scores (Aligned and Inconsistent always), the crossing rate, the costs, the conditions
     (every run) and the paired comparison."""
@@ -533,8 +536,8 @@ def _terminal_tables(
         out.append(_TermTable("Costs per action (run.json)", costs[:1], [[c] for c in costs[1:]], 0))
     if by_condition:
         out += _condition_tables(report, width)
-    if paired and len(report.runs) > 1:
-        out.append(_paired_table(report))
+    if pairs:
+        out.append(_paired_table(pairs))
     return out
 
 
@@ -544,7 +547,7 @@ def print_rich(
     file: TextIO,
     width: int | None = None,
     wide: bool = False,
-    paired: bool = False,
+    pairs: Sequence[PairedScore] | None = None,
 ) -> None:
     """The Table 1 layout, the crossing rate and the costs (own tables) and the conditions, fitted to
     ``width`` (default: the terminal's; 240 in a file or a pipe): columns that do not fit are left out
@@ -552,7 +555,7 @@ def print_rich(
     from rich.console import Console
 
     width = width or (shutil.get_terminal_size().columns if file.isatty() else 240)
-    tables = _terminal_tables(report, by_condition, None if wide else width, paired)
+    tables = _terminal_tables(report, by_condition, None if wide else width, pairs)
     if wide:
         width = max([width] + [_table_width(t.columns(len(t.blocks)), False) for t in tables])
     console = Console(file=file, width=width)
@@ -600,10 +603,12 @@ def score_command(
             print(line, file=stderr)
         return 2
     by_condition = by == "condition"
+    pairs = None
     if paired:  # runs of two suites are not compared: say so wherever the notes go
-        report.notes += paired_scores(report)[1]
+        pairs, unpaired = paired_scores(report)
+        report.notes += unpaired
     try:
-        written = write_outputs(report, Path(directory), by_condition, paired)
+        written = write_outputs(report, Path(directory), by_condition, pairs)
         if plots:
             from eval.plots import write_plots
 
@@ -622,7 +627,7 @@ def score_command(
         for n in report.notes:
             print(f"note: {n}", file=stderr)
     else:
-        print_rich(report, by_condition, stdout, width=width, wide=wide, paired=paired)
+        print_rich(report, by_condition, stdout, width=width, wide=wide, pairs=pairs)
         stdout.write(
             f"wrote {', '.join(str(p) for p in written[:4])}"
             + (f" and {len(written) - 4} more" if len(written) > 4 else "")
