@@ -1,8 +1,8 @@
 """Paired comparison of two scored runs: who succeeds where the other fails, and the exact McNemar test.
 
 Task card (docs/evaluation.md, "Paired comparison"):
-- Two runs on one suite that played the same (job, seed) episode met the same start, goal, layout and
-  observation noise (the seed fixes them, paper A.1.7), so their SR difference lies in the episodes
+- Two runs on one suite that played the same (job, seed) episode faced the same start, goal, layout
+  and condition under the same seed (paper A.1.6-A.1.7), so their SR difference lies in the episodes
   where exactly one of them succeeds. ``first_only`` and ``second_only`` count those; the rest agree.
 - ``p_value``: the two-sided exact McNemar test, a binomial test of ``first_only`` out of the
   discordant episodes at 1/2 (the doubled smaller tail, at most 1). It asks whether the two runs'
@@ -87,9 +87,9 @@ def pair_score(first: RunScore, second: RunScore, group: str, job_ids: pl.Series
 
 def paired_scores(report: ScoreReport, groups: Sequence[str] = GROUPS) -> tuple[list[PairedScore], list[str]]:
     """Every two runs of ``report`` (in its order) over each of ``groups``, and a note per pair of runs
-    scored against different suites (not paired)."""
+    scored against different suites (not paired), or for a report of one run."""
     out: list[PairedScore] = []
-    notes: list[str] = []
+    notes: list[str] = [] if len(report.runs) > 1 else ["--paired: one run, nothing to compare it with"]
     for first, second in itertools.combinations(report.runs, 2):
         if first.suite.sha256 != second.suite.sha256:
             notes.append(f"{first.name} and {second.name}: scored against different suites, not paired")
@@ -99,31 +99,26 @@ def paired_scores(report: ScoreReport, groups: Sequence[str] = GROUPS) -> tuple[
     return out, notes
 
 
+PAIRED_COLUMNS = {
+    "first": pl.String,
+    "second": pl.String,
+    "group": pl.String,
+    "episodes": pl.Int64,
+    "first_sr": pl.Float64,
+    "second_sr": pl.Float64,
+    "first_only": pl.Int64,
+    "second_only": pl.Int64,
+    "both": pl.Int64,
+    "p_mcnemar": pl.Float64,
+}
+"""The columns of ``scores_paired.csv``, in order."""
+
+
 def paired_frame(pairs: Sequence[PairedScore]) -> pl.DataFrame:
     """``scores_paired.csv``: one row per (first, second, group)."""
-    return pl.DataFrame(
-        {
-            "first": [p.first for p in pairs],
-            "second": [p.second for p in pairs],
-            "group": [p.group for p in pairs],
-            "episodes": [p.episodes for p in pairs],
-            "first_sr": [p.first_sr for p in pairs],
-            "second_sr": [p.second_sr for p in pairs],
-            "first_only": [p.first_only for p in pairs],
-            "second_only": [p.second_only for p in pairs],
-            "both": [p.both for p in pairs],
-            "p_mcnemar": [p.p_value for p in pairs],
-        },
-        schema_overrides={
-            "first": pl.String,
-            "second": pl.String,
-            "group": pl.String,
-            "episodes": pl.Int64,
-            "first_sr": pl.Float64,
-            "second_sr": pl.Float64,
-            "first_only": pl.Int64,
-            "second_only": pl.Int64,
-            "both": pl.Int64,
-            "p_mcnemar": pl.Float64,
-        },
-    )
+    rows = [
+        (p.first, p.second, p.group, p.episodes, p.first_sr, p.second_sr, p.first_only, p.second_only, p.both,
+         p.p_value)
+        for p in pairs
+    ]  # fmt: skip
+    return pl.DataFrame(rows, schema=PAIRED_COLUMNS, orient="row")

@@ -11,7 +11,7 @@ import pytest
 from score_factories import make_run, synthetic_job, synthetic_rollout_rows, write_suite
 from typer.testing import CliRunner
 
-from eval.paired import mcnemar_exact
+from eval.paired import PAIRED_COLUMNS, mcnemar_exact
 from goinav_cli import app
 
 SEEDS = (42, 43, 44)
@@ -130,3 +130,11 @@ def test_without_paired_nothing_paired_is_written(two_runs):
     assert res.exit_code == 0, res.output
     assert not (results / "scores_paired.csv").exists()
     assert "## Paired" not in (results / "scores.md").read_text()
+
+
+def test_one_run_says_there_is_nothing_to_pair(two_runs):
+    results, _, _ = two_runs
+    res = CliRunner().invoke(app, ["score", str(results / "run-a"), "--paired"])
+    assert res.exit_code == 0, res.output
+    assert "one run, nothing to compare it with" in res.output
+    assert (results / "run-a" / "scores_paired.csv").read_text().splitlines() == [",".join(PAIRED_COLUMNS)]
