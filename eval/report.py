@@ -511,7 +511,7 @@ def _receded_table(report: ScoreReport) -> _TermTable:
 def _paired_table(pairs: Sequence[PairedScore]) -> _TermTable:
     """The paired comparison of every two runs, Aligned and Inconsistent."""
     header, rows = paired_rows(pairs, PAIRED_GROUPS)
-    cols = _columns(header, rows, lambda h: h.replace(" ", "\n", 1) if h.count(" ") else h)
+    cols = _columns(header, rows, lambda h: h.replace(" ", "\n", 1))
     return _TermTable("Paired (episodes both runs played; exact McNemar p)", cols[:1], [cols[1:]], 1)
 
 

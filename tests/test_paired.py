@@ -4,7 +4,6 @@ scipy's binomial test, and the episode counts of two synthetic runs whose differ
 from __future__ import annotations
 
 import csv
-import math
 
 import numpy as np
 import pytest
@@ -90,9 +89,7 @@ def test_paired_counts_and_p(two_runs):
         assert (int(row["first_only"]), int(row["second_only"])) == (first_only, second_only)
         assert int(row["both"]) == sum(a[k] and b[k] for k in keys)
         assert float(row["first_sr"]) == pytest.approx(100 * sum(a[k] for k in keys) / len(keys))
-        n, k = first_only + second_only, min(first_only, second_only)
-        want = min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n) if n else 1.0
-        assert float(row["p_mcnemar"]) == pytest.approx(want)
+        assert float(row["p_mcnemar"]) == pytest.approx(mcnemar_exact(first_only, second_only))
     inc = got["inconsistent"]
     assert int(inc["first_only"]) > 0 < int(inc["second_only"])  # the fixture makes the runs differ both ways
     md = (results / "scores.md").read_text()
