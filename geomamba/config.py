@@ -534,7 +534,10 @@ def cpu() -> GeoMambaConfig:
     validation jobs with the ``cpu-h4`` planner for two GeoMamba-WM seeds and DINO-WM + Geometry
     and is what the README's headline rows use; it is not the default because it helps only with
     ``cpu-h4`` and rests on three runs (docs/evaluation.md, "The targets' EMA rate, by model and
-    training seed"). Measured costs: docs/facts.md.
+    training seed"). Three times the stage-1 and twice the stage-2 epochs gives healthier h = 8
+    rollouts and plans worse on the validation jobs (9.4 and 15.6 against 50.0 and 68.8), so there
+    is no longer preset (docs/model.md, "A longer schedule plans worse"). Measured costs: the
+    README, "Presets".
     """
     cfg = paper()
     cfg.name = "cpu"
