@@ -90,12 +90,16 @@ def paired_scores(report: ScoreReport, groups: Sequence[str] = GROUPS) -> tuple[
     scored against different suites (not paired), or for a report of one run."""
     out: list[PairedScore] = []
     notes: list[str] = [] if len(report.runs) > 1 else ["--paired: one run, nothing to compare it with"]
+    job_ids: dict[str, dict[str, pl.Series]] = {}  # per suite sha256: each group's jobs, built once
     for first, second in itertools.combinations(report.runs, 2):
         if first.suite.sha256 != second.suite.sha256:
             notes.append(f"{first.name} and {second.name}: scored against different suites, not paired")
             continue
-        masks = group_masks(first.suite.jobs)
-        out += [pair_score(first, second, g, masks.filter(pl.col(g))["job_id"]) for g in groups]
+        if first.suite.sha256 not in job_ids:
+            masks = group_masks(first.suite.jobs)
+            job_ids[first.suite.sha256] = {g: masks.filter(pl.col(g))["job_id"] for g in groups}
+        ids = job_ids[first.suite.sha256]
+        out += [pair_score(first, second, g, ids[g]) for g in groups]
     return out, notes
 
 
