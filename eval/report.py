@@ -7,14 +7,14 @@ deformable job); run.json ``costs`` become extra columns. Files written next to 
 (``DIR`` of ``goinav score DIR``): ``scores.json`` (the score JSON of docs/contracts.md,
 :func:`eval.score.contract_json`); ``scores.csv`` (per run ``<group>_sr``, ``_sr_std``, ``_softspl``,
 ``_softspl_std``, ``_jobs``, ``_crossing``, ``_crossing_std``, ``_crossing_jobs``, ``_receded``,
-``_receded_std``, coverage, costs);
+``_receded_std``, ``_near_miss``, ``_near_miss_std``, coverage, costs);
 ``scores.md`` (the same in Markdown, with ``--by condition`` the per-condition tables, with ``--paired``
 the paired comparison of every two runs); with ``--by condition`` ``scores_by_condition.csv``, with
 ``--paired`` ``scores_paired.csv`` (eval/paired.py). All or none is written; a failed write is one line
 (:func:`score_command`). The terminal table fits the terminal: Aligned and Inconsistent always, more
-columns while whole ones fit, the rest named with how to see them; the crossing rate, the receded
-share (rollouts ending farther from the goal than they started) and the costs are tables of their
-own (:func:`print_rich`).
+columns while whole ones fit, the rest named with how to see them; the crossing rate, where the
+rollouts end (receded: farther from the goal than they started; near miss: failing within 1 m of
+it) and the costs are tables of their own (:func:`print_rich`).
 """
 
 from __future__ import annotations
@@ -130,17 +130,21 @@ def _score_cols(prefix: str, s: GroupScore) -> dict:
         f"{prefix}crossing_jobs": s.crossing_jobs,
         f"{prefix}receded": s.receded,
         f"{prefix}receded_std": s.receded_std,
+        f"{prefix}near_miss": s.near_miss,
+        f"{prefix}near_miss_std": s.near_miss_std,
     }
 
 
 def _extra_schema(prefix: str) -> dict:
-    """The columns after SR and SoftSPL: Table 3's crossing rate and the receded share."""
+    """The columns after SR and SoftSPL: Table 3's crossing rate, the receded and near-miss shares."""
     return {
         f"{prefix}crossing": pl.Float64,
         f"{prefix}crossing_std": pl.Float64,
         f"{prefix}crossing_jobs": pl.Int64,
         f"{prefix}receded": pl.Float64,
         f"{prefix}receded_std": pl.Float64,
+        f"{prefix}near_miss": pl.Float64,
+        f"{prefix}near_miss_std": pl.Float64,
     }
 
 
@@ -249,17 +253,25 @@ def _md_table(header: list[str], rows: list[list[str]]) -> str:
 
 RECEDED_GROUPS = ("aligned", "inconsistent")
 RECEDED_NOTE = (
-    "Percent of rollouts that end farther from the goal (geodesic) than they started, mean ± sd over "
-    "the seeds: a planner that drives away from the goal shows here before SR says why "
-    '(docs/contracts.md, "Receded").'
+    "Percent of rollouts that end farther from the goal (geodesic) than they started (receded), and "
+    "that fail within 1 m of it (near miss), mean ± sd over the seeds: a planner that drives away "
+    "from the goal, or one that gets near it and does not close in, shows here before SR says why "
+    '(docs/contracts.md, "Receded" and "Near miss").'
 )
 
 
 def receded_rows(report: ScoreReport) -> tuple[list[str], list[list[str]]]:
-    """Header and rows of the receded table: per run, the Aligned and Inconsistent shares."""
-    header = ["Method"] + [f"{GROUP_LABELS[g]} receded" for g in RECEDED_GROUPS]
+    """Header and rows of the table of where rollouts end: per run, the Aligned and Inconsistent
+    receded shares, then their near-miss shares."""
+    kinds = (("receded", "receded"), ("near_miss", "near miss"))
+    header = ["Method"] + [f"{GROUP_LABELS[g]} {label}" for _, label in kinds for g in RECEDED_GROUPS]
     rows = [
-        [r.name] + [fmt_pm(r.groups[g].receded, r.groups[g].receded_std) for g in RECEDED_GROUPS]
+        [r.name]
+        + [
+            fmt_pm(getattr(r.groups[g], key), getattr(r.groups[g], key + "_std"))
+            for key, _ in kinds
+            for g in RECEDED_GROUPS
+        ]
         for r in report.runs
     ]
     return header, rows
@@ -328,7 +340,7 @@ def markdown(
             f"suite `{run.suite.path.name}` sha256 `{run.suite.sha256[:16]}…`"
         )
     out += [f"- note: {n}" for n in report.notes]
-    out += ["", "## Receded", "", RECEDED_NOTE, "", _md_table(*receded_rows(report))]
+    out += ["", "## Where the rollouts end", "", RECEDED_NOTE, "", _md_table(*receded_rows(report))]
     if by_condition:
         h, r = condition_table(report)
         out += ["", "## By condition", "", _md_table(h, r)]
@@ -501,11 +513,12 @@ def _crossing_table(report: ScoreReport) -> _TermTable | None:
 
 
 def _receded_table(report: ScoreReport) -> _TermTable:
-    """The share of rollouts ending farther from the goal than they started, Aligned and Inconsistent."""
+    """Where the rollouts end, Aligned and Inconsistent: receded (farther from the goal than they
+    started) and near miss (failing within 1 m of it)."""
     header, rows = receded_rows(report)
     cols = [_Column("Method", [r[0] for r in rows], first=True)]
-    cols += [_Column(h.replace(" receded", ""), [r[i] for r in rows]) for i, h in enumerate(header) if i]
-    return _TermTable("Receded (% of rollouts ending farther from the goal)", cols[:1], [cols[1:]], 1)
+    cols += [_Column(h.replace(" ", "\n", 1), [r[i] for r in rows]) for i, h in enumerate(header) if i]
+    return _TermTable("Where the rollouts end (% receded; % failing within 1 m)", cols[:1], [cols[1:]], 1)
 
 
 def _paired_table(pairs: Sequence[PairedScore]) -> _TermTable:

@@ -585,12 +585,18 @@ def validate_rollouts(
 
 # -------------------------------------------------------------------------------------- scoring
 
+NEAR_MISS = 1.0
+"""Metres (geodesic) within which a failing rollout's end counts as a near miss: about the local
+map's radius (A.2.2) and three success radii (docs/contracts.md, "Near miss")."""
+
 
 def score_rollouts(suite: Suite, ro: Rollouts, oracle: GeodesicOracle | None = None) -> pl.DataFrame:
     """Per-rollout metrics (one row per rollout, input order): job_id, seed, success, softspl, d0, dT,
-    L, K, P, E, crossed, receded. Vectorised over all rollouts; the oracle's fields are computed in one
-    batch. ``receded``: the rollout ends farther from the goal than it started (dT > d0, geodesic;
-    null for an unreachable start), the closed-loop diagnostic of docs/contracts.md, "Receded"."""
+    L, K, P, E, crossed, receded, near_miss. Vectorised over all rollouts; the oracle's fields are
+    computed in one batch. ``receded``: the rollout ends farther from the goal than it started
+    (dT > d0, geodesic); ``near_miss``: it fails within :data:`NEAR_MISS` of the goal (dT <=
+    NEAR_MISS); both null for an unreachable start: the closed-loop diagnostics of
+    docs/contracts.md, "Receded" and "Near miss"."""
     oracle = oracle if oracle is not None else GeodesicOracle()
     n = len(ro)
     jobs = suite.jobs
@@ -651,9 +657,17 @@ def score_rollouts(suite: Suite, ro: Rollouts, oracle: GeodesicOracle | None = N
             "E": E,
             "crossed": _crossed(suite, ro, rows, K),
             "receded": [None if u else bool(r) for u, r in zip(unreachable, dT > d0, strict=True)],
+            "near_miss": [
+                None if u else bool(m) for u, m in zip(unreachable, ~success & (dT <= NEAR_MISS), strict=True)
+            ],
             "reported_success": ro.reported_success,
         },
-        schema_overrides={"job_id": pl.String, "crossed": pl.Boolean, "receded": pl.Boolean},
+        schema_overrides={
+            "job_id": pl.String,
+            "crossed": pl.Boolean,
+            "receded": pl.Boolean,
+            "near_miss": pl.Boolean,
+        },
     )
 
 
@@ -692,6 +706,10 @@ class GroupScore:
     """Percent of the group's rollouts that end farther from the goal than they started (dT > d0),
     mean over seeds; None when no rollout has a reachable start (docs/contracts.md, "Receded")."""
     receded_std: float | None = None
+    near_miss: float | None = None
+    """Percent of the group's rollouts that fail within :data:`NEAR_MISS` of the goal (dT <=
+    NEAR_MISS), mean over seeds; None as ``receded`` (docs/contracts.md, "Near miss")."""
+    near_miss_std: float | None = None
 
 
 def mean_sd(values: Sequence[float]) -> tuple[float, float]:
@@ -730,7 +748,8 @@ def group_score(per_rollout: pl.DataFrame, job_ids: Iterable[str]) -> GroupScore
         rates = _percent_per_seed(deformable, "crossed")
         crossing, crossing_sd = mean_sd(rates)
         crossing_per_seed = tuple(rates)
-    receded, receded_sd = _receded(sel)
+    receded, receded_sd = _reachable_share(sel, "receded")
+    near_miss, near_miss_sd = _reachable_share(sel, "near_miss")
     return GroupScore(
         sr,
         sr_sd,
@@ -746,21 +765,23 @@ def group_score(per_rollout: pl.DataFrame, job_ids: Iterable[str]) -> GroupScore
         crossing_per_seed,
         receded,
         receded_sd,
+        near_miss,
+        near_miss_sd,
     )
 
 
-def _receded(sel: pl.DataFrame) -> tuple[float | None, float | None]:
-    """Mean and sd over seeds of the percent of rollouts that end farther from the goal than they
-    started; rollouts from unreachable starts (receded null) are left out."""
-    reachable = sel.filter(pl.col("receded").is_not_null())
+def _reachable_share(sel: pl.DataFrame, flag: str) -> tuple[float | None, float | None]:
+    """Mean and sd over seeds of the percent of rollouts with ``flag`` (``receded``, ``near_miss``)
+    true; rollouts from unreachable starts (the flag null) are left out."""
+    reachable = sel.filter(pl.col(flag).is_not_null())
     if reachable.height == 0:
         return None, None
-    return mean_sd(_percent_per_seed(reachable, "receded"))
+    return mean_sd(_percent_per_seed(reachable, flag))
 
 
 def _percent_per_seed(sel: pl.DataFrame, flag: str) -> list[float]:
     """Percent of ``sel``'s rollouts with the boolean column ``flag`` true, per seed in seed order
-    (the crossing rate and the receded share; nulls already filtered out by the caller)."""
+    (the crossing rate, the receded and near-miss shares; nulls already filtered out by the caller)."""
     return (
         sel.group_by("seed")
         .agg((pl.col(flag).cast(pl.Float64).mean() * 100.0).alias(flag))
@@ -1276,8 +1297,8 @@ def contract_json(report: ScoreReport) -> dict:
     Group figures are percent; per-rollout ``softspl`` is P * E in [0, 1]; ``d0``, ``dT`` and ``L``
     are metres (``null`` when infinite). Empty groups have null figures and ``jobs`` 0; a group
     without deformable jobs has a null ``crossing`` and ``crossing_jobs`` 0, a rollout of a job
-    that is not deformable a null ``crossed``; ``receded`` (percent per group, a bool per rollout)
-    is null for unreachable starts.
+    that is not deformable a null ``crossed``; ``receded`` and ``near_miss`` (percent per group, a
+    bool per rollout) are null for unreachable starts.
     """
     runs = {}
     for run in report.runs:
@@ -1293,13 +1314,15 @@ def contract_json(report: ScoreReport) -> dict:
                 "crossing_jobs": s.crossing_jobs,
                 "receded": s.receded,
                 "receded_std": s.receded_std,
+                "near_miss": s.near_miss,
+                "near_miss_std": s.near_miss_std,
             }
             for g, s in run.groups.items()
         }
         jobs: dict[str, dict[str, dict]] = {}
         per = run.per_rollout.sort(["job_id", "seed"])
-        for job_id, seed, success, softspl, d0, dT, L, crossed, receded in per.select(
-            ["job_id", "seed", "success", "softspl", "d0", "dT", "L", "crossed", "receded"]
+        for job_id, seed, success, softspl, d0, dT, L, crossed, receded, near_miss in per.select(
+            ["job_id", "seed", "success", "softspl", "d0", "dT", "L", "crossed", "receded", "near_miss"]
         ).iter_rows():
             jobs.setdefault(job_id, {})[str(seed)] = {
                 "success": bool(success),
@@ -1309,6 +1332,7 @@ def contract_json(report: ScoreReport) -> dict:
                 "L": float(L),
                 "crossed": crossed,
                 "receded": receded,
+                "near_miss": near_miss,
             }
         runs[run.name] = {"groups": groups, "jobs": jobs}
     return {"runs": runs}

@@ -333,6 +333,35 @@ def test_near_start_geometry(runs, tmp_path):
     assert doc["starts"] is None and doc["starts_reason"] == "the model has no geometry branch"
 
 
+def test_near_goal(runs, tmp_path):
+    """--near-goal costs the free cells within 1 m of every goal by the observation seen there: the
+    command's row is the library function's, the reported cheapest cell costs no more than the goal's
+    own cell (both re-encoded on the reference path), and the summary is over the rows."""
+    import numpy as np
+
+    from eval.diagnose.landscape import encoded_costs, near_goal
+    from eval.geodesic import GeodesicOracle
+
+    ds, paths = runs
+    near = _val_doc(ds, paths, tmp_path / "g", "--near-goal")["ranking"]["near_goal"]
+    assert near["goals"] == 2 and len(near["jobs"]) == 2 and near["radius"] == 1.0
+    for r in near["jobs"]:
+        assert 40 < r["points"] <= 81 and -1 <= r["spearman"] <= 1
+        assert r["argmin_distance"] <= 1.0 + 1e-9 and len(r["argmin_offset"]) == 2
+    assert near["spearman"]["mean"] == np.mean([r["spearman"] for r in near["jobs"]])
+    assert near["argmin_in_radius"] == np.mean([r["argmin_in_radius"] for r in near["jobs"]])
+
+    with _at_first_val_start(ds, paths["geomamba"]) as (adapter, job, env, obs, info):
+        key = (job["job_id"], 42)
+        z_goal = adapter.goal_item(key, job, obs, info)
+        row = near_goal(adapter, env, job, GeodesicOracle(), key, z_goal, 0.2)
+        goal = np.array([job["goal_x"], job["goal_z"]])
+        ref = encoded_costs(adapter, env, key, np.array([goal, goal + row["argmin_offset"]]), z_goal)
+    assert row in near["jobs"]
+    assert row["argmin_in_radius"] == (row["argmin_distance"] <= job["success_radius"])
+    assert ref[1] <= ref[0] * (1 + 1e-9)
+
+
 def test_plan_probe(runs, tmp_path):
     """--plans N solves the full planner at the oracle-path states of N starts: one first action per
     state, the start's equal to a direct CEM solve from the reset observation (the probe runs the
@@ -370,6 +399,11 @@ def test_plan_probe(runs, tmp_path):
     assert len(row["horizon_progress"]) == n and plans["horizon_progress"] == np.mean(row["horizon_progress"])
     # straight at the goal can beat the best of 32 headings by a hair
     assert len(row["straight_progress"]) == n and -1 <= plans["straight_progress"] <= 1.1
+    # near_goal: the same measures over the states within 1 m of the goal (the path ends inside 0.35 m)
+    near = np.linalg.norm(np.array(row["states"]) - row["goal"], axis=1) < 1.0
+    assert 0 < near.sum() < n and plans["near_goal"]["states"] == near.sum()
+    assert plans["near_goal"]["progress"] == np.mean(np.array(row["progress"])[near])
+    assert plans["near_goal"]["horizon_progress"] == np.mean(np.array(row["horizon_progress"])[near])
     res = CliRunner().invoke(app, ["diagnose", "--checkpoint", str(paths["geomamba"]), "--dataset", str(ds),
                                    "--clips", "4", "--plans", "1", "--plan-preset", "fast"])  # fmt: skip
     assert res.exit_code == 2 and "--plan-preset 'fast'" in res.stderr and res.stderr.count("\n") == 1

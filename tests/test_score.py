@@ -372,10 +372,21 @@ def test_contract_json_shape_and_determinism(tmp_path):
             "crossing_jobs",
             "receded",
             "receded_std",
+            "near_miss",
+            "near_miss_std",
         }
     assert run["groups"]["aligned"]["jobs"] == 1 and run["groups"]["inconsistent"]["jobs"] == 1
     assert set(run["jobs"]["j1"]) == {"42", "43"}
-    assert set(run["jobs"]["j1"]["42"]) == {"success", "softspl", "d0", "dT", "L", "crossed", "receded"}
+    assert set(run["jobs"]["j1"]["42"]) == {
+        "success",
+        "softspl",
+        "d0",
+        "dT",
+        "L",
+        "crossed",
+        "receded",
+        "near_miss",
+    }
     assert run["jobs"]["j1"]["42"]["success"] is True
     # j1's straight path goes through its curtain; j2 has no curtain: null, not false.
     assert run["jobs"]["j1"]["42"]["crossed"] is True and run["jobs"]["j2"]["42"]["crossed"] is None
@@ -391,6 +402,41 @@ def test_contract_json_shape_and_determinism(tmp_path):
     assert run["groups"]["aligned"]["sr"] == 0.0  # the unreachable job is the aligned one
     assert run["groups"]["deformation"]["sr"] == 100.0 and run["groups"]["deformation"]["sr_std"] == 0.0
     assert run["groups"]["noise"]["sr"] is None and run["groups"]["noise"]["jobs"] == 0
+
+
+def test_near_miss_golden(tmp_path):
+    """docs/contracts.md, "Near miss": a failing rollout whose end is within 1 m (geodesic) of the
+    goal; a success is never one; per-seed percent, mean and sd over seeds; the JSON,
+    the CSV and the table of where the rollouts end carry it."""
+    from score_factories import make_run
+
+    write_suite(
+        tmp_path / "suite.parquet", [job("near", S, G, []), job("far", S, G, []), job("won", S, G, [])]
+    )
+    paths = {
+        ("near", 42): [S, (0.025, 0.125)],  # 0.95 m short: a near miss
+        ("near", 43): [S, (0.025, 0.025)],  # 1.05 m short: not one
+        ("far", 42): [S, S],
+        ("far", 43): [S, (0.025, 0.675)],  # 0.4 m short
+        ("won", 42): [S, G],
+        ("won", 43): [S, G],
+    }
+    rows = [(j, s, paths[(j, s)], False) for j in ("near", "far", "won") for s in (42, 43)]
+    make_run(tmp_path / "res" / "a", "run-a", tmp_path / "suite.parquet", rows, [42, 43])
+    run = sc.score_directory(tmp_path / "res").runs[0]
+    got = {(j, s): m for j, s, m in run.per_rollout.select(["job_id", "seed", "near_miss"]).iter_rows()}
+    assert got == {("near", 42): True, ("near", 43): False, ("far", 42): False, ("far", 43): True,
+                   ("won", 42): False, ("won", 43): False}  # fmt: skip
+    aligned = run.groups["aligned"]  # 1 of 3 at each seed
+    assert aligned.near_miss == pytest.approx(100.0 / 3.0) and aligned.near_miss_std == 0.0
+    assert run.groups["geometry"].near_miss is None
+    doc = sc.contract_json(run_report := sc.score_directory(tmp_path / "res"))["runs"]["run-a"]
+    assert doc["jobs"]["near"]["42"]["near_miss"] is True and doc["groups"]["aligned"]["near_miss_std"] == 0.0
+    from eval.report import receded_rows, scores_frame
+
+    assert scores_frame(run_report)["aligned_near_miss"][0] == pytest.approx(100.0 / 3.0)
+    header, table = receded_rows(run_report)
+    assert header[3:] == ["Aligned near miss", "Inconsistent near miss"] and table[0][3] == "33.33 ± 0.00"
 
 
 def test_receded_golden(tmp_path):
@@ -429,7 +475,7 @@ def test_receded_golden(tmp_path):
     head, row = csv[0].split(","), csv[1].split(",")
     assert row[head.index("aligned_receded")] == "75.0" and row[head.index("geometry_receded")] == ""
     md = (tmp_path / "res" / "scores.md").read_text()
-    assert "## Receded" in md and "| run-a | 75.00 ± 35.36 | 0.00 ± 0.00 |" in md
+    assert "## Where the rollouts end" in md and "| run-a | 75.00 ± 35.36 | 0.00 ± 0.00 |" in md
     out = StringIO()
     print_rich(sc.score_directory(tmp_path / "res"), False, out, width=80)
-    assert "Receded" in out.getvalue() and "75.00 ± 35.36" in out.getvalue()
+    assert "Where the rollouts end" in out.getvalue() and "75.00 ± 35.36" in out.getvalue()

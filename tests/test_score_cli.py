@@ -116,7 +116,7 @@ def test_by_condition(results):
     rows = (results / "scores_by_condition.csv").read_text().splitlines()
     assert rows[0] == (
         "run,condition,group,factors,jobs,sr,sr_std,softspl,softspl_std,crossing,crossing_std,crossing_jobs,"
-        "receded,receded_std"
+        "receded,receded_std,near_miss,near_miss_std"
     )
     assert len(rows) == 1 + 2 * 6
     assert rows[1].startswith("run-a,aligned-canonical,aligned,0,1,")

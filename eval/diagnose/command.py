@@ -53,6 +53,12 @@ def diagnose_command(
         help="At every start state, rank the cells within 1.2 m by the geometry's part of the cost alone "
         "(the view held at the goal's); cheap.",
     ),
+    near_goal: bool = typer.Option(
+        False,
+        "--near-goal",
+        help="At every start state, cost the observations within 1 m of the goal: does the minimum sit "
+        "at the goal (about 80 renders per start).",
+    ),
     plans: int = typer.Option(
         0,
         "--plans",
@@ -101,6 +107,7 @@ def diagnose_command(
         encoded_finals=encoded_finals,
         landscape=landscape,
         near_start_geometry=near_start_geometry,
+        near_goal=near_goal,
         plans=plans,
         plan_preset=plan_preset,
         blocked=blocked,

@@ -18,9 +18,13 @@ import numpy as np
 import torch
 
 from eval.diagnose import metrics as M
+from eval.score import NEAR_MISS
 
 NEAR_RADIUS = 1.2
 """Metres around the start: about where the first iteration's candidates end (8 blocks, 0.15 m sd)."""
+NEAR_GOAL_RADIUS = NEAR_MISS
+"""Metres around the goal of ``ranking.near_goal``: the score's near-miss distance, where the closed
+loop's failing rollouts stop (docs/evaluation.md, "Homing: where the failing rollouts stop")."""
 EXTENT = 3.6
 """Half side of the square grid, metres (the room is 3.84 inside its walls)."""
 
@@ -144,6 +148,52 @@ def near_start_geometry(adapter, job: dict, oracle, goal_rgb, step: float) -> di
         "points": int(len(pts)),
         "z_g_pooled": M.spearman(got[0], dist) if ok else None,
         "fused": M.spearman(got[1], dist) if ok else None,
+    }
+
+
+def near_goal(adapter, env, job: dict, oracle, key: Any, z_goal, step: float) -> dict:
+    """The planning cost around one goal (``ranking.near_goal``): at each free cell of a ``step`` grid
+    within :data:`NEAR_GOAL_RADIUS` of the goal, the cost of the observation there
+    (:func:`encoded_costs`: what a perfect predictor would give), its Spearman against the geodesic
+    distance, and where the cheapest cell lies from the goal (``argmin_offset``, x and z, metres).
+    The environment must be reset at the job; the goal's own cell is on the grid."""
+    goal = np.array([float(job["goal_x"]), float(job["goal_z"])])
+    offs = np.arange(-NEAR_GOAL_RADIUS, NEAR_GOAL_RADIUS + 1e-9, step)
+    pts = np.array([goal + (x, z) for z in offs for x in offs if x * x + z * z <= NEAR_GOAL_RADIUS**2 + 1e-9])
+    pts = pts[(np.abs(pts) <= EXTENT).all(axis=1)]
+    pts, dist = _free_cells(oracle, job, pts)
+    cost = encoded_costs(adapter, env, key, pts, z_goal) if len(pts) else np.zeros(0)
+    radius = float(job.get("success_radius", 0.35))
+    row = {"job_id": str(job["job_id"]), "condition": str(job.get("condition", job.get("group", ""))),
+           "points": int(len(pts)), "spearman": M.spearman(cost, dist) if len(pts) > 2 else None}  # fmt: skip
+    if not len(pts):
+        return {**row, "argmin_offset": None, "argmin_distance": None, "argmin_in_radius": None}
+    k = int(np.argmin(cost))
+    off = pts[k] - goal
+    return {**row, "argmin_offset": off.round(4).tolist(), "argmin_distance": float(np.linalg.norm(off)),
+            "argmin_in_radius": bool(np.linalg.norm(off) <= radius)}  # fmt: skip
+
+
+def near_goal_summary(rows: list[dict]) -> dict:
+    """Over the goals: the Spearman's mean, median, standard error and share below zero; the cheapest
+    cell's median distance from the goal, the share inside the success radius and the median offset."""
+    v = np.array([r["spearman"] for r in rows if r["spearman"] is not None], dtype=np.float64)
+    at = [r for r in rows if r["argmin_offset"] is not None]
+    d = np.array([r["argmin_distance"] for r in at], dtype=np.float64)
+    off = np.array([r["argmin_offset"] for r in at], dtype=np.float64).reshape(-1, 2)
+    return {
+        "goals": len(rows),
+        "radius": NEAR_GOAL_RADIUS,
+        "spearman": {
+            "mean": float(v.mean()) if v.size else None,
+            "median": float(np.median(v)) if v.size else None,
+            "se": float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else None,
+            "below_zero": float((v < 0).mean()) if v.size else None,
+        },
+        "argmin_distance_median": float(np.median(d)) if d.size else None,
+        "argmin_in_radius": float(np.mean([r["argmin_in_radius"] for r in at])) if at else None,
+        "argmin_offset_median": np.median(off, axis=0).round(4).tolist() if len(off) else None,
+        "jobs": rows,
     }
 
 

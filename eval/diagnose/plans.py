@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from eval.diagnose.planar import execute_planar
+from eval.score import NEAR_MISS
 
 STEP = 0.4
 """Metres per oracle block (the action bound, A.1.1)."""
@@ -33,6 +34,8 @@ SOLVES = 4
 barely leaves the zero mean, so it says little about the plan the closed loop converges to)."""
 MAX_STATES = 16
 """States per job at most (the geodesic paths of A.1's layouts take 6 to 9 blocks)."""
+NEAR_GOAL = NEAR_MISS
+"""Metres: the states of ``near_goal`` (the score's near-miss distance, docs/contracts.md "Near miss")."""
 
 
 def job_scene(job: dict, oracle) -> tuple[int, np.ndarray, np.ndarray, float]:
@@ -154,6 +157,27 @@ def _cosines(plan: np.ndarray, best: np.ndarray) -> np.ndarray:
     return (plan * best).sum(1)[norm > 1e-9] / norm[norm > 1e-9]
 
 
+def _near_goal(sel: list[dict]) -> dict:
+    """The first action and the whole plan at the states within :data:`NEAR_GOAL` of the goal
+    (straight-line): where a terminal cost leaves the first action free (a plan that backs off and
+    comes back ends as near as one that closes in) and the receding horizon executes only it."""
+    prog, horizon = [], []
+    for r in sel:
+        near = (
+            np.linalg.norm(np.asarray(r["states"], np.float64).reshape(-1, 2) - r["goal"], axis=1) < NEAR_GOAL
+        )
+        prog += [p for p, n in zip(r["progress"], near, strict=True) if n]
+        horizon += [p for p, n in zip(r["horizon_progress"], near, strict=True) if n]
+    v, h = np.array(prog, np.float64), np.array(horizon, np.float64)
+    return {
+        "states": int(v.size),
+        "progress": float(v.mean()) if v.size else None,
+        "progress_se": float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else None,
+        "away": float((v < 0).mean()) if v.size else None,
+        "horizon_progress": float(h.mean()) if h.size else None,
+    }
+
+
 def plans_summary(rows: list[dict], cem_cfg, preset: str) -> dict:
     """``ranking.plans``: the per-state measures over every row, overall and per group."""
 
@@ -178,7 +202,8 @@ def plans_summary(rows: list[dict], cem_cfg, preset: str) -> dict:
             return out
         straight = np.array([p for r in sel for p in r["straight_progress"]], dtype=np.float64)
         return {**out, "oracle_concentration": _concentration(best), "fresh": summary(sel, "_fresh"),
-                "straight_progress": float(straight.mean()) if straight.size else None}  # fmt: skip
+                "straight_progress": float(straight.mean()) if straight.size else None,
+                "near_goal": _near_goal(sel)}  # fmt: skip
 
     groups = sorted({r["group"] for r in rows if r["group"]})
     return {"preset": preset, "horizon": int(cem_cfg.horizon), "jobs_n": len(rows), **summary(rows),

@@ -58,6 +58,7 @@ def ranking_study(
     landscape: int = 0,
     landscape_step: float = 0.2,
     near_start: bool = False,
+    near_goal: bool = False,
     plans: int = 0,
     plan_preset: str = "cpu",
     blocked: int = 0,
@@ -70,6 +71,7 @@ def ranking_study(
     ``landscape``: the cost over a ``landscape_step`` grid of the room at the first ``landscape``
     start states (:mod:`eval.diagnose.landscape`). ``near_start`` adds ``near_start_geometry``: the
     geometry's share of the cost near every start (:func:`eval.diagnose.landscape.near_start_geometry`).
+    ``near_goal`` adds ``near_goal``: the encoded cost around every goal (:func:`eval.diagnose.landscape.near_goal`).
     ``plans`` > 0 adds ``plans``: the full CEM planner of preset ``plan_preset`` at the states along
     the oracle's path of the first ``plans`` start states (:mod:`eval.diagnose.plans`). ``blocked`` > 0
     adds ``blocked``: the plans' predicted and encoded costs where driving straight at the goal stops,
@@ -90,7 +92,7 @@ def ranking_study(
     dist, reached = [], []
     extras = _Extras(adapter, oracle, min(int(encoded), int(cfg.num_candidates)), landscape, landscape_step,
                      near_start, plans=int(plans), plan_preset=plan_preset, seed=seed,
-                     blocked=int(blocked))  # fmt: skip
+                     blocked=int(blocked), near_goal=near_goal)  # fmt: skip
     env = env_factory()
     hidden_reason = None
     try:
@@ -135,11 +137,12 @@ def ranking_study(
 
 
 class _Extras:
-    """The optional studies at each start (``encoded``, ``near_start_geometry``, ``landscape``):
+    """The optional studies at each start (``encoded``, ``near_start_geometry``, ``near_goal``, ``landscape``):
     :meth:`add` per start, :meth:`results` the keys they add to ``ranking``."""
 
     def __init__(self, adapter, oracle, n_enc: int, landscape: int, step: float, near_start: bool,
-                 plans: int = 0, plan_preset: str = "cpu", seed: int = 42, blocked: int = 0) -> None:  # fmt: skip
+                 plans: int = 0, plan_preset: str = "cpu", seed: int = 42, blocked: int = 0,
+                 near_goal: bool = False) -> None:  # fmt: skip
         self.adapter, self.oracle, self.n_enc, self.landscape, self.step = (
             adapter,
             oracle,
@@ -148,6 +151,7 @@ class _Extras:
             step,
         )
         self.near_start = near_start
+        self.near_goal, self.goal_rows = near_goal, []
         self.plans, self.plan_preset, self.seed = plans, plan_preset, seed
         self.plan_cem = self.plan_adapter = None
         self.blocked, self.blocked_rows = blocked, []
@@ -185,6 +189,8 @@ class _Extras:
             row = L.near_start_geometry(self.adapter, job, self.oracle, obs["goal_rgb"], self.step)
             self.near_reason = "the model has no geometry branch" if row is None else None
             self.near += [row] if row is not None else []
+        if self.near_goal:
+            self.goal_rows.append(L.near_goal(self.adapter, env, job, self.oracle, key, z_goal, self.step))
         if len(self.lands) < self.landscape:
             self.lands.append(L.cost_landscape(self.adapter, env, job, self.oracle, key, z_goal, obs["goal_rgb"],
                                                self.step))  # fmt: skip
@@ -199,6 +205,12 @@ class _Extras:
             why = self.reason or self.near_reason or "no start state"
             out["near_start_geometry"] = (
                 L.near_start_summary(self.near) if self.near else {"starts": M.Missing(why)}
+            )
+        if self.near_goal:
+            out["near_goal"] = (
+                L.near_goal_summary(self.goal_rows)
+                if self.goal_rows
+                else {"goals": M.Missing(self.reason or "no start state")}
             )
         if self.plans:
             out["plans"] = (

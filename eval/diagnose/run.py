@@ -52,6 +52,10 @@ class DiagnoseConfig:
     near_start_geometry: bool = False
     """Also measure, at every start state, the geometry's share of the planning cost within 1.2 m
     of the start (``ranking.near_start_geometry``; cheap, no rendering)."""
+    near_goal: bool = False
+    """Also cost, at every start state, the observations on the grid within 1 m of its goal
+    (``ranking.near_goal``: does the objective's minimum sit at the goal; about 80 renders and
+    encodes per start)."""
     plans: int = 0
     """Start states (the ranking study's first) at whose oracle-path states the full planner is solved
     and its first action compared with the oracle's (``ranking.plans``, ``plans.png``); 0 skips it
@@ -360,6 +364,6 @@ def _ranking(wm, dataset: Path, cfg: DiagnoseConfig, env_factory, log) -> dict:
     )
     study = ranking_study(wm, jobs, env_factory, cem, cfg.starts, encoded=cfg.encoded_finals,
                           landscape=cfg.landscape, landscape_step=cfg.landscape_step,
-                          near_start=cfg.near_start_geometry, plans=cfg.plans,
+                          near_start=cfg.near_start_geometry, near_goal=cfg.near_goal, plans=cfg.plans,
                           plan_preset=cfg.plan_preset, blocked=cfg.blocked)  # fmt: skip
     return {**study, "jobs": cfg.ranking_jobs}
