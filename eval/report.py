@@ -251,8 +251,8 @@ def _md_table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
-RECEDED_GROUPS = ("aligned", "inconsistent")
-RECEDED_NOTE = (
+ENDING_GROUPS = ("aligned", "inconsistent")
+ENDING_NOTE = (
     "Percent of rollouts that end farther from the goal (geodesic) than they started (receded), and "
     "that fail within 1 m of it (near miss), mean ± sd over the seeds: a planner that drives away "
     "from the goal, or one that gets near it and does not close in, shows here before SR says why "
@@ -260,17 +260,17 @@ RECEDED_NOTE = (
 )
 
 
-def receded_rows(report: ScoreReport) -> tuple[list[str], list[list[str]]]:
+def ending_rows(report: ScoreReport) -> tuple[list[str], list[list[str]]]:
     """Header and rows of the table of where rollouts end: per run, the Aligned and Inconsistent
     receded shares, then their near-miss shares."""
     kinds = (("receded", "receded"), ("near_miss", "near miss"))
-    header = ["Method"] + [f"{GROUP_LABELS[g]} {label}" for _, label in kinds for g in RECEDED_GROUPS]
+    header = ["Method"] + [f"{GROUP_LABELS[g]} {label}" for _, label in kinds for g in ENDING_GROUPS]
     rows = [
         [r.name]
         + [
             fmt_pm(getattr(r.groups[g], key), getattr(r.groups[g], key + "_std"))
             for key, _ in kinds
-            for g in RECEDED_GROUPS
+            for g in ENDING_GROUPS
         ]
         for r in report.runs
     ]
@@ -340,7 +340,7 @@ def markdown(
             f"suite `{run.suite.path.name}` sha256 `{run.suite.sha256[:16]}…`"
         )
     out += [f"- note: {n}" for n in report.notes]
-    out += ["", "## Where the rollouts end", "", RECEDED_NOTE, "", _md_table(*receded_rows(report))]
+    out += ["", "## Where the rollouts end", "", ENDING_NOTE, "", _md_table(*ending_rows(report))]
     if by_condition:
         h, r = condition_table(report)
         out += ["", "## By condition", "", _md_table(h, r)]
@@ -512,10 +512,10 @@ def _crossing_table(report: ScoreReport) -> _TermTable | None:
     return _TermTable("Barrier crossing (Table 3, %)", cols[:1], [cols[1:]], 1)
 
 
-def _receded_table(report: ScoreReport) -> _TermTable:
+def _ending_table(report: ScoreReport) -> _TermTable:
     """Where the rollouts end, Aligned and Inconsistent: receded (farther from the goal than they
     started) and near miss (failing within 1 m of it)."""
-    header, rows = receded_rows(report)
+    header, rows = ending_rows(report)
     cols = [_Column("Method", [r[0] for r in rows], first=True)]
     cols += [_Column(h.replace(" ", "\n", 1), [r[i] for r in rows]) for i, h in enumerate(header) if i]
     return _TermTable("Where the rollouts end (% receded; % failing within 1 m)", cols[:1], [cols[1:]], 1)
@@ -543,7 +543,7 @@ def _terminal_tables(
     out = [_TermTable(f"GOI-NAV scores (%, mean ± sd over seeds {seeds_text(report)})", cols[:1], blocks, 2)]
     crossing = _crossing_table(report)
     out += [crossing] if crossing else []
-    out.append(_receded_table(report))
+    out.append(_ending_table(report))
     if cut < len(header):
         costs = _columns(["Method", *header[cut:]], [[r[0], *r[cut:]] for r in rows], _two_lines)
         out.append(_TermTable("Costs per action (run.json)", costs[:1], [[c] for c in costs[1:]], 0))

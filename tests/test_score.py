@@ -432,10 +432,10 @@ def test_near_miss_golden(tmp_path):
     assert run.groups["geometry"].near_miss is None
     doc = sc.contract_json(run_report := sc.score_directory(tmp_path / "res"))["runs"]["run-a"]
     assert doc["jobs"]["near"]["42"]["near_miss"] is True and doc["groups"]["aligned"]["near_miss_std"] == 0.0
-    from eval.report import receded_rows, scores_frame
+    from eval.report import ending_rows, scores_frame
 
     assert scores_frame(run_report)["aligned_near_miss"][0] == pytest.approx(100.0 / 3.0)
-    header, table = receded_rows(run_report)
+    header, table = ending_rows(run_report)
     assert header[3:] == ["Aligned near miss", "Inconsistent near miss"] and table[0][3] == "33.33 ± 0.00"
 
 

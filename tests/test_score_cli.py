@@ -395,7 +395,7 @@ def _render(results: Path, width: int, wide: bool = False, by: str | None = None
     import io
     import re
 
-    from eval.report import print_rich, receded_rows, table_rows
+    from eval.report import ending_rows, print_rich, table_rows
     from eval.score import score_directory
 
     report = score_directory(results)
@@ -407,7 +407,7 @@ def _render(results: Path, width: int, wide: bool = False, by: str | None = None
         assert max(len(line) for line in out.splitlines()) <= width
     # Every number shown is whole: each printed "mean ± sd" is one of the table's cells.
     header, rows = table_rows(report)
-    cells = {c for r in rows + receded_rows(report)[1] for c in r[1:]}
+    cells = {c for r in rows + ending_rows(report)[1] for c in r[1:]}
     if by == "condition":
         from eval.report import condition_table
 
