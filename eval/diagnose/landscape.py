@@ -65,6 +65,16 @@ def _free_cells(oracle, job: dict, pts: np.ndarray) -> tuple[np.ndarray, np.ndar
     return pts[free], dist[free]
 
 
+def _disc_cells(
+    oracle, job: dict, centre: np.ndarray, radius: float, step: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The free cells (N, 2) of a ``step`` grid within ``radius`` of ``centre`` and inside the grid's
+    :data:`EXTENT`, with their geodesic distance to the goal (:func:`_free_cells`)."""
+    offs = np.arange(-radius, radius + 1e-9, step)
+    pts = np.array([centre + (x, z) for z in offs for x in offs if x * x + z * z <= radius**2 + 1e-9])
+    return _free_cells(oracle, job, pts[(np.abs(pts) <= EXTENT).all(axis=1)])
+
+
 def cost_landscape(adapter, env, job: dict, oracle, key: Any, z_goal, goal_rgb, step: float) -> dict:
     """One job's landscape (module docstring); the environment must be reset at the job's start,
     ``goal_rgb`` its goal image (as the reset observation carries it)."""
@@ -135,10 +145,7 @@ def near_start_geometry(adapter, job: dict, oracle, goal_rgb, step: float) -> di
     :data:`NEAR_RADIUS` of the start, :func:`goal_view_costs`, and the Spearman of each against the
     geodesic distance (``z_g_pooled``, ``fused``). No rendering: cheap for every start."""
     start = np.array([float(job["start_x"]), float(job["start_z"])])
-    offs = np.arange(-NEAR_RADIUS, NEAR_RADIUS + 1e-9, step)
-    pts = np.array([start + (x, z) for z in offs for x in offs if x * x + z * z <= NEAR_RADIUS**2 + 1e-9])
-    pts = pts[(np.abs(pts) <= EXTENT).all(axis=1)]
-    pts, dist = _free_cells(oracle, job, pts)
+    pts, dist = _disc_cells(oracle, job, start, NEAR_RADIUS, step)
     got = goal_view_costs(adapter, job, goal_rgb, pts)
     if got is None:
         return None
@@ -158,38 +165,33 @@ def near_goal(adapter, env, job: dict, oracle, key: Any, z_goal, step: float) ->
     distance, and where the cheapest cell lies from the goal (``argmin_offset``, x and z, metres).
     The environment must be reset at the job; the goal's own cell is on the grid."""
     goal = np.array([float(job["goal_x"]), float(job["goal_z"])])
-    offs = np.arange(-NEAR_GOAL_RADIUS, NEAR_GOAL_RADIUS + 1e-9, step)
-    pts = np.array([goal + (x, z) for z in offs for x in offs if x * x + z * z <= NEAR_GOAL_RADIUS**2 + 1e-9])
-    pts = pts[(np.abs(pts) <= EXTENT).all(axis=1)]
-    pts, dist = _free_cells(oracle, job, pts)
+    pts, dist = _disc_cells(oracle, job, goal, NEAR_GOAL_RADIUS, step)
     cost = encoded_costs(adapter, env, key, pts, z_goal) if len(pts) else np.zeros(0)
     radius = float(job.get("success_radius", 0.35))
     row = {"job_id": str(job["job_id"]), "condition": str(job.get("condition", job.get("group", ""))),
            "points": int(len(pts)), "spearman": M.spearman(cost, dist) if len(pts) > 2 else None}  # fmt: skip
     if not len(pts):
         return {**row, "argmin_offset": None, "argmin_distance": None, "argmin_in_radius": None}
-    k = int(np.argmin(cost))
-    off = pts[k] - goal
-    return {**row, "argmin_offset": off.round(4).tolist(), "argmin_distance": float(np.linalg.norm(off)),
-            "argmin_in_radius": bool(np.linalg.norm(off) <= radius)}  # fmt: skip
+    off = pts[int(np.argmin(cost))] - goal
+    d = float(np.linalg.norm(off))
+    return {
+        **row,
+        "argmin_offset": off.round(4).tolist(),
+        "argmin_distance": d,
+        "argmin_in_radius": d <= radius,
+    }
 
 
 def near_goal_summary(rows: list[dict]) -> dict:
     """Over the goals: the Spearman's mean, median, standard error and share below zero; the cheapest
     cell's median distance from the goal, the share inside the success radius and the median offset."""
-    v = np.array([r["spearman"] for r in rows if r["spearman"] is not None], dtype=np.float64)
     at = [r for r in rows if r["argmin_offset"] is not None]
     d = np.array([r["argmin_distance"] for r in at], dtype=np.float64)
     off = np.array([r["argmin_offset"] for r in at], dtype=np.float64).reshape(-1, 2)
     return {
         "goals": len(rows),
         "radius": NEAR_GOAL_RADIUS,
-        "spearman": {
-            "mean": float(v.mean()) if v.size else None,
-            "median": float(np.median(v)) if v.size else None,
-            "se": float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else None,
-            "below_zero": float((v < 0).mean()) if v.size else None,
-        },
+        "spearman": _over_jobs(rows, "spearman"),
         "argmin_distance_median": float(np.median(d)) if d.size else None,
         "argmin_in_radius": float(np.mean([r["argmin_in_radius"] for r in at])) if at else None,
         "argmin_offset_median": np.median(off, axis=0).round(4).tolist() if len(off) else None,
@@ -199,16 +201,23 @@ def near_goal_summary(rows: list[dict]) -> dict:
 
 def near_start_summary(rows: list[dict]) -> dict:
     """Mean, median, standard error and share below zero of each Spearman over the starts."""
-    out: dict = {"starts": len(rows), "jobs": rows}
-    for part in ("z_g_pooled", "fused"):
-        v = np.array([r[part] for r in rows if r[part] is not None], dtype=np.float64)
-        out[part] = {
-            "mean": float(v.mean()) if v.size else None,
-            "median": float(np.median(v)) if v.size else None,
-            "se": float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else None,
-            "below_zero": float((v < 0).mean()) if v.size else None,
-        }
-    return out
+    return {
+        "starts": len(rows),
+        "jobs": rows,
+        **{part: _over_jobs(rows, part) for part in ("z_g_pooled", "fused")},
+    }
+
+
+def _over_jobs(rows: list[dict], key: str) -> dict:
+    """Mean, median, standard error and share below zero of the rows' ``key`` (a Spearman; rows
+    without one left out)."""
+    v = np.array([r[key] for r in rows if r[key] is not None], dtype=np.float64)
+    return {
+        "mean": float(v.mean()) if v.size else None,
+        "median": float(np.median(v)) if v.size else None,
+        "se": float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else None,
+        "below_zero": float((v < 0).mean()) if v.size else None,
+    }
 
 
 def goal_diagnostic_parts(adapter, job: dict, goal_rgb) -> dict | None:
