@@ -404,6 +404,8 @@ def test_plan_probe(runs, tmp_path):
     assert 0 < near.sum() < n and plans["near_goal"]["states"] == near.sum()
     assert plans["near_goal"]["progress"] == np.mean(np.array(row["progress"])[near])
     assert plans["near_goal"]["horizon_progress"] == np.mean(np.array(row["horizon_progress"])[near])
+    assert plans["near_goal"]["horizon_away"] == np.mean(np.array(row["horizon_progress"])[near] < 0)
+    assert plans["near_goal"]["away"] == np.mean(np.array(row["progress"])[near] < 0)
     res = CliRunner().invoke(app, ["diagnose", "--checkpoint", str(paths["geomamba"]), "--dataset", str(ds),
                                    "--clips", "4", "--plans", "1", "--plan-preset", "fast"])  # fmt: skip
     assert res.exit_code == 2 and "--plan-preset 'fast'" in res.stderr and res.stderr.count("\n") == 1

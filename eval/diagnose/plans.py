@@ -157,25 +157,34 @@ def _cosines(plan: np.ndarray, best: np.ndarray) -> np.ndarray:
     return (plan * best).sum(1)[norm > 1e-9] / norm[norm > 1e-9]
 
 
-def _near_goal(sel: list[dict]) -> dict:
-    """The first action and the whole plan at the states within :data:`NEAR_GOAL` of the goal
-    (straight-line): where a terminal cost leaves the first action free (a plan that backs off and
-    comes back ends as near as one that closes in) and the receding horizon executes only it."""
-    prog, horizon = [], []
-    for r in sel:
-        near = (
-            np.linalg.norm(np.asarray(r["states"], np.float64).reshape(-1, 2) - r["goal"], axis=1) < NEAR_GOAL
-        )
-        prog += [p for p, n in zip(r["progress"], near, strict=True) if n]
-        horizon += [p for p, n in zip(r["horizon_progress"], near, strict=True) if n]
-    v, h = np.array(prog, np.float64), np.array(horizon, np.float64)
+def _progress(prog: np.ndarray, horizon: np.ndarray) -> dict:
+    """The progress measures of a set of states: the first action's (``progress``) and the whole
+    plan's (``horizon_progress``), their means, the first action's se and the shares that move away."""
     return {
-        "states": int(v.size),
-        "progress": float(v.mean()) if v.size else None,
-        "progress_se": float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else None,
-        "away": float((v < 0).mean()) if v.size else None,
-        "horizon_progress": float(h.mean()) if h.size else None,
+        "states": int(prog.size),
+        "horizon_progress": float(horizon.mean()) if horizon.size else None,
+        "horizon_away": float((horizon < 0).mean()) if horizon.size else None,
+        "progress": float(prog.mean()) if prog.size else None,
+        "progress_se": float(prog.std(ddof=1) / np.sqrt(prog.size)) if prog.size > 1 else None,
+        "away": float((prog < 0).mean()) if prog.size else None,
     }
+
+
+def _near_goal(sel: list[dict]) -> dict:
+    """:func:`_progress` at the states within :data:`NEAR_GOAL` of the goal (straight-line): where a
+    terminal cost leaves the first action free (a plan that backs off and comes back ends as near as
+    one that closes in) and the receding horizon executes only it."""
+    near = [
+        np.linalg.norm(np.asarray(r["states"], np.float64).reshape(-1, 2) - r["goal"], axis=1) < NEAR_GOAL
+        for r in sel
+    ]
+
+    def pick(key: str) -> np.ndarray:
+        return np.array(
+            [v for r, n in zip(sel, near, strict=True) for v, k in zip(r[key], n, strict=True) if k]
+        )
+
+    return _progress(pick("progress"), pick("horizon_progress"))
 
 
 def plans_summary(rows: list[dict], cem_cfg, preset: str) -> dict:
@@ -188,12 +197,7 @@ def plans_summary(rows: list[dict], cem_cfg, preset: str) -> dict:
         cos = _cosines(plan, best)
         horizon = np.array([p for r in sel for p in r["horizon_progress" + suffix]], dtype=np.float64)
         out = {
-            "states": int(prog.size),
-            "horizon_progress": float(horizon.mean()) if horizon.size else None,
-            "horizon_away": float((horizon < 0).mean()) if horizon.size else None,
-            "progress": float(prog.mean()) if prog.size else None,
-            "progress_se": float(prog.std(ddof=1) / np.sqrt(prog.size)) if prog.size > 1 else None,
-            "away": float((prog < 0).mean()) if prog.size else None,
+            **_progress(prog, horizon),
             "cosine": float(cos.mean()) if cos.size else None,
             "step": float(np.linalg.norm(plan, axis=1).mean()) if prog.size else None,
             "heading_concentration": _concentration(plan),
