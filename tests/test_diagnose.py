@@ -339,7 +339,7 @@ def test_near_goal(runs, tmp_path):
     own cell (both re-encoded on the reference path), and the summary is over the rows."""
     import numpy as np
 
-    from eval.diagnose.landscape import encoded_costs, near_goal
+    from eval.diagnose.landscape import AXES, encoded_costs, near_goal
     from eval.geodesic import GeodesicOracle
 
     ds, paths = runs
@@ -357,9 +357,22 @@ def test_near_goal(runs, tmp_path):
         row = near_goal(adapter, env, job, GeodesicOracle(), key, z_goal, 0.2)
         goal = np.array([job["goal_x"], job["goal_z"]])
         ref = encoded_costs(adapter, env, key, np.array([goal, goal + row["argmin_offset"]]), z_goal)
+        # the axes' rises: over the goal cell's cost, on one scale; re-encoded at a free cell of each
+        rise = row["axis_rise"]
+        (a, ka), (b, kb) = [next((n, k) for n in ns for k, v in enumerate(rise[n]) if v is not None)
+                            for ns in (("behind", "ahead"), ("left", "right"))]  # fmt: skip
+        cells = [goal + (k + 1) * 0.2 * np.array(AXES[n]) for n, k in ((a, ka), (b, kb))]
+        axis_ref = encoded_costs(adapter, env, key, np.array([goal, *cells]), z_goal)
     assert row in near["jobs"]
     assert row["argmin_in_radius"] == (row["argmin_distance"] <= job["success_radius"])
     assert ref[1] <= ref[0] * (1 + 1e-9)
+    assert set(rise) == set(AXES) and all(len(v) == 5 for v in rise.values())
+    np.testing.assert_allclose(
+        rise[a][ka] / rise[b][kb], (axis_ref[1] - axis_ref[0]) / (axis_ref[2] - axis_ref[0]), rtol=1e-3
+    )
+    # over the goals: the mean of their rises
+    first = [r["axis_rise"]["left"][0] for r in near["jobs"] if r["axis_rise"]["left"][0] is not None]
+    assert near["axis_rise"]["left"][0] == round(float(np.mean(first)), 4)
 
 
 def test_plan_probe(runs, tmp_path):

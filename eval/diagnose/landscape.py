@@ -25,6 +25,9 @@ NEAR_RADIUS = 1.2
 NEAR_GOAL_RADIUS = NEAR_MISS
 """Metres around the goal of ``ranking.near_goal``: the score's near-miss distance, where the closed
 loop's failing rollouts stop (docs/evaluation.md, "Homing: where the failing rollouts stop")."""
+AXES = {"behind": (0.0, -1.0), "ahead": (0.0, 1.0), "left": (-1.0, 0.0), "right": (1.0, 0.0)}
+"""The goal's four axes in the camera's terms (every view looks along +z, image right = +x):
+``behind`` is the side the start lies on (A.1), so a rollout closes in along it."""
 EXTENT = 3.6
 """Half side of the square grid, metres (the room is 3.84 inside its walls)."""
 
@@ -179,7 +182,26 @@ def near_goal(adapter, env, job: dict, oracle, key: Any, z_goal, step: float) ->
         "argmin_offset": off.round(4).tolist(),
         "argmin_distance": d,
         "argmin_in_radius": d <= radius,
+        "axis_rise": _axis_rise(pts - goal, cost, step),
     }
+
+
+def _axis_rise(off: np.ndarray, cost: np.ndarray, step: float) -> dict[str, list] | None:
+    """The cost's rise over the goal cell's along each of :data:`AXES`, at 1, 2, ... ``step`` from the
+    goal up to :data:`NEAR_GOAL_RADIUS`, in units of the mean cost over the disc (so goals compare);
+    None where that cell is occupied, and None altogether when the goal's own cell is."""
+    at_goal = np.flatnonzero(np.abs(off).max(1) < 1e-6)
+    if not at_goal.size:
+        return None
+    rise = (cost - cost[at_goal[0]]) / cost.mean()
+    out = {}
+    for name, axis in AXES.items():
+        vals = []
+        for k in range(1, int(NEAR_GOAL_RADIUS / step + 1e-9) + 1):
+            hit = np.flatnonzero(np.abs(off - k * step * np.array(axis)).max(1) < 1e-6)
+            vals.append(round(float(rise[hit[0]]), 4) if hit.size else None)
+        out[name] = vals
+    return out
 
 
 def near_goal_summary(rows: list[dict]) -> dict:
@@ -195,8 +217,22 @@ def near_goal_summary(rows: list[dict]) -> dict:
         "argmin_distance_median": float(np.median(d)) if d.size else None,
         "argmin_in_radius": float(np.mean([r["argmin_in_radius"] for r in at])) if at else None,
         "argmin_offset_median": np.median(off, axis=0).round(4).tolist() if len(off) else None,
+        "axis_rise": _axis_rise_mean([r["axis_rise"] for r in at if r.get("axis_rise")]),
         "jobs": rows,
     }
+
+
+def _axis_rise_mean(rises: list[dict]) -> dict[str, list] | None:
+    """Per axis and distance, the mean of the goals' :func:`_axis_rise` (their free cells only)."""
+    if not rises:
+        return None
+    out = {}
+    for name in AXES:
+        cols = zip(*(r[name] for r in rises), strict=True)
+        out[name] = [
+            round(float(np.mean(v)), 4) if (v := [x for x in col if x is not None]) else None for col in cols
+        ]
+    return out
 
 
 def near_start_summary(rows: list[dict]) -> dict:
