@@ -189,9 +189,10 @@ def near_goal(adapter, env, job: dict, oracle, key: Any, z_goal, step: float) ->
 def _axis_rise(off: np.ndarray, cost: np.ndarray, step: float) -> dict[str, list] | None:
     """The cost's rise over the goal cell's along each of :data:`AXES`, at 1, 2, ... ``step`` from the
     goal up to :data:`NEAR_GOAL_RADIUS`, in units of the mean cost over the disc (so goals compare);
-    None where that cell is occupied, and None altogether when the goal's own cell is."""
+    None where that cell is occupied, and None altogether when the goal's own cell is not among the
+    cells (occupied, or off a grid whose ``step`` does not divide the radius) or every cost is 0."""
     at_goal = np.flatnonzero(np.abs(off).max(1) < 1e-6)
-    if not at_goal.size:
+    if not at_goal.size or not cost.mean() > 0:
         return None
     rise = (cost - cost[at_goal[0]]) / cost.mean()
     out = {}
