@@ -174,7 +174,13 @@ def near_goal(adapter, env, job: dict, oracle, key: Any, z_goal, step: float) ->
     row = {"job_id": str(job["job_id"]), "condition": str(job.get("condition", job.get("group", ""))),
            "points": int(len(pts)), "spearman": M.spearman(cost, dist) if len(pts) > 2 else None}  # fmt: skip
     if not len(pts):
-        return {**row, "argmin_offset": None, "argmin_distance": None, "argmin_in_radius": None}
+        return {
+            **row,
+            "argmin_offset": None,
+            "argmin_distance": None,
+            "argmin_in_radius": None,
+            "axis_rise": None,
+        }
     off = pts[int(np.argmin(cost))] - goal
     d = float(np.linalg.norm(off))
     return {
@@ -218,7 +224,7 @@ def near_goal_summary(rows: list[dict]) -> dict:
         "argmin_distance_median": float(np.median(d)) if d.size else None,
         "argmin_in_radius": float(np.mean([r["argmin_in_radius"] for r in at])) if at else None,
         "argmin_offset_median": np.median(off, axis=0).round(4).tolist() if len(off) else None,
-        "axis_rise": _axis_rise_mean([r["axis_rise"] for r in at if r.get("axis_rise")]),
+        "axis_rise": _axis_rise_mean([r["axis_rise"] for r in at if r["axis_rise"] is not None]),
         "jobs": rows,
     }
 
