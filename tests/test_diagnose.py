@@ -424,6 +424,74 @@ def test_plan_probe(runs, tmp_path):
     assert res.exit_code == 2 and "--plan-preset 'fast'" in res.stderr and res.stderr.count("\n") == 1
 
 
+def test_goal_plans_end_on_the_goal():
+    """home, spread and last end on the goal in blocks of at most 0.4 m; home stops there, last
+    stands first, stay is zeros."""
+    import numpy as np
+
+    from eval.diagnose.homing import goal_plans
+
+    goal = np.array([0.3, -0.2])
+    for off in ([0.0, -0.5], [0.8, 0.0], [0.2, 0.3]):
+        state = goal + np.array(off)
+        home, spread, last, stay = goal_plans(state, goal, 4)
+        for p in (home, spread, last):
+            np.testing.assert_allclose(state + p.sum(0), goal, atol=1e-12)
+            assert np.linalg.norm(p, axis=1).max() <= 0.4 + 1e-12
+        assert not stay.any() and not home[-1].any() and not last[0].any()
+        np.testing.assert_allclose(spread, np.tile((goal - state) / 4, (4, 1)))
+
+
+def test_homing_probe(runs, tmp_path):
+    """--homing N: free states within a metre of the goal; there the chosen plan is the probe preset's
+    warm-started solve from the observation (the planner goinav eval runs), stay's predicted cost the
+    rollout of zeros, home's encoded cost the goal cell's own; the summary is over the rows; --homing
+    without --starts is one line, exit 2."""
+    import numpy as np
+
+    from eval.cem import get_preset, seed_generator, solve
+    from eval.diagnose.homing import PLANS, homing_states
+    from eval.diagnose.landscape import encoded_costs, encoded_latents
+    from eval.diagnose.plans import SOLVES
+    from eval.geodesic import GeodesicOracle
+
+    ds, paths = runs
+    got = _val_doc(ds, paths, tmp_path / "h", "--homing", 1, "--plan-preset", "tiny")["ranking"]["homing"]
+    tiny = get_preset("tiny")
+    assert got["goals"] == 1 and got["horizon"] == tiny.horizon and got["preset"] == "tiny"
+    rows = got["jobs"]
+    assert got["states"] == len(rows) == sum(a["states"] for a in got["directions"].values())
+    assert got["goal_ratio_predicted"] == np.median([r["goal_ratio_predicted"] for r in rows])
+    assert got["goal_first_encoded"] == np.mean([r["goal_first_encoded"] for r in rows])
+    assert got["chosen_reaches"] == np.mean([r["reaches"][0] for r in rows])
+    # driving home reaches the goal; the goal's own view costs the least of every end
+    assert all(r["reaches"][PLANS.index("home")] for r in rows)
+    assert all(r["encoded"][PLANS.index("home")] == min(r["encoded"]) for r in rows)
+    with _at_first_val_start(ds, paths["geomamba"]) as (adapter, job, env, obs, info):
+        states, axes, dists = homing_states(job, GeodesicOracle())
+        assert [r["direction"] for r in rows] == axes and [r["distance"] for r in rows] == dists
+        goal = np.array([[job["goal_x"], job["goal_z"]]])
+        assert 0 < len(states) <= 16 and np.all(np.linalg.norm(states - goal, axis=1) < 1)
+        np.testing.assert_allclose([r["state"] for r in rows], states, atol=1e-4)
+        z_goal = adapter.goal_item(("g", 0), job, obs, info)
+        z0 = encoded_latents(adapter, env, ("s", 0), states[:1])[0]
+        gen = [seed_generator(42, str(job["job_id"]), "homing", 0)]
+        res = None
+        for _ in range(SOLVES):  # warm-started from the last plan, unshifted
+            res = solve(adapter, tiny, [z0], None, gen, z_goal=z_goal[None],
+                        init_mean=None if res is None else res.plan)  # fmt: skip
+        zeros = torch.zeros(1, 1, tiny.horizon, 2)
+        want = adapter.cost(adapter.rollout(z0[None], zeros), z_goal[None]).double().numpy()[0, 0]
+        goal_cost = encoded_costs(adapter, env, ("s", 1), goal, z_goal)[0]
+    np.testing.assert_allclose(rows[0]["chosen_plan"], res.plan[0].double().numpy(), atol=1e-3)
+    assert abs(rows[0]["predicted"][PLANS.index("stay")] - want) <= 1e-4 * abs(want)
+    assert abs(rows[0]["encoded"][PLANS.index("home")] - goal_cost) <= 1e-4 * abs(goal_cost) + 1e-6
+    assert rows[0]["home_error"] >= 0 and (tmp_path / "h" / "homing.png").stat().st_size > 1000
+    res = CliRunner().invoke(app, ["diagnose", "--checkpoint", str(paths["geomamba"]), "--dataset", str(ds),
+                                   "--clips", "4", "--starts", "0", "--homing", "2"])  # fmt: skip
+    assert res.exit_code == 2 and "--homing probes" in res.stderr and res.stderr.count("\n") == 1
+
+
 def test_blocked_probe(runs, tmp_path):
     """--blocked N: at the first blocked start, the predicted cost of standing still is the model's
     rollout of zero actions from the observation there, its encoded cost that observation's own cost

@@ -73,10 +73,17 @@ def diagnose_command(
         help="Where driving straight at the goal stops at the first N blocked start states: the plans' "
         "predicted costs against their observed ends' (ranking.blocked); 0 skips.",
     ),
+    homing: int = typer.Option(
+        0,
+        "--homing",
+        min=0,
+        help="Within a metre of the first N goals: the planner's chosen plan against plans that end on "
+        "the goal, by predicted and encoded cost (ranking.homing); 0 skips.",
+    ),
     plan_preset: str = typer.Option(
         "cpu",
         "--plan-preset",
-        help="CEM preset of --plans (goinav eval --planner-preset's names); its horizon for --blocked.",
+        help="CEM preset of --plans and --homing (goinav eval --planner-preset's names); its horizon for --blocked.",
     ),
     as_json: bool = typer.Option(
         False, "--json", help="Print diagnostics.json on stdout instead of the table."
@@ -111,6 +118,7 @@ def diagnose_command(
         plans=plans,
         plan_preset=plan_preset,
         blocked=blocked,
+        homing=homing,
         cache_root=None if cache_root is None else str(cache_root),
         overrides=tuple(sets or ()),
     )

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from eval.diagnose import blocked as B
+from eval.diagnose import homing as G
 from eval.diagnose import landscape as L
 from eval.diagnose import metrics as M
 from eval.diagnose import plans as P
@@ -62,6 +63,7 @@ def ranking_study(
     plans: int = 0,
     plan_preset: str = "cpu",
     blocked: int = 0,
+    homing: int = 0,
 ) -> dict:
     """Table 24 for ``starts`` start states of ``jobs`` (module docstring): ``{target: metrics}``,
     a target the model cannot form holding ``reason``; plus ``starts`` and ``candidates``.
@@ -76,7 +78,8 @@ def ranking_study(
     the oracle's path of the first ``plans`` start states (:mod:`eval.diagnose.plans`). ``blocked`` > 0
     adds ``blocked``: the plans' predicted and encoded costs where driving straight at the goal stops,
     at the first ``blocked`` start states that have one (:mod:`eval.diagnose.blocked`, horizon of
-    ``plan_preset``)."""
+    ``plan_preset``). ``homing`` > 0 adds ``homing``: within a metre of the first ``homing`` goals, the
+    planner's chosen plan against the plans that end on the goal (:mod:`eval.diagnose.homing`)."""
     from eval.cem import seed_generator, solve
     from eval.wm_adapter import WorldModelPlanning
 
@@ -92,7 +95,7 @@ def ranking_study(
     dist, reached = [], []
     extras = _Extras(adapter, oracle, min(int(encoded), int(cfg.num_candidates)), landscape, landscape_step,
                      near_start, plans=int(plans), plan_preset=plan_preset, seed=seed,
-                     blocked=int(blocked), near_goal=near_goal)  # fmt: skip
+                     blocked=int(blocked), near_goal=near_goal, homing=int(homing))  # fmt: skip
     env = env_factory()
     hidden_reason = None
     try:
@@ -142,7 +145,7 @@ class _Extras:
 
     def __init__(self, adapter, oracle, n_enc: int, landscape: int, step: float, near_start: bool,
                  plans: int = 0, plan_preset: str = "cpu", seed: int = 42, blocked: int = 0,
-                 near_goal: bool = False) -> None:  # fmt: skip
+                 near_goal: bool = False, homing: int = 0) -> None:  # fmt: skip
         self.adapter, self.oracle, self.n_enc, self.landscape, self.step = (
             adapter,
             oracle,
@@ -155,11 +158,12 @@ class _Extras:
         self.plans, self.plan_preset, self.seed = plans, plan_preset, seed
         self.plan_cem = self.plan_adapter = None
         self.blocked, self.blocked_rows = blocked, []
-        if plans or blocked:  # the probes' preset (--blocked takes only its horizon)
+        self.homing, self.homing_rows, self.homing_goals = homing, [], 0
+        if plans or blocked or homing:  # the probes' preset (--blocked takes only its horizon)
             from eval.cem import get_preset
 
             self.plan_cem = get_preset(plan_preset)
-        if plans:  # the planner as goinav eval would run it (the config's planning.target)
+        if plans or homing:  # the planner as goinav eval would run it (the config's planning.target)
             from eval.wm_adapter import WorldModelPlanning
 
             self.plan_adapter = WorldModelPlanning(adapter.wm)
@@ -183,6 +187,10 @@ class _Extras:
         if len(self.blocked_rows) < self.blocked:
             row = B.blocked_probe(self.adapter, env, job, self.oracle, key, obs, info, self.plan_cem.horizon)
             self.blocked_rows += [row] if row is not None else []
+        if self.homing_goals < self.homing:
+            self.homing_goals += 1
+            self.homing_rows += G.homing_probe(self.plan_adapter, env, job, self.oracle, key, obs, info,
+                                               self.plan_cem, self.seed)  # fmt: skip
         if self.n_enc:
             self.enc_costs.append(L.encoded_costs(self.adapter, env, key, final[: self.n_enc], z_goal))
         if self.near_start and self.near_reason is None:
@@ -227,6 +235,12 @@ class _Extras:
                         self.reason or "no start state is blocked driving straight at the goal"
                     )
                 }
+            )
+        if self.homing:
+            out["homing"] = (
+                G.homing_summary(self.homing_rows, self.plan_cem.horizon, self.plan_preset)
+                if self.homing_rows
+                else {"states": M.Missing(self.reason or "no goal has a free state within a metre")}
             )
         if self.landscape:
             out["landscape"] = (

@@ -175,6 +175,12 @@ def plots(doc: dict, out: Path) -> list[Path]:
 
         if plot_plans(plans, doc["model"]["name"], out / "plans.png"):
             files.append(out / "plans.png")
+    homing = doc["ranking"].get("homing") if isinstance(doc.get("ranking"), dict) else None
+    if isinstance(homing, dict) and isinstance(homing.get("jobs"), list):
+        from eval.diagnose.homing import plot as plot_homing
+
+        if plot_homing(homing, doc["model"]["name"], out / "homing.png"):
+            files.append(out / "homing.png")
     return files
 
 

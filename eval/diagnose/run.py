@@ -64,6 +64,10 @@ class DiagnoseConfig:
     """Start states (the ranking study's first that are blocked driving straight at the goal, so the
     aligned jobs) where the plans' predicted costs are set against the costs of the observations they
     really reach (``ranking.blocked``); 0 skips it (about 20 renders and encodes per state)."""
+    homing: int = 0
+    """Start states (the ranking study's first) around whose goal the probe preset's chosen plan is set
+    against the plans that end on the goal (``ranking.homing``); 0 skips it (up to 16 states per goal,
+    each one CEM solve and 6 renders and encodes)."""
     plan_preset: str = "cpu"
     """CEM preset of that probe (``goinav eval --planner-preset``'s names; default: eval's default)."""
     planner_preset: str = "paper"
@@ -240,9 +244,10 @@ def _check_options(cfg: DiagnoseConfig) -> None:
     if cfg.plans < 0 or cfg.plan_preset not in PRESETS:
         raise DiagnoseError(f"--plans {cfg.plans} --plan-preset {cfg.plan_preset!r}: --plans must be >= 0 "
                             f"and the preset one of {', '.join(PRESETS)}")  # fmt: skip
-    if cfg.blocked < 0:
-        raise DiagnoseError(f"--blocked {cfg.blocked}: must be >= 0")
-    for name, n in (("--plans", cfg.plans), ("--blocked", cfg.blocked)):
+    for name, n in (("--blocked", cfg.blocked), ("--homing", cfg.homing)):
+        if n < 0:
+            raise DiagnoseError(f"{name} {n}: must be >= 0")
+    for name, n in (("--plans", cfg.plans), ("--blocked", cfg.blocked), ("--homing", cfg.homing)):
         if n and not cfg.starts:
             raise DiagnoseError(f"{name} probes the ranking study's start states: give --starts >= 1")
 
@@ -365,5 +370,5 @@ def _ranking(wm, dataset: Path, cfg: DiagnoseConfig, env_factory, log) -> dict:
     study = ranking_study(wm, jobs, env_factory, cem, cfg.starts, encoded=cfg.encoded_finals,
                           landscape=cfg.landscape, landscape_step=cfg.landscape_step,
                           near_start=cfg.near_start_geometry, near_goal=cfg.near_goal, plans=cfg.plans,
-                          plan_preset=cfg.plan_preset, blocked=cfg.blocked)  # fmt: skip
+                          plan_preset=cfg.plan_preset, blocked=cfg.blocked, homing=cfg.homing)  # fmt: skip
     return {**study, "jobs": cfg.ranking_jobs}
