@@ -450,7 +450,7 @@ def test_homing_probe(runs, tmp_path):
     import numpy as np
 
     from eval.cem import get_preset, seed_generator, solve
-    from eval.diagnose.homing import PLANS, homing_states
+    from eval.diagnose.homing import DIRECTIONS, PLANS, homing_states
     from eval.diagnose.landscape import encoded_costs, encoded_latents
     from eval.diagnose.plans import SOLVES
     from eval.geodesic import GeodesicOracle
@@ -464,6 +464,10 @@ def test_homing_probe(runs, tmp_path):
     assert got["goal_ratio_predicted"] == np.median([r["goal_ratio_predicted"] for r in rows])
     assert got["goal_first_encoded"] == np.mean([r["goal_first_encoded"] for r in rows])
     assert got["chosen_reaches"] == np.mean([r["reaches"][0] for r in rows])
+    # heading concentration: the directions to the goal are the states' own offsets, reversed
+    away = np.mean([np.array(DIRECTIONS[r["direction"]]) for r in rows], 0)
+    assert abs(got["goal_concentration"] - np.linalg.norm(away)) < 1e-3
+    assert 0 < got["chosen_concentration"] <= 1 and -1 <= got["chosen_cosine"] <= 1
     # driving home reaches the goal; the goal's own view costs the least of every end
     assert all(r["reaches"][PLANS.index("home")] for r in rows)
     assert all(r["encoded"][PLANS.index("home")] == min(r["encoded"]) for r in rows)

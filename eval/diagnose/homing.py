@@ -29,7 +29,7 @@ import torch
 
 from eval.diagnose import landscape as L
 from eval.diagnose.planar import execute_planar
-from eval.diagnose.plans import SOLVES, STEP, job_scene
+from eval.diagnose.plans import SOLVES, STEP, _concentration, job_scene
 from eval.geodesic import WALL_LIMIT, containing_cells
 
 DIRECTIONS = {
@@ -142,9 +142,13 @@ def _sq(a: torch.Tensor, b: torch.Tensor) -> float:
 
 
 def homing_summary(rows: list[dict], horizon: int, preset: str) -> dict:
-    """``ranking.homing``: over the states, overall and per direction (``directions``), the median goal ratios and
-    ``home_error``, the shares where a goal-ending plan is the cheaper and where ``chosen`` enters
-    the radius, and ``chosen``'s median end."""
+    """``ranking.homing``: over the states, overall and per direction (``directions``), the median goal
+    ratios and ``home_error``, the shares where a goal-ending plan is the cheaper and where ``chosen``
+    enters the radius, ``chosen``'s median end, the median cosine of its whole displacement to the
+    direction of the goal (``chosen_cosine``), and the heading concentration (the length of the mean
+    unit vector) of those displacements and of the directions to the goal: a planner that drives one
+    heading wherever the goal lies has ``chosen_concentration`` near 1 over a ``goal_concentration``
+    near 0."""
 
     def summary(sel: list[dict]) -> dict:
         out: dict = {"states": len(sel)}
@@ -155,6 +159,13 @@ def homing_summary(rows: list[dict], horizon: int, preset: str) -> dict:
         out["chosen_reaches"] = float(np.mean([r["reaches"][0] for r in sel]))
         out["chosen_end_distance"] = float(np.median([r["chosen_end_distance"] for r in sel]))
         out["chosen_offset_median"] = np.median([r["chosen_offset"] for r in sel], axis=0).round(4).tolist()
+        moved = np.array([np.sum(r["chosen_plan"], 0) for r in sel]).reshape(-1, 2)
+        to_goal = np.array([np.subtract(r["goal"], r["state"]) for r in sel]).reshape(-1, 2)
+        norm = np.linalg.norm(moved, axis=1) * np.linalg.norm(to_goal, axis=1)
+        cos = (moved * to_goal).sum(1)[norm > 1e-9] / norm[norm > 1e-9]
+        out["chosen_cosine"] = float(np.median(cos)) if cos.size else None
+        out["chosen_concentration"] = _concentration(moved)
+        out["goal_concentration"] = _concentration(to_goal)
         return out
 
     seen = [a for a in DIRECTIONS if any(r["direction"] == a for r in rows)]
