@@ -281,6 +281,12 @@ class TrainConfig:
     """AdamW weight decay of stages 1 and 2."""
     variational_fraction: float = 0.1
     """Share of inconsistent clips in the stage-2 cycle (90/10)."""
+    reverse_fraction: float = 0.0
+    """Share of the free-motion training clips (every block moved as commanded, to 1 cm) played
+    backwards: the frames in reverse order, each action the negated displacement
+    (``geomamba.data.reverse_clip``). A.1.5's behaviour policies never drive away from the goal (-z)
+    nor past it, so the predictor otherwise never sees the moves that home from beside or beyond it
+    (docs/evaluation.md, "The last metre, state by state"). 0 = the clips as stored, the paper's."""
     ladder: tuple[tuple[int, float], ...] = ((5, 0.0), (5, 0.1), (5, 0.2), (5, 0.3))
     """(epochs, variational share) of each phase of the from-scratch ladder curriculum (A.10)."""
     teacher: bool = True
@@ -411,6 +417,8 @@ class GeoMambaConfig:
                              "reads the hidden state out of the final latent)")  # fmt: skip
         if self.predictor.window < 1 or self.train.clip_frames < 2:
             raise ValueError("predictor.window must be >= 1 and train.clip_frames >= 2")
+        if not 0.0 <= self.train.reverse_fraction <= 1.0:
+            raise ValueError(f"train.reverse_fraction={self.train.reverse_fraction} must be in [0, 1]")
         if self.predictor.rollout_weight < 0:
             raise ValueError("predictor.rollout_weight must be >= 0")
         f = self.floor

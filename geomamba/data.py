@@ -37,7 +37,32 @@ from goinav_sim.constants import PRIOR_QUERY_POINTS
 SALT_POINTS = 0x50545331  # "PTS1"
 SALT_MIXED = 0x4D495831  # "MIX1"
 SALT_STAGE0 = 0x53543031  # "ST01"
+SALT_REVERSE = 0x52455631  # "REV1"
+FREE_MOTION = 0.01
+"""Metres: a clip whose every block's displacement is its action to this is free motion, which
+played backwards is the same physics (``reverse_clip``)."""
 PREFETCH = 2  # batches assembled ahead of the training step
+
+
+def is_free_motion(item: dict) -> bool:
+    """Whether every block of a clip moved the agent by its action, to :data:`FREE_MOTION` (no
+    contact, no clipping): then the reversed clip is what the scene would show."""
+    moved = np.diff(np.asarray(item["positions"], np.float64), axis=0)
+    return bool(np.abs(moved - np.asarray(item["actions"], np.float64)).max() <= FREE_MOTION)
+
+
+def reverse_clip(item: dict) -> dict:
+    """A ``ClipDataset`` item played backwards: its per-frame fields (pixels or features, local
+    queries, positions, frame indices) in reverse order, its actions the displacements between
+    the reversed positions (a free-motion clip's negated actions, reversed). Geometry read later
+    by frame index follows the reversed ``frames``. Only for free-motion clips (:func:`is_free_motion`):
+    a contact does not play backwards."""
+    out = dict(item)
+    for k in ("rgb", "features", "prior", "positions", "frames"):
+        if k in item:
+            out[k] = np.ascontiguousarray(np.asarray(item[k])[::-1])
+    out["actions"] = np.diff(out["positions"], axis=0).astype(np.float32)
+    return out
 
 
 def _boxes_key(map_boxes) -> str:
@@ -331,6 +356,15 @@ class TrainData:
         epoch, idx = job
         ds = self.datasets[split]
         items = [ds[int(i)] for i in idx]
+        share = self.cfg.train.reverse_fraction
+        if split == "train" and share > 0:
+            draw = [
+                np.random.default_rng([self.seed, SALT_REVERSE, int(epoch), int(i)]).random() for i in idx
+            ]
+            items = [
+                reverse_clip(it) if u < share and is_free_motion(it) else it
+                for it, u in zip(items, draw, strict=True)
+            ]
         batch: dict[str, torch.Tensor] = {}
         if ds.features is not None:
             batch["tokens"] = torch.from_numpy(np.stack([it["features"] for it in items]))
