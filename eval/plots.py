@@ -63,6 +63,24 @@ def _bounds(job: dict, paths: Sequence[np.ndarray]) -> tuple[float, float, float
     return x0, x1, z0, z1
 
 
+def panel_grid(n: int, width: float, height: float, cols: int = 3):
+    """A figure of ``n`` panels in rows of at most ``cols`` (each ``width`` x ``height`` inches) and
+    its ``n`` axes; the grid's spare cells are switched off."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = min(cols, n)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(width * cols, height * rows), squeeze=False, constrained_layout=True
+    )
+    for ax in axes.flat[n:]:
+        ax.axis("off")
+    return fig, list(axes.flat[:n])
+
+
 def draw_boxes(ax, job: dict) -> None:
     """The physical boxes (with the dynamic obstacle's sweep), the map's boxes and the room."""
     from matplotlib.patches import Rectangle

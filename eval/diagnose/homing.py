@@ -183,17 +183,13 @@ def plot(homing: dict, title: str, path, n: int = 6) -> bool:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from eval.plots import panel_grid
+
     goals = list(dict.fromkeys(r["job_id"] for r in homing["jobs"]))[:n]
     if not goals:
         return False
-    cols = min(3, len(goals))
-    rows = (len(goals) + cols - 1) // cols
-    fig, axes = plt.subplots(
-        rows, cols, figsize=(3.0 * cols, 3.2 * rows), squeeze=False, constrained_layout=True
-    )
-    for ax in axes.flat[len(goals) :]:
-        ax.axis("off")
-    for ax, gid in zip(axes.flat, goals, strict=False):
+    fig, axes = panel_grid(len(goals), 3.0, 3.2)
+    for ax, gid in zip(axes, goals, strict=True):
         sel = [r for r in homing["jobs"] if r["job_id"] == gid]
         ax.add_patch(plt.Circle((0, 0), 0.35, fill=False, ls="--", color="0.5"))
         for r in sel:

@@ -223,19 +223,13 @@ def plot(plans: dict, title: str, path, n: int = 6) -> bool:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from eval.plots import draw_boxes
+    from eval.plots import draw_boxes, panel_grid
 
     jobs = [j for j in plans["jobs"] if j["states"]][:n]
     if not jobs:
         return False
-    cols = min(3, len(jobs))
-    rows = (len(jobs) + cols - 1) // cols
-    fig, axes = plt.subplots(
-        rows, cols, figsize=(3.2 * cols, 3.4 * rows), squeeze=False, constrained_layout=True
-    )
-    for ax in axes.flat[len(jobs) :]:
-        ax.axis("off")
-    for ax, job in zip(axes.flat, jobs, strict=False):
+    fig, axes = panel_grid(len(jobs), 3.2, 3.4)
+    for ax, job in zip(axes, jobs, strict=True):
         s, o, p = (np.asarray(job[k], dtype=float) for k in ("states", "oracle", "plan"))
         draw_boxes(ax, job)
         for v, colour, width in ((o, "0.6", 0.012), (p, "tab:red", 0.008)):
