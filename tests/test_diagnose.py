@@ -450,7 +450,7 @@ def test_homing_probe(runs, tmp_path):
     import numpy as np
 
     from eval.cem import get_preset, seed_generator, solve
-    from eval.diagnose.homing import DIRECTIONS, PLANS, homing_states
+    from eval.diagnose.homing import DIRECTIONS, GOAL_PLANS, PLANS, homing_states
     from eval.diagnose.landscape import encoded_costs, encoded_latents
     from eval.diagnose.plans import SOLVES
     from eval.geodesic import GeodesicOracle
@@ -468,9 +468,10 @@ def test_homing_probe(runs, tmp_path):
     away = np.mean([np.array(DIRECTIONS[r["direction"]]) for r in rows], 0)
     assert abs(got["goal_concentration"] - np.linalg.norm(away)) < 1e-3
     assert 0 < got["chosen_concentration"] <= 1 and -1 <= got["chosen_cosine"] <= 1
-    # driving home reaches the goal; the goal's own view costs the least of every end
-    assert all(r["reaches"][PLANS.index("home")] for r in rows)
-    assert all(r["encoded"][PLANS.index("home")] == min(r["encoded"]) for r in rows)
+    # the goal-ending plans reach the goal and end on it: one view, one encoded cost
+    goal_plans = [PLANS.index(g) for g in GOAL_PLANS]
+    assert all(r["reaches"][k] for r in rows for k in goal_plans)
+    assert all(len({r["encoded"][k] for k in goal_plans}) == 1 for r in rows)
     with _at_first_val_start(ds, paths["geomamba"]) as (adapter, job, env, obs, info):
         states, axes, dists = homing_states(job, GeodesicOracle())
         assert [r["direction"] for r in rows] == axes and [r["distance"] for r in rows] == dists

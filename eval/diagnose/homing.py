@@ -4,10 +4,10 @@ model's cost prefer the plans that end on the goal over the plan its own CEM cho
 The states: around the job's goal, :data:`DISTANCES` along each of :data:`DIRECTIONS` (the goal's
 axes in the camera's terms, :data:`eval.diagnose.landscape.AXES`, and the diagonals between them),
 kept where the cell is free and the straight line to the goal is (so every goal-ending plan does
-end on it). There the observation is encoded from a
-fresh state (docs/evaluation.md, "In the loop, block by block": the loop's SSM history changes none
-of the ratios below) and the probe's CEM preset is solved :data:`eval.diagnose.plans.SOLVES` times,
-warm-started as ``ranking.plans`` does: its last plan is ``chosen``. Beside it :data:`PLANS` of the
+end on it). There the observation is encoded from a fresh state (docs/evaluation.md, "In the loop,
+block by block": the loop's SSM history changes none of the ratios below) and the probe's CEM
+preset is solved :data:`eval.diagnose.plans.SOLVES` times, warm-started as ``ranking.plans`` does:
+its last plan is ``chosen``. Beside it :data:`PLANS` of the
 same horizon H: ``home`` (straight at the goal, stopping on it), ``spread`` (the offset in H equal
 blocks), ``last`` (standing, then straight at the goal in the last blocks) and ``stay`` (zeros).
 Per plan: the model's cost of its predicted final latent, the cost of the observation at the end
@@ -38,8 +38,8 @@ DIRECTIONS = {
        for a in ("behind", "ahead") for b in ("left", "right")},
 }  # fmt: skip
 """Unit offsets from the goal: ``behind`` (-z, the side every start lies on), ``ahead``, ``left``,
-``right`` and the four diagonals (``behind-left`` ...), where the closed loop's failing rollouts
-linger (docs/evaluation.md, "In the loop, block by block")."""
+``right`` and the four diagonals (``behind-left`` ...). The closed loop's failing rollouts linger
+behind the goal, within 45 degrees of its axis (docs/evaluation.md, "In the loop, block by block")."""
 DISTANCES = (0.5, 0.8)
 """Metres from the goal of the probe's states: inside the near-miss metre, outside the 0.35 m radius."""
 GOAL_PLANS = ("home", "spread", "last")
