@@ -89,10 +89,8 @@ def blocked_probe(adapter, env, job: dict, oracle, key, obs0: dict, info0: dict,
     c_enc = adapter.cost(enc[None], z_goal[None]).double().cpu().numpy()[0]
     dist = oracle.distances(np.full(len(ends), fid), ends)
 
-    def sq(a, b) -> float:
-        return float((a.double() - b.double()).pow(2).sum())
-
     stay = FAMILIES.index("stay")
+    sq = squared_distance
     effect = np.mean([sq(p, pred[stay]) for p in pred]) / max(np.mean([sq(e, enc[stay]) for e in enc]), 1e-12)
     return {
         "job_id": str(job["job_id"]), "group": str(job.get("group", "")), "state": state.round(4).tolist(),
@@ -106,6 +104,11 @@ def blocked_probe(adapter, env, job: dict, oracle, key, obs0: dict, info0: dict,
         **{f"around_first_{k}": int(np.argmin(c)) == FAMILIES.index("around")
            for k, c in (("predicted", c_pred), ("encoded", c_enc), ("distance", dist))},
     }  # fmt: skip
+
+
+def squared_distance(a: torch.Tensor, b: torch.Tensor) -> float:
+    """The squared Euclidean distance of two latents of one shape, in float64."""
+    return float((a.double() - b.double()).pow(2).sum())
 
 
 def _rho(cost: np.ndarray, dist: np.ndarray) -> float | M.Missing:

@@ -7,9 +7,9 @@ kept where the cell is free and the straight line to the goal is (so every goal-
 end on it). There the observation is encoded from a fresh state (docs/evaluation.md, "In the loop,
 block by block": the loop's SSM history changes none of the ratios below) and the probe's CEM
 preset is solved :data:`eval.diagnose.plans.SOLVES` times, warm-started as ``ranking.plans`` does:
-its last plan is ``chosen``. Beside it :data:`PLANS` of the
-same horizon H: ``home`` (straight at the goal, stopping on it), ``spread`` (the offset in H equal
-blocks), ``last`` (standing, then straight at the goal in the last blocks) and ``stay`` (zeros).
+its last plan is ``chosen``. Beside it :data:`PLANS` of the same horizon H: ``home`` (straight at
+the goal, stopping on it), ``spread`` (the offset in H equal blocks), ``last`` (standing, then
+straight at the goal in the last blocks) and ``stay`` (zeros).
 Per plan: the model's cost of its predicted final latent, the cost of the observation at the end
 it really reaches on the scorer's grid (encoded as :func:`~eval.diagnose.landscape.encoded_costs`:
 a perfect predictor) and whether it enters the success radius on the way. Per state:
@@ -28,8 +28,9 @@ import numpy as np
 import torch
 
 from eval.diagnose import landscape as L
+from eval.diagnose.blocked import squared_distance
 from eval.diagnose.planar import execute_planar
-from eval.diagnose.plans import SOLVES, STEP, _concentration, job_scene
+from eval.diagnose.plans import SOLVES, STEP, _concentration, _cosines, job_scene
 from eval.geodesic import WALL_LIMIT, containing_cells
 
 DIRECTIONS = {
@@ -129,16 +130,13 @@ def homing_probe(
                "reaches": reach[i].tolist(), "chosen_plan": plans[i, 0].round(4).tolist(),
                "chosen_offset": (ends[i, 0] - goal).round(4).tolist(),
                "chosen_end_distance": float(np.linalg.norm(ends[i, 0] - goal)),
-               "home_error": _sq(pred[i, home], enc[i, home]) / max(_sq(enc[i, stay], enc[i, home]), 1e-12)}  # fmt: skip
+               "home_error": squared_distance(pred[i, home], enc[i, home])
+                             / max(squared_distance(enc[i, stay], enc[i, home]), 1e-12)}  # fmt: skip
         for k, c in (("predicted", c_pred[i]), ("encoded", c_enc[i])):
             row[f"goal_ratio_{k}"] = float(c[gp].min() / max(c[0], 1e-12))
             row[f"goal_first_{k}"] = bool(c[gp].min() < c[0])
         rows.append(row)
     return rows
-
-
-def _sq(a: torch.Tensor, b: torch.Tensor) -> float:
-    return float((a.double() - b.double()).pow(2).sum())
 
 
 def homing_summary(rows: list[dict], horizon: int, preset: str) -> dict:
@@ -161,8 +159,7 @@ def homing_summary(rows: list[dict], horizon: int, preset: str) -> dict:
         out["chosen_offset_median"] = np.median([r["chosen_offset"] for r in sel], axis=0).round(4).tolist()
         moved = np.array([np.sum(r["chosen_plan"], 0) for r in sel]).reshape(-1, 2)
         to_goal = np.array([np.subtract(r["goal"], r["state"]) for r in sel]).reshape(-1, 2)
-        norm = np.linalg.norm(moved, axis=1) * np.linalg.norm(to_goal, axis=1)
-        cos = (moved * to_goal).sum(1)[norm > 1e-9] / norm[norm > 1e-9]
+        cos = _cosines(moved, to_goal)
         out["chosen_cosine"] = float(np.median(cos)) if cos.size else None
         out["chosen_concentration"] = _concentration(moved)
         out["goal_concentration"] = _concentration(to_goal)
