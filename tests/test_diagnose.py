@@ -229,6 +229,24 @@ def test_planning_overrides_are_applied_and_recorded(runs, tmp_path):
         assert err.startswith("goinav diagnose: ") and says in err and err.count("\n") == 1
 
 
+def test_ranking_preset_ranks_that_planner(runs, tmp_path):
+    """--ranking-preset ranks the first iteration of the named preset (the planner a run really uses)
+    and records it: cpu-h4's 64 candidates, 8 elites, H = 4 against the paper's 256, 25, 8; an
+    unknown name is one line, exit 2, before anything loads."""
+    ds, paths = runs
+    paper = _val_doc(ds, paths, tmp_path / "paper")
+    h4 = _val_doc(ds, paths, tmp_path / "h4", "--ranking-preset", "cpu-h4")
+    for doc, (preset, n, elites, horizon) in ((paper, ("paper", 256, 25, 8)), (h4, ("cpu-h4", 64, 8, 4))):
+        r = doc["ranking"]
+        assert (r["preset"], r["candidates"], r["elites"], r["horizon"]) == (preset, n, elites, horizon)
+        assert isinstance(r["fused"]["spearman"], float)
+    assert h4["ranking"]["fused"] != paper["ranking"]["fused"]
+    res = CliRunner().invoke(app, ["diagnose", "--checkpoint", str(paths["geomamba"]), "--dataset", str(ds),
+                                   "--clips", "4", "--ranking-preset", "fast"])  # fmt: skip
+    assert res.exit_code == 2 and res.stderr.count("\n") == 1
+    assert "--ranking-preset 'fast': choose one of paper, cpu, cpu-h4, tiny" in res.stderr
+
+
 @contextlib.contextmanager
 def _at_first_val_start(ds, checkpoint):
     """(adapter, job, env, obs, info) of a checkpoint at the first validation job's start, seed 42;

@@ -80,6 +80,12 @@ def diagnose_command(
         help="Within a metre of the first N goals: the planner's chosen plan against plans that end on "
         "the goal, by predicted and encoded cost (ranking.homing); 0 skips.",
     ),
+    ranking_preset: str = typer.Option(
+        "paper",
+        "--ranking-preset",
+        help="CEM preset whose first iteration is ranked (paper: A.7's 256 candidates, H = 8; cpu-h4 ranks "
+        "the planner the cpu rows use).",
+    ),
     plan_preset: str = typer.Option(
         "cpu",
         "--plan-preset",
@@ -117,6 +123,7 @@ def diagnose_command(
         near_goal=near_goal,
         plans=plans,
         plan_preset=plan_preset,
+        planner_preset=ranking_preset,
         blocked=blocked,
         homing=homing,
         cache_root=None if cache_root is None else str(cache_root),

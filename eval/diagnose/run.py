@@ -71,7 +71,8 @@ class DiagnoseConfig:
     plan_preset: str = "cpu"
     """CEM preset of that probe (``goinav eval --planner-preset``'s names; default: eval's default)."""
     planner_preset: str = "paper"
-    """CEM preset whose first iteration is ranked (A.7 scores A.2.6's 256 candidates, 25 elites)."""
+    """CEM preset whose first iteration is ranked (A.7 scores A.2.6's 256 candidates, 25 elites, H = 8);
+    another preset ranks the candidates of the planner a run really uses (``cpu-h4``: 64, 8, H = 4)."""
     batch_size: int = 64
     """Clips encoded together (also the minibatch the geometry is permuted within, Table 13)."""
     seed: int = 0
@@ -244,6 +245,8 @@ def _check_options(cfg: DiagnoseConfig) -> None:
     if cfg.plans < 0 or cfg.plan_preset not in PRESETS:
         raise DiagnoseError(f"--plans {cfg.plans} --plan-preset {cfg.plan_preset!r}: --plans must be >= 0 "
                             f"and the preset one of {', '.join(PRESETS)}")  # fmt: skip
+    if cfg.planner_preset not in PRESETS:
+        raise DiagnoseError(f"--ranking-preset {cfg.planner_preset!r}: choose one of {', '.join(PRESETS)}")
     for name, n in (("--blocked", cfg.blocked), ("--homing", cfg.homing)):
         if n < 0:
             raise DiagnoseError(f"{name} {n}: must be >= 0")
@@ -360,10 +363,7 @@ def _ranking(wm, dataset: Path, cfg: DiagnoseConfig, env_factory, log) -> dict:
         from eval.runner import scene_env_factory
 
         env_factory = scene_env_factory(run_scene_version(None, dataset, suite))
-    try:
-        cem = get_preset(cfg.planner_preset)
-    except (KeyError, ValueError) as exc:
-        raise DiagnoseError(f"planner preset: {exc}") from None
+    cem = get_preset(cfg.planner_preset)  # a known name: _check_options
     log(
         f"ranking the first CEM iteration at {min(cfg.starts, len(jobs))} start states ({cfg.ranking_jobs} jobs)"
     )
@@ -371,4 +371,4 @@ def _ranking(wm, dataset: Path, cfg: DiagnoseConfig, env_factory, log) -> dict:
                           landscape=cfg.landscape, landscape_step=cfg.landscape_step,
                           near_start=cfg.near_start_geometry, near_goal=cfg.near_goal, plans=cfg.plans,
                           plan_preset=cfg.plan_preset, blocked=cfg.blocked, homing=cfg.homing)  # fmt: skip
-    return {**study, "jobs": cfg.ranking_jobs}
+    return {**study, "jobs": cfg.ranking_jobs, "preset": cfg.planner_preset, "horizon": int(cem.horizon)}
