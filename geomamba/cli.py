@@ -136,6 +136,13 @@ def train_command(
     resume: bool = typer.Option(
         False, "--resume", help="Continue the run in --out exactly where it stopped."
     ),
+    from_run: Path | None = typer.Option(
+        None,
+        "--from",
+        help="With --stage 2: a new run in --out that starts from this run's stage 1 (its checkpoints "
+        "are copied); only the stage-2 keys (train.stage2_*, variational_fraction, teacher, lambda_*) "
+        "may differ.",
+    ),
     overrides: list[str] = typer.Option(
         [],
         "--set",
@@ -204,6 +211,8 @@ def train_command(
         dataset, preset_name, overrides, ablation, bf16, stage, device_name, stop_after_steps, epoch_clips
     )
     phases = cfg.stages()
+    if from_run is not None:
+        _seed_from(from_run, out, cfg, stage)
     resume = _check_out_dir(out, cfg, phases, stage, resume)
 
     import torch
@@ -233,6 +242,7 @@ def train_command(
         "stage": stage,
         "world_size": world,
         "epoch_clips": epoch_clips,
+        **({"stage1_from": str(from_run)} if from_run is not None else {}),
     }
     # --- what runs: --stage 1 stops after the first curriculum phase, --stage 0 after the autoencoder
     if stage == "1":
@@ -306,6 +316,21 @@ def _config(dataset: Path, preset_name: str, overrides: list[str], ablation: str
     if not (dataset / "dataset.json").is_file():
         fail(f"{dataset}: not a dataset root (no dataset.json)")
     return cfg
+
+
+def _seed_from(source: Path, out: Path, cfg, stage: str) -> None:
+    """--from: ``out`` becomes a new run holding ``source``'s stage 1 (geomamba.train.seed_stage2_run)."""
+    from geomamba.train import seed_stage2_run
+
+    if stage != "2":
+        fail(f"--from starts a new stage 2 from another run's stage 1: pass --stage 2 (not --stage {stage})")
+    try:
+        copied = seed_stage2_run(source, out, cfg)
+    except ValueError as e:
+        fail(str(e))
+    except OSError as e:
+        failed(e)
+    typer.echo(f"{out}: stage 1 of {source} ({len(copied)} files copied)")
 
 
 def _check_out_dir(out: Path, cfg, phases: list[dict], stage: str, resume: bool) -> bool:

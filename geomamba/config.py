@@ -252,6 +252,18 @@ class OdometryConfig:
 class TrainConfig:
     """Two-stage curriculum (5.1, A.2.4, A.2.5) and its ablations (A.10)."""
 
+    STAGE2_FIELDS: typing.ClassVar[tuple[str, ...]] = (
+        "stage2_epochs",
+        "stage2_lr",
+        "variational_fraction",
+        "teacher",
+        "lambda_e",
+        "lambda_p",
+        "lambda_h",
+    )
+    """The fields only stage 2 reads: a run may start a new stage 2 from another run's stage 1
+    (``goinav train --stage 2 --from RUN``) when every other field of the two configs agrees."""
+
     @staticmethod
     def migrate(data: dict) -> dict:
         """A train section of an older config.json in today's fields: the boolean ``bf16`` became

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -26,7 +27,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from geomamba import precision
-from geomamba.config import GeoMambaConfig, strip_retired
+from geomamba.config import GeoMambaConfig, TrainConfig, strip_retired, with_defaults
 from geomamba.pointenc import LATENT_USE_FLOOR, PointAutoencoder, latent_probe
 from geomamba.world_model import build_model
 from goinav_sim.files import atomic_path, remove_stale_temporaries, write_atomic, write_error
@@ -394,6 +395,69 @@ def _start_run_dir(cfg: GeoMambaConfig, out: Path, resume: bool, run_info: dict 
     if dist.main:
         body = json.dumps({"config": json.loads(cfg.to_json()), "run_info": run_info}, indent=2) + "\n"
         write_atomic(config_path, body.encode())
+
+
+def seed_stage2_run(source: str | Path, out: str | Path, cfg: GeoMambaConfig) -> list[str]:
+    """A new run folder ``out`` holding ``source``'s stage 1 (its stage-0 files, metrics and
+    checkpoints of the first phase), so that ``train(cfg, out, resume=True)`` runs only a new stage 2
+    on it (docs/training.md, "A new stage 2 from another run's stage 1"). ``cfg`` may differ from the
+    source's config only in ``TrainConfig.STAGE2_FIELDS``; anything else raises ValueError naming the
+    keys, as do a missing stage 1 and an ``out`` that exists. Built in a temporary folder renamed at the
+    end, so a failure leaves no ``out``. Returns the files copied."""
+    import shutil
+
+    source, out = Path(source), Path(out)
+    phases = cfg.stages()
+    if len(phases) < 2:
+        raise ValueError(f"curriculum {cfg.train.curriculum} has one phase: there is no stage 2")
+    try:
+        saved = with_defaults(json.loads((source / "config.json").read_text())["config"])
+        saved = json.loads(json.dumps(saved))  # tuples as to_json writes them (lists)
+    except (OSError, ValueError, KeyError, TypeError):
+        raise ValueError(f"{source}: not a goinav training run (no readable config.json)") from None
+    mine = json.loads(cfg.to_json())
+    stage2 = {f"train.{k}" for k in TrainConfig.STAGE2_FIELDS}
+    differ = sorted(k for k in _flat_keys(saved) | _flat_keys(mine)
+                    if k not in stage2 and _at(saved, k) != _at(mine, k))  # fmt: skip
+    if differ:
+        raise ValueError(f"{source} was trained with other values of {', '.join(differ[:4])}: only "
+                         f"{', '.join(sorted(stage2))} may differ from its stage 1")  # fmt: skip
+    first = phases[0]["name"]
+    ckpts = sorted((source / "checkpoints").glob(f"{first}_*.safetensors"))
+    if not any(p.name == f"{first}_best.safetensors" for p in ckpts) or not any(
+        p.name == f"{first}_last.safetensors" for p in ckpts
+    ):
+        raise ValueError(f"{source} has no finished stage 1 ({first}_best and {first}_last checkpoints)")
+    if out.exists():
+        raise ValueError(f"{out} already exists: a new stage 2 needs a new --out")
+    files = [p for p in (source / "geometry_encoder.safetensors", source / DECODER_FILE,
+                         source / "metrics.jsonl") if p.is_file()] + ckpts  # fmt: skip
+    tmp = out.parent / f".{out.name}.from-{os.getpid()}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        (tmp / "checkpoints").mkdir(parents=True)
+        for p in files:
+            shutil.copyfile(p, tmp / p.relative_to(source))
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return [str(p.relative_to(source)) for p in files]
+
+
+def _flat_keys(d: dict, prefix: str = "") -> set[str]:
+    out: set[str] = set()
+    for k, v in d.items():
+        out |= _flat_keys(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}"}
+    return out
+
+
+def _at(d: dict, dotted: str):
+    for part in dotted.split("."):
+        if not isinstance(d, dict) or part not in d:
+            return None
+        d = d[part]
+    return d
 
 
 def _load_frozen_geometry(model, cfg: GeoMambaConfig, point_batches, out: Path, dev, log, dist) -> str:

@@ -139,6 +139,40 @@ def test_stages_run_separately(tiny_dataset, tiny_feature_cache, tmp_path):  # n
     assert pos["phase"] == 2
 
 
+def test_a_new_stage_2_from_another_runs_stage_1(tiny_dataset, tiny_feature_cache, tmp_path):  # noqa: F811
+    """--stage 2 --from RUN: a new run over RUN's stage 1. With RUN's own config its stage 2 is RUN's
+    to the bit (the copied aligned_last carries the RNG state); a longer stage 2 differs; a stage-1
+    key that differs, a missing --stage 2 and an existing --out are one line, exit 2, no folder."""
+    sets = ("train.stage1_epochs=2", "train.stage2_epochs=1")
+    src = tmp_path / "src"
+    assert run(*base_args(tiny_dataset, tiny_feature_cache, src, *sets)).exit_code == 0
+    same = tmp_path / "same"
+    res = run(*base_args(tiny_dataset, tiny_feature_cache, same, *sets), "--stage", "2", "--from", src)
+    assert res.exit_code == 0, res.output
+    a, pos_a = model_tensors(src)
+    b, pos_b = model_tensors(same)
+    assert pos_a == pos_b and a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    for name in ("aligned_best", "aligned_last"):
+        path = f"checkpoints/{name}.safetensors"
+        assert (src / path).read_bytes() == (same / path).read_bytes()
+    assert json.loads((same / "config.json").read_text())["run_info"]["stage1_from"] == str(src)
+    longer = tmp_path / "longer"
+    res = run(*base_args(tiny_dataset, tiny_feature_cache, longer, "train.stage1_epochs=2", "train.stage2_epochs=2"),
+              "--stage", "2", "--from", src)  # fmt: skip
+    assert res.exit_code == 0, res.output
+    c, pos_c = model_tensors(longer)
+    assert pos_c["step"] > pos_a["step"] and any(not torch.equal(a[k], c[k]) for k in a)
+    bad = tmp_path / "bad"
+    _one_line_exit_2(run(*base_args(tiny_dataset, tiny_feature_cache, bad, "train.stage1_epochs=3"),
+                         "--stage", "2", "--from", src), "train.stage1_epochs")  # fmt: skip
+    _one_line_exit_2(
+        run(*base_args(tiny_dataset, tiny_feature_cache, bad, *sets), "--from", src), "--stage 2"
+    )
+    _one_line_exit_2(run(*base_args(tiny_dataset, tiny_feature_cache, same, *sets), "--stage", "2", "--from", src),
+                     "already exists")  # fmt: skip
+    assert not bad.exists() and not list(tmp_path.glob(".*.tmp"))
+
+
 def _one_line_exit_2(res, needle: str) -> None:
     assert res.exit_code == 2, res.output
     err = res.stderr.strip().splitlines()
