@@ -527,6 +527,21 @@ def _from_dict(cls, data: dict):
     return cls(**kwargs)
 
 
+def differing_keys(a: dict, b: dict) -> list[str]:
+    """The dotted keys (``train.stage1_lr``) whose values differ between two config dicts, a key one
+    of them lacks included, sorted."""
+
+    def leaves(d: dict, prefix: str = "") -> dict:
+        out: dict = {}
+        for k, v in d.items():
+            out.update(leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+        return out
+
+    la, lb = leaves(a), leaves(b)
+    missing = object()
+    return sorted(k for k in la.keys() | lb.keys() if la.get(k, missing) != lb.get(k, missing))
+
+
 def with_defaults(data: dict) -> dict:
     """A recorded config (a checkpoint's config.json, a run.json's ``model_config``) as this build
     reads it: the fields its build did not write filled in (defaults, ``ABSENT`` values, migrations).

@@ -27,7 +27,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from geomamba import precision
-from geomamba.config import GeoMambaConfig, TrainConfig, strip_retired, with_defaults
+from geomamba.config import GeoMambaConfig, TrainConfig, differing_keys, strip_retired, with_defaults
 from geomamba.pointenc import LATENT_USE_FLOOR, PointAutoencoder, latent_probe
 from geomamba.world_model import build_model
 from goinav_sim.files import atomic_path, remove_stale_temporaries, write_atomic, write_error
@@ -417,8 +417,7 @@ def seed_stage2_run(source: str | Path, out: str | Path, cfg: GeoMambaConfig) ->
         raise ValueError(f"{source}: not a goinav training run (no readable config.json)") from None
     mine = json.loads(cfg.to_json())
     stage2 = {f"train.{k}" for k in TrainConfig.STAGE2_FIELDS}
-    differ = sorted(k for k in _flat_keys(saved) | _flat_keys(mine)
-                    if k not in stage2 and _at(saved, k) != _at(mine, k))  # fmt: skip
+    differ = [k for k in differing_keys(saved, mine) if k not in stage2]
     if differ:
         raise ValueError(f"{source} was trained with other values of {', '.join(differ[:4])}: only "
                          f"{', '.join(sorted(stage2))} may differ from its stage 1")  # fmt: skip
@@ -432,6 +431,9 @@ def seed_stage2_run(source: str | Path, out: str | Path, cfg: GeoMambaConfig) ->
         raise ValueError(f"{out} already exists: a new stage 2 needs a new --out")
     files = [p for p in (source / "geometry_encoder.safetensors", source / DECODER_FILE,
                          source / "metrics.jsonl") if p.is_file()] + ckpts  # fmt: skip
+    linked = [p.name for p in files if p.is_symlink()]
+    if linked:  # a run folder holds its own files: a link may lead outside it
+        raise ValueError(f"{source}: {linked[0]} is a symbolic link; copy the run with its files")
     tmp = out.parent / f".{out.name}.from-{os.getpid()}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     try:
@@ -443,21 +445,6 @@ def seed_stage2_run(source: str | Path, out: str | Path, cfg: GeoMambaConfig) ->
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return [str(p.relative_to(source)) for p in files]
-
-
-def _flat_keys(d: dict, prefix: str = "") -> set[str]:
-    out: set[str] = set()
-    for k, v in d.items():
-        out |= _flat_keys(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}"}
-    return out
-
-
-def _at(d: dict, dotted: str):
-    for part in dotted.split("."):
-        if not isinstance(d, dict) or part not in d:
-            return None
-        d = d[part]
-    return d
 
 
 def _load_frozen_geometry(model, cfg: GeoMambaConfig, point_batches, out: Path, dev, log, dist) -> str:

@@ -104,3 +104,13 @@ def test_run_started_before_the_retirement_resumes_and_loads(tmp_path):
     old_ckpt = tmp_path / "old.safetensors"
     save_file(tensors, str(old_ckpt), metadata=meta)
     assert load_model(old_ckpt).cfg == cfg
+
+
+def test_differing_keys_names_every_leaf_that_differs():
+    """geomamba.config.differing_keys: dotted leaves whose values differ, a key only one side has included."""
+    from geomamba.config import differing_keys
+
+    a = {"train": {"stage1_lr": 3e-4, "seed": 0}, "dim": 384}
+    b = {"train": {"stage1_lr": 1e-4, "seed": 0, "new": None}, "dim": 384}
+    assert differing_keys(a, b) == ["train.new", "train.stage1_lr"]
+    assert differing_keys(a, a) == []

@@ -10,6 +10,7 @@ same bytes as a straight run; user mistakes are one line on stderr and exit code
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -170,6 +171,14 @@ def test_a_new_stage_2_from_another_runs_stage_1(tiny_dataset, tiny_feature_cach
     )
     _one_line_exit_2(run(*base_args(tiny_dataset, tiny_feature_cache, same, *sets), "--stage", "2", "--from", src),
                      "already exists")  # fmt: skip
+    linked = tmp_path / "linked"  # a run whose checkpoint is a link (it may lead outside the run)
+    shutil.copytree(src, linked)
+    (linked / "checkpoints" / "aligned_last.safetensors").unlink()
+    (linked / "checkpoints" / "aligned_last.safetensors").symlink_to(
+        src / "checkpoints" / "aligned_last.safetensors"
+    )
+    _one_line_exit_2(run(*base_args(tiny_dataset, tiny_feature_cache, bad, *sets), "--stage", "2", "--from", linked),
+                     "symbolic link")  # fmt: skip
     assert not bad.exists() and not list(tmp_path.glob(".*.tmp"))
 
 
