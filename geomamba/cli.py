@@ -335,7 +335,7 @@ def _seed_from(source: Path, out: Path, cfg, stage: str) -> None:
 
 def _check_out_dir(out: Path, cfg, phases: list[dict], stage: str, resume: bool) -> bool:
     """Refuse an --out that holds another run or checkpoints without --resume; --stage 2 resumes."""
-    from geomamba.config import strip_retired
+    from geomamba.config import config_differences
 
     if stage == "2" and len(phases) < 2:
         fail(f"curriculum {cfg.train.curriculum} has one phase: there is no stage 2")
@@ -344,12 +344,13 @@ def _check_out_dir(out: Path, cfg, phases: list[dict], stage: str, resume: bool)
     config_path = out / "config.json"
     if config_path.is_file():
         try:
-            saved = json.loads(config_path.read_text())["config"]
-        except (OSError, ValueError, KeyError):
-            fail(f"{config_path}: not a goinav training config")
-        if strip_retired(saved) != json.loads(cfg.to_json()):
+            differ = config_differences(json.loads(config_path.read_text())["config"], cfg)
+        except (OSError, ValueError, KeyError, TypeError):
+            fail(f"{config_path}: not a goinav training config this build can read")
+        if differ:
             fail(
-                f"{out} holds a run with a different config; use the same --preset/--set/--ablation or a new --out"
+                f"{out} holds a run with a different config ({', '.join(differ[:4])}); use the same "
+                "--preset/--set/--ablation or a new --out"
             )
     if stage == "2":
         first = ckpt_dir / f"{phases[0]['name']}_best.safetensors"

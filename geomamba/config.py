@@ -481,23 +481,6 @@ class GeoMambaConfig:
         return _from_dict(cls, data).validate()
 
 
-def strip_retired(data: dict, cls=None) -> dict:
-    """``data`` (a config dict, e.g. a run's config.json) without the keys its sections retired, so an
-    older run compares equal to the same config today."""
-    cls = GeoMambaConfig if cls is None else cls
-    hints = typing.get_type_hints(cls)
-    retired = set(getattr(cls, "RETIRED", ()))
-    data = _migrate(cls, data)
-    out = {}
-    for key, value in data.items():
-        if key in retired:
-            continue
-        hint = hints.get(key)
-        nested = dataclasses.is_dataclass(hint) and isinstance(value, dict)
-        out[key] = strip_retired(value, hint) if nested else value
-    return out
-
-
 def _migrate(cls, data: dict) -> dict:
     """``data`` through the section's ``migrate`` (renamed fields of older builds), if it has one."""
     migrate = getattr(cls, "migrate", None)
@@ -540,6 +523,15 @@ def differing_keys(a: dict, b: dict) -> list[str]:
     la, lb = leaves(a), leaves(b)
     missing = object()
     return sorted(k for k in la.keys() | lb.keys() if la.get(k, missing) != lb.get(k, missing))
+
+
+def config_differences(saved: dict, cfg: GeoMambaConfig) -> list[str]:
+    """The dotted keys where a recorded config (a run's config.json ``config``), read as this build
+    reads it (``with_defaults``: fields its build did not write take their defaults), differs from
+    ``cfg``; so a run written before a field existed still equals the same config today. Raises
+    ValueError for a config this build cannot read (keys it does not know)."""
+    read = json.loads(json.dumps(with_defaults(saved)))  # tuples as to_json writes them (lists)
+    return differing_keys(read, json.loads(cfg.to_json()))
 
 
 def with_defaults(data: dict) -> dict:

@@ -27,7 +27,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from geomamba import precision
-from geomamba.config import GeoMambaConfig, TrainConfig, differing_keys, strip_retired, with_defaults
+from geomamba.config import GeoMambaConfig, TrainConfig, config_differences
 from geomamba.pointenc import LATENT_USE_FLOOR, PointAutoencoder, latent_probe
 from geomamba.world_model import build_model
 from goinav_sim.files import atomic_path, remove_stale_temporaries, write_atomic, write_error
@@ -379,10 +379,11 @@ def _start_run_dir(cfg: GeoMambaConfig, out: Path, resume: bool, run_info: dict 
     ckpt_dir = out / "checkpoints"
     config_path = out / "config.json"
     if resume and config_path.exists():
-        saved = json.loads(config_path.read_text())
-        if strip_retired(saved["config"]) != json.loads(cfg.to_json()):
+        differ = config_differences(json.loads(config_path.read_text())["config"], cfg)
+        if differ:
             raise ValueError(
-                f"{config_path}: the run was started with a different config; resume with the same one"
+                f"{config_path}: the run was started with a different config ({', '.join(differ[:4])}); "
+                "resume with the same one"
             )
     elif not resume and (ckpt_dir.exists() and any(ckpt_dir.iterdir())):
         raise FileExistsError(f"{out} already holds checkpoints: pass resume=True or use a new directory")
@@ -411,13 +412,11 @@ def seed_stage2_run(source: str | Path, out: str | Path, cfg: GeoMambaConfig) ->
     if len(phases) < 2:
         raise ValueError(f"curriculum {cfg.train.curriculum} has one phase: there is no stage 2")
     try:
-        saved = with_defaults(json.loads((source / "config.json").read_text())["config"])
-        saved = json.loads(json.dumps(saved))  # tuples as to_json writes them (lists)
+        differ = config_differences(json.loads((source / "config.json").read_text())["config"], cfg)
     except (OSError, ValueError, KeyError, TypeError):
         raise ValueError(f"{source}: not a goinav training run (no readable config.json)") from None
-    mine = json.loads(cfg.to_json())
     stage2 = {f"train.{k}" for k in TrainConfig.STAGE2_FIELDS}
-    differ = [k for k in differing_keys(saved, mine) if k not in stage2]
+    differ = [k for k in differ if k not in stage2]
     if differ:
         raise ValueError(f"{source} was trained with other values of {', '.join(differ[:4])}: only "
                          f"{', '.join(sorted(stage2))} may differ from its stage 1")  # fmt: skip

@@ -11,7 +11,14 @@ from test_train import cfg_small, points, source
 
 from eval import cem
 from geomamba import benchmark
-from geomamba.config import GeoMambaConfig, PlanningConfig, describe_fields, field_docs, preset, strip_retired
+from geomamba.config import (
+    GeoMambaConfig,
+    PlanningConfig,
+    config_differences,
+    describe_fields,
+    field_docs,
+    preset,
+)
 from geomamba.train import load_model, train
 
 RETIRED_VALUES = {
@@ -65,9 +72,12 @@ def test_planning_holds_no_cem_protocol():
 
 
 def _old_config_dict(cfg: GeoMambaConfig) -> dict:
-    """``cfg`` as a config.json written before the retirement (planning carried the CEM fields)."""
+    """``cfg`` as a config.json written before the retirement (planning carried the CEM fields) and
+    before the latent floor and the reversed clips existed (no ``floor``, no ``train.reverse_fraction``:
+    their defaults are that build's behaviour)."""
     d = json.loads(cfg.to_json())
     d["planning"] = {**RETIRED_VALUES, **d["planning"]}
+    del d["floor"], d["train"]["reverse_fraction"]
     return d
 
 
@@ -75,7 +85,8 @@ def test_old_config_json_loads_and_compares_equal():
     cfg = preset("tiny")
     old = _old_config_dict(cfg)
     assert GeoMambaConfig.from_dict(old) == cfg
-    assert strip_retired(old) == json.loads(cfg.to_json())
+    assert config_differences(old, cfg) == []
+    assert config_differences(old, preset("tiny", ["train.stage1_lr=1e-3"])) == ["train.stage1_lr"]
     bad = json.loads(cfg.to_json())
     bad["planning"]["typo"] = 1  # a key no build ever had is still refused
     with pytest.raises(ValueError, match="unknown config keys"):

@@ -14,7 +14,7 @@ from eval.cem import get_preset, seed_generator, solve
 from eval.eval_command import planning_overrides
 from eval.wm_adapter import WorldModelPlanning
 from geomamba import precision
-from geomamba.config import GeoMambaConfig, apply_overrides, describe_fields, preset, strip_retired
+from geomamba.config import GeoMambaConfig, apply_overrides, config_differences, describe_fields, preset
 from geomamba.train import train
 from tests.data_factories import planning_observation, tiny_planning_model
 
@@ -54,9 +54,7 @@ def test_older_config_json_loads(old, expected):
     loaded = GeoMambaConfig.from_dict(d)
     assert (loaded.train.precision, loaded.planning.precision) == (expected, "fp32")
     if old is not None:  # what a resume compares (geomamba.train): the old run equals today's config
-        want = json.loads(apply_overrides(cfg, [f"train.precision={expected}"]).to_json())
-        want["planning"].pop("precision")
-        assert strip_retired(d) == want
+        assert config_differences(d, apply_overrides(cfg, [f"train.precision={expected}"])) == []
 
 
 # --- capability and fallback ------------------------------------------------------------------------

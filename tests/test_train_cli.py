@@ -135,6 +135,10 @@ def test_stages_run_separately(tiny_dataset, tiny_feature_cache, tmp_path):  # n
     assert run(*args, "--stage", "1").exit_code == 0
     assert (out / "checkpoints" / "aligned_best.safetensors").is_file()
     assert not (out / "checkpoints" / "variational_last.safetensors").exists()
+    # a run an older build wrote (before the latent floor and the reversed clips existed) continues
+    doc = json.loads((out / "config.json").read_text())
+    del doc["config"]["floor"], doc["config"]["train"]["reverse_fraction"]
+    (out / "config.json").write_text(json.dumps(doc))
     assert run(*args, "--stage", "2").exit_code == 0
     _, pos = model_tensors(out)
     assert pos["phase"] == 2
