@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -30,7 +29,7 @@ from geomamba import precision
 from geomamba.config import GeoMambaConfig, TrainConfig, config_differences
 from geomamba.pointenc import LATENT_USE_FLOOR, PointAutoencoder, latent_probe
 from geomamba.world_model import build_model
-from goinav_sim.files import atomic_path, remove_stale_temporaries, write_atomic, write_error
+from goinav_sim.files import atomic_path, remove_stale_temporaries, temporary_name, write_atomic, write_error
 
 Batches = Callable[[dict, int], Iterable[dict]]
 FORMAT_VERSION = "1"
@@ -433,7 +432,7 @@ def seed_stage2_run(source: str | Path, out: str | Path, cfg: GeoMambaConfig) ->
     linked = [p.name for p in files if p.is_symlink()]
     if linked:  # a run folder holds its own files: a link may lead outside it
         raise ValueError(f"{source}: {linked[0]} is a symbolic link; copy the run with its files")
-    tmp = out.parent / f".{out.name}.from-{os.getpid()}.tmp"
+    tmp = temporary_name(out)  # the project's temporary name, so remove_stale_temporaries knows it
     shutil.rmtree(tmp, ignore_errors=True)
     try:
         (tmp / "checkpoints").mkdir(parents=True)
