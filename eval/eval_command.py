@@ -46,9 +46,9 @@ def resolve_checkpoint(path: Path) -> Path:
         try:
             with safe_open(str(p), framework="pt") as f:
                 pos = json.loads((f.metadata() or {}).get("position", "{}"))
-        except (OSError, ValueError) as exc:
+            return tuple(int(pos.get(k, 0)) for k in ("step", "phase", "epoch", "batch"))
+        except (OSError, ValueError, TypeError, AttributeError) as exc:  # AttributeError: not an object
             raise CheckpointError(f"{p}: not a readable checkpoint ({exc})") from exc
-        return tuple(int(pos.get(k, 0)) for k in ("step", "phase", "epoch", "batch"))
 
     return max(files, key=position)
 
@@ -109,12 +109,15 @@ def _registry_vision(ckpt: Path):
     registered encoder, e.g. the demo's weight-free ``pixelpool-384``): planning must see the same
     tokens as training. Read from the run's ``config.json`` (RUN/checkpoints/x.safetensors); its
     recorded weight hash must match. None means: the run used DINOv2 (or records no encoder)."""
-    import json
+    from geomamba.config import RUN_CONFIG, read_run_config
 
-    config = ckpt.parent.parent / "config.json"
-    if not config.is_file():
+    config = ckpt.parent.parent / RUN_CONFIG
+    record = read_run_config(ckpt.parent.parent)  # ValueError naming the file: CheckpointError above
+    if record is None:
         return None
-    enc = (json.loads(config.read_text()).get("run_info") or {}).get("encoder") or {}
+    enc = record["run_info"].get("encoder") or {}
+    if not isinstance(enc, dict):
+        raise CheckpointError(f"{config}: run_info.encoder is not an object")
     name = enc.get("encoder_id")
     if not isinstance(name, str) or name.startswith("dinov2"):
         return None

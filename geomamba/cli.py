@@ -335,23 +335,21 @@ def _seed_from(source: Path, out: Path, cfg, stage: str) -> None:
 
 def _check_out_dir(out: Path, cfg, phases: list[dict], stage: str, resume: bool) -> bool:
     """Refuse an --out that holds another run or checkpoints without --resume; --stage 2 resumes."""
-    from geomamba.config import config_differences
+    from geomamba.config import recorded_config_differences
 
     if stage == "2" and len(phases) < 2:
         fail(f"curriculum {cfg.train.curriculum} has one phase: there is no stage 2")
     ckpt_dir = out / "checkpoints"
     has_ckpt = ckpt_dir.is_dir() and any(ckpt_dir.glob("*.safetensors"))
-    config_path = out / "config.json"
-    if config_path.is_file():
-        try:
-            differ = config_differences(json.loads(config_path.read_text())["config"], cfg)
-        except (OSError, ValueError, KeyError, TypeError):
-            fail(f"{config_path}: not a goinav training config this build can read")
-        if differ:
-            fail(
-                f"{out} holds a run with a different config ({', '.join(differ[:4])}); use the same "
-                "--preset/--set/--ablation or a new --out"
-            )
+    try:
+        differ = recorded_config_differences(out, cfg)
+    except (OSError, ValueError) as e:
+        fail(str(e))
+    if differ:
+        fail(
+            f"{out} holds a run with a different config ({', '.join(differ[:4])}); use the same "
+            "--preset/--set/--ablation or a new --out"
+        )
     if stage == "2":
         first = ckpt_dir / f"{phases[0]['name']}_best.safetensors"
         if not first.is_file():

@@ -17,6 +17,7 @@ import json
 import types
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from goinav_sim import constants as C
 
@@ -523,6 +524,50 @@ def differing_keys(a: dict, b: dict) -> list[str]:
     la, lb = leaves(a), leaves(b)
     missing = object()
     return sorted(k for k in la.keys() | lb.keys() if la.get(k, missing) != lb.get(k, missing))
+
+
+RUN_CONFIG = "config.json"  # a training run's config and run_info (geomamba.train writes it)
+RUN_CONFIG_MAX_BYTES = 1 << 20  # a real one is a few KB; a run folder may come from another lab
+
+
+def read_run_config(run_dir) -> dict | None:
+    """A training run folder's ``config.json``, checked before anything uses it (run folders travel
+    between labs): a regular file (not a link), at most ``RUN_CONFIG_MAX_BYTES``, a JSON object whose
+    ``config`` is an object and whose ``run_info``, when present, is one. Returns
+    ``{"config": ..., "run_info": ...}`` (``run_info`` {} when absent), None when the folder has no
+    config.json; raises ValueError naming the file and what is wrong."""
+    path = Path(run_dir) / RUN_CONFIG
+    if not path.exists() and not path.is_symlink():
+        return None
+    if path.is_symlink() or not path.is_file():
+        raise ValueError(f"{path}: not a regular file (a run folder holds its own files)")
+    if path.stat().st_size > RUN_CONFIG_MAX_BYTES:
+        raise ValueError(f"{path}: {path.stat().st_size} bytes, more than a run config holds")
+    try:
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise ValueError(f"{path}: not readable JSON ({exc})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("config"), dict):
+        raise ValueError(f"{path}: not a goinav run config (no config object)")
+    run_info = data.get("run_info", {})
+    if not isinstance(run_info, dict):
+        raise ValueError(f"{path}: run_info is not an object")
+    return {"config": data["config"], "run_info": run_info}
+
+
+def recorded_config_differences(run_dir, cfg: GeoMambaConfig) -> list[str] | None:
+    """``config_differences`` between a run folder's recorded config (``read_run_config``) and
+    ``cfg``; None when the folder has no config.json. ValueError, naming the file, for one this
+    build cannot read."""
+    record = read_run_config(run_dir)
+    if record is None:
+        return None
+    try:
+        return config_differences(record["config"], cfg)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(
+            f"{run_dir}/{RUN_CONFIG}: not a training config this build can read ({exc})"
+        ) from None
 
 
 def config_differences(saved: dict, cfg: GeoMambaConfig) -> list[str]:

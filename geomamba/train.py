@@ -26,7 +26,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from geomamba import precision
-from geomamba.config import GeoMambaConfig, TrainConfig, config_differences
+from geomamba.config import RUN_CONFIG, GeoMambaConfig, TrainConfig, recorded_config_differences
 from geomamba.pointenc import LATENT_USE_FLOOR, PointAutoencoder, latent_probe
 from geomamba.world_model import build_model
 from goinav_sim.files import atomic_path, remove_stale_temporaries, temporary_name, write_atomic, write_error
@@ -150,6 +150,8 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict]:
     for key in ("config", "position", "optimizer"):
         if key in meta:
             meta[key] = json.loads(meta[key])
+            if not isinstance(meta[key], dict):  # a checkpoint may come from another lab
+                raise ValueError(f"{path}: checkpoint metadata {key} is not a JSON object")
     return tensors, meta
 
 
@@ -376,14 +378,13 @@ def train(
 def _start_run_dir(cfg: GeoMambaConfig, out: Path, resume: bool, run_info: dict | None, vision, dist) -> None:
     """Refuse a resume with another config or a fresh start over checkpoints; write ``config.json``."""
     ckpt_dir = out / "checkpoints"
-    config_path = out / "config.json"
-    if resume and config_path.exists():
-        differ = config_differences(json.loads(config_path.read_text())["config"], cfg)
-        if differ:
-            raise ValueError(
-                f"{config_path}: the run was started with a different config ({', '.join(differ[:4])}); "
-                "resume with the same one"
-            )
+    config_path = out / RUN_CONFIG
+    differ = recorded_config_differences(out, cfg) if resume else None
+    if differ:
+        raise ValueError(
+            f"{config_path}: the run was started with a different config ({', '.join(differ[:4])}); "
+            "resume with the same one"
+        )
     elif not resume and (ckpt_dir.exists() and any(ckpt_dir.iterdir())):
         raise FileExistsError(f"{out} already holds checkpoints: pass resume=True or use a new directory")
     run_info = dict(run_info or {})
@@ -410,10 +411,9 @@ def seed_stage2_run(source: str | Path, out: str | Path, cfg: GeoMambaConfig) ->
     phases = cfg.stages()
     if len(phases) < 2:
         raise ValueError(f"curriculum {cfg.train.curriculum} has one phase: there is no stage 2")
-    try:
-        differ = config_differences(json.loads((source / "config.json").read_text())["config"], cfg)
-    except (OSError, ValueError, KeyError, TypeError):
-        raise ValueError(f"{source}: not a goinav training run (no readable config.json)") from None
+    differ = recorded_config_differences(source, cfg)
+    if differ is None:
+        raise ValueError(f"{source}: not a goinav training run (no {RUN_CONFIG})")
     stage2 = {f"train.{k}" for k in TrainConfig.STAGE2_FIELDS}
     differ = [k for k in differ if k not in stage2]
     if differ:

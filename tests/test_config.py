@@ -12,12 +12,15 @@ from test_train import cfg_small, points, source
 from eval import cem
 from geomamba import benchmark
 from geomamba.config import (
+    RUN_CONFIG_MAX_BYTES,
     GeoMambaConfig,
     PlanningConfig,
     config_differences,
     describe_fields,
     field_docs,
     preset,
+    read_run_config,
+    recorded_config_differences,
 )
 from geomamba.train import load_model, train
 
@@ -125,3 +128,42 @@ def test_differing_keys_names_every_leaf_that_differs():
     b = {"train": {"stage1_lr": 1e-4, "seed": 0, "new": None}, "dim": 384}
     assert differing_keys(a, b) == ["train.new", "train.stage1_lr"]
     assert differing_keys(a, a) == []
+
+
+def test_a_run_folders_config_is_checked_before_use(tmp_path):
+    """Run folders travel between labs: a config.json that is not a run config gives one ValueError
+    naming the file, on every read path (train --resume, --from, eval, diagnose use this reader)."""
+    cfg = preset("tiny")
+    run = tmp_path / "run"
+    run.mkdir()
+    assert read_run_config(run) is None and recorded_config_differences(run, cfg) is None
+    path = run / "config.json"
+    path.write_text(json.dumps({"config": json.loads(cfg.to_json())}))
+    assert read_run_config(run) == {"config": json.loads(cfg.to_json()), "run_info": {}}
+    assert recorded_config_differences(run, cfg) == []
+    assert recorded_config_differences(run, preset("tiny", ["train.stage1_lr=1e-3"])) == ["train.stage1_lr"]
+    outside = tmp_path / "elsewhere.json"
+    outside.write_text(path.read_text())
+    bad = {
+        "not JSON": b"{config",
+        "not UTF-8": b"\xff\xfe",
+        "a list": b"[1, 2]",
+        "no config object": json.dumps({"config": [1]}).encode(),
+        "run_info not an object": json.dumps({"config": {}, "run_info": "x"}).encode(),
+        "too large": b" " * (RUN_CONFIG_MAX_BYTES + 1),
+    }
+    for why, body in bad.items():
+        path.write_bytes(body)
+        with pytest.raises(ValueError, match="config.json") as err:
+            read_run_config(run)
+        assert "\n" not in str(err.value), why
+    path.unlink()
+    path.symlink_to(outside)  # a link may lead outside the run
+    with pytest.raises(ValueError, match="not a regular file"):
+        read_run_config(run)
+    path.unlink()
+    unknown = json.loads(cfg.to_json())
+    unknown["train"]["typo"] = 1
+    path.write_text(json.dumps({"config": unknown}))
+    with pytest.raises(ValueError, match="this build can read"):
+        recorded_config_differences(run, cfg)

@@ -135,6 +135,12 @@ def test_errors_exit_2_with_one_line(runs, synthetic_dataset, tmp_path):  # noqa
     bad = tmp_path / "bad.safetensors"
     bad.write_bytes(b"not a checkpoint")
     _one_line_error(_diagnose("--checkpoint", bad, "--dataset", ds), "cannot load")
+    import shutil
+
+    copy = tmp_path / "run"  # a run whose config.json is no run config: checked before it is used
+    shutil.copytree(paths["geomamba"], copy)
+    (copy / "config.json").write_text('{"config": {}, "run_info": []}')
+    _one_line_error(_diagnose("--checkpoint", copy, "--dataset", ds), "run_info is not an object")
     _one_line_error(_diagnose("--checkpoint", paths["geomamba"], "--dataset", ds, "--clips", 1), "--clips")
 
 

@@ -63,3 +63,48 @@ def test_changed_encoder_weights_are_refused(trained_run, tmp_path):
     (copy / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(CheckpointError, match="trained with 000000000000"):
         load_world_model(copy, "cpu")
+
+
+@pytest.mark.parametrize(
+    "corrupt, reason",
+    [
+        (lambda d: d.update(run_info=[1]), "run_info is not an object"),
+        (lambda d: d["run_info"].update(encoder="pixelpool"), "encoder is not an object"),
+        (lambda d: d.update(config=None), "no config object"),
+    ],
+)
+def test_a_malformed_run_config_is_one_line(trained_run, tiny_dataset, tmp_path, corrupt, reason):  # noqa: F811
+    """goinav eval reads the run's config.json (its encoder) through the checked reader: one line,
+    exit 2, nothing written."""
+    import shutil
+
+    copy = tmp_path / "run"
+    shutil.copytree(trained_run, copy)
+    cfg = json.loads((copy / "config.json").read_text())
+    corrupt(cfg)
+    (copy / "config.json").write_text(json.dumps(cfg))
+    out = tmp_path / "results"
+    args = ["eval", "--checkpoint", copy, "--dataset", tiny_dataset, "--limit", "1", "--seeds", "42",
+            "--planner-preset", "tiny", "--threads", "1", "--no-progress", "--out", out]  # fmt: skip
+    res = CliRunner().invoke(app, [str(a) for a in args])
+    assert res.exit_code == 2, res.output
+    assert reason in res.output and len(res.output.strip().splitlines()) == 1, res.output
+    assert not out.exists()
+
+
+def test_malformed_checkpoint_metadata_is_refused(trained_run, tmp_path):
+    """A checkpoint whose metadata fields are JSON but not objects is refused with CheckpointError."""
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    from eval.eval_command import CheckpointError, load_world_model
+
+    src = trained_run / "checkpoints" / "aligned_last.safetensors"
+    with safe_open(str(src), framework="pt") as f:
+        meta = dict(f.metadata())
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    for key in ("config", "position"):
+        bad = tmp_path / f"bad-{key}.safetensors"
+        save_file(tensors, str(bad), metadata={**meta, key: "[1, 2]"})
+        with pytest.raises(CheckpointError, match=f"{key} is not a JSON object"):
+            load_world_model(bad, "cpu")

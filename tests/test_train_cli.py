@@ -222,6 +222,10 @@ def test_user_mistakes_are_one_line(tiny_dataset, synthetic_dataset, tiny_featur
     narrow = tmp_path / "narrow"
     build_feature_cache(tiny_dataset, "pixelpool", cache_root=narrow)
     _one_line_exit_2(run(*with_("--cache-root", narrow), "--features", "pixelpool"), "384")
+    # a run folder's config.json that is not a run config (docs/training.md: checked on every read)
+    out.mkdir()
+    (out / "config.json").write_text("[1]")
+    _one_line_exit_2(run(*good, "--resume"), "no config object")
     assert not (out / "checkpoints").exists()
 
 

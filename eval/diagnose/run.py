@@ -210,11 +210,16 @@ def _check_dataset(root: Path, ckpt: Path) -> str:
         sha = read_dataset_sha256(root)
     except (DatasetError, OSError, ValueError) as exc:
         raise DiagnoseError(f"{root}: not a dataset root ({exc})") from None
-    config = ckpt.parent.parent / "config.json"
-    if config.is_file():
-        recorded = (json.loads(config.read_text()).get("run_info") or {}).get("dataset_sha256")
+    from geomamba.config import read_run_config
+
+    try:
+        record = read_run_config(ckpt.parent.parent)
+    except (OSError, ValueError) as exc:
+        raise DiagnoseError(str(exc)) from None
+    if record is not None:
+        recorded = record["run_info"].get("dataset_sha256")
         if recorded and recorded != sha:
-            raise DiagnoseError(f"{ckpt.parent.parent} was trained on dataset {recorded[:12]}, {root} is {sha[:12]}; "
+            raise DiagnoseError(f"{ckpt.parent.parent} was trained on dataset {str(recorded)[:12]}, {root} is {sha[:12]}; "
                                 "diagnose a run on the dataset it was trained on")  # fmt: skip
     return sha
 
