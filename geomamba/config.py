@@ -530,7 +530,7 @@ RUN_CONFIG = "config.json"  # a training run's config and run_info (geomamba.tra
 RUN_CONFIG_MAX_BYTES = 1 << 20  # a real one is a few KB; a run folder may come from another lab
 
 
-def read_run_config(run_dir) -> dict | None:
+def read_run_config(run_dir: str | Path) -> dict | None:
     """A training run folder's ``config.json``, checked before anything uses it (run folders travel
     between labs): a regular file (not a link), at most ``RUN_CONFIG_MAX_BYTES``, a JSON object whose
     ``config`` is an object and whose ``run_info``, when present, is one. Returns
@@ -555,7 +555,7 @@ def read_run_config(run_dir) -> dict | None:
     return {"config": data["config"], "run_info": run_info}
 
 
-def recorded_config_differences(run_dir, cfg: GeoMambaConfig) -> list[str] | None:
+def recorded_config_differences(run_dir: str | Path, cfg: GeoMambaConfig) -> list[str] | None:
     """``config_differences`` between a run folder's recorded config (``read_run_config``) and
     ``cfg``; None when the folder has no config.json. ValueError, naming the file, for one this
     build cannot read."""
@@ -566,7 +566,7 @@ def recorded_config_differences(run_dir, cfg: GeoMambaConfig) -> list[str] | Non
         return config_differences(record["config"], cfg)
     except (ValueError, KeyError, TypeError) as exc:
         raise ValueError(
-            f"{run_dir}/{RUN_CONFIG}: not a training config this build can read ({exc})"
+            f"{Path(run_dir) / RUN_CONFIG}: not a training config this build can read ({exc})"
         ) from None
 
 
