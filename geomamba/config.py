@@ -541,11 +541,13 @@ def read_run_config(run_dir: str | Path) -> dict | None:
         return None
     if path.is_symlink() or not path.is_file():
         raise ValueError(f"{path}: not a regular file (a run folder holds its own files)")
-    if path.stat().st_size > RUN_CONFIG_MAX_BYTES:
-        raise ValueError(f"{path}: {path.stat().st_size} bytes, more than a run config holds")
-    try:
-        data = json.loads(path.read_bytes().decode("utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
+    try:  # one bounded read: the limit holds however the file changes between a stat and a read
+        with open(path, "rb") as f:
+            raw = f.read(RUN_CONFIG_MAX_BYTES + 1)
+        if len(raw) > RUN_CONFIG_MAX_BYTES:
+            raise ValueError(f"{path}: more than {RUN_CONFIG_MAX_BYTES} bytes, more than a run config holds")
+        data = json.loads(raw.decode("utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path}: not readable JSON ({exc})") from None
     if not isinstance(data, dict) or not isinstance(data.get("config"), dict):
         raise ValueError(f"{path}: not a goinav run config (no config object)")
