@@ -30,24 +30,22 @@ def resolve_checkpoint(path: Path) -> Path:
     """The checkpoint file a ``--checkpoint`` names: the file itself, or in a training run directory
     the newest ``checkpoints/*_last.safetensors`` (by training step, then phase, epoch and batch: the
     end of the final curriculum phase for a finished run, A.2.5)."""
-    import json
-
     if path.is_file():
         return path
+    from geomamba.train import checkpoint_position  # the trainer owns the checkpoint format
+
     ckpt_dir = path / "checkpoints"
     files = sorted(ckpt_dir.glob("*_last.safetensors")) if ckpt_dir.is_dir() else []
     if not files:
         raise CheckpointError(
             f"{path}: neither a checkpoint file nor a training run (no checkpoints/*_last.safetensors)"
         )
-    from safetensors import safe_open
 
     def position(p: Path) -> tuple:
         try:
-            with safe_open(str(p), framework="pt") as f:
-                pos = json.loads((f.metadata() or {}).get("position", "{}"))
+            pos = checkpoint_position(p)
             return tuple(int(pos.get(k, 0)) for k in ("step", "phase", "epoch", "batch"))
-        except (OSError, ValueError, TypeError, AttributeError) as exc:  # AttributeError: not an object
+        except (OSError, ValueError, TypeError) as exc:  # TypeError: a field that is no number
             raise CheckpointError(f"{p}: not a readable checkpoint ({exc})") from exc
 
     return max(files, key=position)

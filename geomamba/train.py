@@ -149,10 +149,25 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict]:
         raise ValueError(f"{path}: unknown checkpoint format {meta.get('format_version')!r}")
     for key in ("config", "position", "optimizer"):
         if key in meta:
-            meta[key] = json.loads(meta[key])
-            if not isinstance(meta[key], dict):  # a checkpoint may come from another lab
-                raise ValueError(f"{path}: checkpoint metadata {key} is not a JSON object")
+            meta[key] = _metadata_object(path, meta, key)
     return tensors, meta
+
+
+def checkpoint_position(path: str | Path) -> dict:
+    """A checkpoint's training position (step, phase, epoch, batch) from its metadata alone, no
+    tensors read; {} when it records none. ValueError when it is not a JSON object."""
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata() or {}
+    return _metadata_object(path, meta, "position") if "position" in meta else {}
+
+
+def _metadata_object(path, meta: dict, key: str) -> dict:
+    """A JSON field of a checkpoint's metadata, decoded; it must be an object (checkpoints travel
+    between labs)."""
+    value = json.loads(meta[key])
+    if not isinstance(value, dict):
+        raise ValueError(f"{path}: checkpoint metadata {key} is not a JSON object")
+    return value
 
 
 def load_model(path: str | Path, vision=None, device=None):

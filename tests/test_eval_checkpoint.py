@@ -108,3 +108,15 @@ def test_malformed_checkpoint_metadata_is_refused(trained_run, tmp_path):
         save_file(tensors, str(bad), metadata={**meta, key: "[1, 2]"})
         with pytest.raises(CheckpointError, match=f"{key} is not a JSON object"):
             load_world_model(bad, "cpu")
+    # a run folder: choosing its newest checkpoint reads the same checked position
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(trained_run, run)
+    save_file(
+        tensors,
+        str(run / "checkpoints" / "variational_last.safetensors"),
+        metadata={**meta, "position": "[1]"},
+    )
+    with pytest.raises(CheckpointError, match="position is not a JSON object"):
+        load_world_model(run, "cpu")
