@@ -334,7 +334,9 @@ def eval_command(
             )
         else:
             dev = _device(device)
-            wm, _ = load_world_model(checkpoint, dev)
+            wm, checkpoint_file = load_world_model(checkpoint, dev)
+            # the file a run folder resolved to (its newest *_last): a later checkpoint is another run
+            common["meta"]["checkpoint_file"] = str(checkpoint_file)
             overrides = planning_overrides(sets or [])
             if overrides:
                 from geomamba.config import apply_overrides

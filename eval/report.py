@@ -10,7 +10,9 @@ deformable job); run.json ``costs`` become extra columns. Files written next to 
 ``_receded_std``, ``_near_miss``, ``_near_miss_std``, coverage, costs);
 ``scores.md`` (the same in Markdown, with ``--by condition`` the per-condition tables, with ``--paired``
 the paired comparison of every two runs); with ``--by condition`` ``scores_by_condition.csv``, with
-``--paired`` ``scores_paired.csv`` (eval/paired.py). All or none is written; a failed write is one line
+``--paired`` ``scores_paired.csv`` (eval/paired.py), with ``--by training-seed`` each recipe's mean ±
+sd over its training seeds in ``scores.md``, ``scores_by_training_seed.csv`` and
+``scores_recipes_compared.csv`` (eval/recipes.py). All or none is written; a failed write is one line
 (:func:`score_command`). The terminal table fits the terminal: Aligned and Inconsistent always, more
 columns while whole ones fit, the rest named with how to see them; the crossing rate, where the
 rollouts end (receded: farther from the goal than they started; near miss: failing within 1 m of
@@ -32,6 +34,7 @@ from typing import TextIO
 import polars as pl
 
 from eval.paired import PairedScore, paired_frame, paired_scores
+from eval.recipes import TrainingSeedReport, comparison_frame, recipe_frame, training_seed_report
 from eval.rollouts import write_failure
 from eval.score import (
     COST_KEYS,
@@ -313,16 +316,71 @@ def paired_rows(pairs: Sequence[PairedScore], groups: Sequence[str]) -> tuple[li
     return header, rows
 
 
+TRAINING_SEED_NOTE = (
+    "Runs that differ only in their model's train.seed are one recipe (eval/recipes.py): per group, "
+    "each training seed's SR (its mean over the evaluation seeds), then the mean ± sample sd over "
+    "training seeds. Every two recipes on one suite and evaluation seeds: the difference of mean SR "
+    "and the two-sided exact Mann-Whitney p over their training seeds' SRs (a large p: these seeds "
+    "cannot order the recipes; smallest p: the least these numbers of seeds can give, so three seeds "
+    'a recipe can never reach 0.05; docs/evaluation.md, "By training seed").'
+)
+TRAINING_SEED_GROUPS = ("aligned", "inconsistent")
+"""The groups the terminal's training-seed tables show (scores.md and the CSVs hold all six)."""
+
+
+def training_seed_rows(ts: TrainingSeedReport, groups: Sequence[str]) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of the recipes table: one row per recipe and group of ``groups``."""
+    header = ["Recipe", "Group", "Jobs", "Training seeds", "SR per seed", "SR", "SoftSPL"]
+    rows = [
+        [row.recipe, GROUP_LABELS[row.group], str(row.jobs), ", ".join(map(str, row.seeds)),
+         ", ".join(f"{v:.1f}" for v in row.sr_per_seed), fmt_pm(*row.sr), fmt_pm(*row.softspl)]
+        for row in ts.rows
+        if row.group in groups
+    ]  # fmt: skip
+    return header, rows
+
+
+def comparison_rows(ts: TrainingSeedReport, groups: Sequence[str]) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of the recipe comparisons: one row per two recipes and group of ``groups``."""
+    header = ["First", "Second", "Group", "Seeds", "SR difference", "p", "Smallest p"]
+    rows = [
+        [c.first, c.second, GROUP_LABELS[c.group], f"{c.first_seeds} / {c.second_seeds}", f"{c.difference:+.2f}",
+         fmt_p(c.p_value), fmt_p(c.smallest_p)]
+        for c in ts.comparisons
+        if c.group in groups
+    ]  # fmt: skip
+    return header, rows
+
+
+def training_seed_markdown(ts: TrainingSeedReport) -> list[str]:
+    """The "By training seed" section of ``scores.md``: the recipes, their rows and comparisons."""
+    out = ["", "## By training seed", "", TRAINING_SEED_NOTE, ""]
+    for r in ts.recipes:
+        differs = f"; differs from {ts.recipes[0].label} in {', '.join(r.differs)}" if r.differs else ""
+        out.append(
+            f"- `{r.label}`: {', '.join(x.name for x in r.runs)} (checkpoint {r.key['checkpoint_stage']}{differs})"
+        )
+    out += [f"- note: {n}" for n in ts.notes]
+    out += ["", _md_table(*training_seed_rows(ts, GROUPS))]
+    if ts.comparisons:
+        out += ["", _md_table(*comparison_rows(ts, GROUPS))]
+    return out
+
+
 def seeds_text(report: ScoreReport) -> str:
     seeds = sorted({s for r in report.runs for s in r.per_rollout["seed"].to_list()})
     return ", ".join(str(s) for s in seeds)
 
 
 def markdown(
-    report: ScoreReport, by_condition: bool = False, pairs: Sequence[PairedScore] | None = None
+    report: ScoreReport,
+    by_condition: bool = False,
+    pairs: Sequence[PairedScore] | None = None,
+    ts: TrainingSeedReport | None = None,
 ) -> str:
-    """``scores.md``: the Table 1 layout, coverage and notes, and optionally the per-condition table
-    and the paired comparison (``pairs``, :func:`eval.paired.paired_scores`)."""
+    """``scores.md``: the Table 1 layout, coverage and notes, and optionally the per-condition table,
+    the paired comparison (``pairs``, :func:`eval.paired.paired_scores`) and the recipes over
+    training seeds (``ts``, :func:`eval.recipes.training_seed_report`)."""
     header, rows = table_rows(report)
     out = [
         "# GOI-NAV scores",
@@ -346,6 +404,8 @@ def markdown(
         out += ["", "## By condition", "", _md_table(h, r)]
     if pairs is not None:
         out += ["", "## Paired", "", PAIRED_NOTE, "", _md_table(*paired_rows(pairs, GROUPS))]
+    if ts is not None:
+        out += training_seed_markdown(ts)
     return "\n".join(out) + "\n"
 
 
@@ -375,19 +435,24 @@ def write_outputs(
     out_dir: Path,
     by_condition: bool = False,
     pairs: Sequence[PairedScore] | None = None,
+    ts: TrainingSeedReport | None = None,
 ) -> list[Path]:
-    """Write scores.json, scores.csv, scores.md (and scores_by_condition.csv, scores_paired.csv) into
-    ``out_dir``, all or none (:func:`_write_all`)."""
+    """Write scores.json, scores.csv, scores.md (and scores_by_condition.csv, scores_paired.csv,
+    scores_by_training_seed.csv, scores_recipes_compared.csv) into ``out_dir``, all or none
+    (:func:`_write_all`)."""
     payload = json.dumps(contract_json(report), indent=2, allow_nan=False) + "\n"
     files = [
         (out_dir / "scores.json", payload.encode()),
         (out_dir / "scores.csv", scores_frame(report).write_csv().encode()),
-        (out_dir / "scores.md", markdown(report, by_condition, pairs).encode()),
+        (out_dir / "scores.md", markdown(report, by_condition, pairs, ts).encode()),
     ]
     if by_condition:
         files.append((out_dir / "scores_by_condition.csv", conditions_frame(report).write_csv().encode()))
     if pairs is not None:
         files.append((out_dir / "scores_paired.csv", paired_frame(pairs).write_csv().encode()))
+    if ts is not None:
+        files.append((out_dir / "scores_by_training_seed.csv", recipe_frame(ts).write_csv().encode()))
+        files.append((out_dir / "scores_recipes_compared.csv", comparison_frame(ts).write_csv().encode()))
     _write_all(files)
     return [p for p, _ in files]
 
@@ -528,11 +593,31 @@ def _paired_table(pairs: Sequence[PairedScore]) -> _TermTable:
     return _TermTable("Paired (episodes both runs played; exact McNemar p)", cols[:1], [cols[1:]], 1)
 
 
+def _training_seed_tables(ts: TrainingSeedReport) -> list[_TermTable]:
+    """The recipes over training seeds and their comparisons, Aligned and Inconsistent."""
+    out = []
+    header, rows = training_seed_rows(ts, TRAINING_SEED_GROUPS)
+    if rows:
+        cols = _columns(header, rows, lambda h: h.replace(" ", "\n", 1))
+        out.append(_TermTable("By training seed (%, mean ± sd over training seeds)", cols[:1], [cols[1:]], 1))
+    header, rows = comparison_rows(ts, TRAINING_SEED_GROUPS)
+    if rows:
+        cols = _columns(header, rows, lambda h: h.replace(" ", "\n", 1))
+        out.append(
+            _TermTable("Recipes compared (exact Mann-Whitney p over training seeds)", cols[:1], [cols[1:]], 1)
+        )
+    return out
+
+
 def _terminal_tables(
-    report: ScoreReport, by_condition: bool, width: int | None, pairs: Sequence[PairedScore] | None = None
+    report: ScoreReport,
+    by_condition: bool,
+    width: int | None,
+    pairs: Sequence[PairedScore] | None = None,
+    ts: TrainingSeedReport | None = None,
 ) -> list[_TermTable]:
     """The scores (Aligned and Inconsistent always), the crossing rate, the costs, the conditions
-    (every run) and the paired comparison."""
+    (every run), the paired comparison and the recipes over training seeds."""
     header, rows = table_rows(report)
     n_groups = 1 + 2 * len(GROUPS)  # Method and the group pairs; the crossing rate follows them
     cut = len(header) - len(cost_keys_present(report))
@@ -551,6 +636,8 @@ def _terminal_tables(
         out += _condition_tables(report, width)
     if pairs:
         out.append(_paired_table(pairs))
+    if ts is not None:
+        out += _training_seed_tables(ts)
     return out
 
 
@@ -561,6 +648,7 @@ def print_rich(
     width: int | None = None,
     wide: bool = False,
     pairs: Sequence[PairedScore] | None = None,
+    ts: TrainingSeedReport | None = None,
 ) -> None:
     """The Table 1 layout, the crossing rate and the costs (own tables) and the conditions, fitted to
     ``width`` (default: the terminal's; 240 in a file or a pipe): columns that do not fit are left out
@@ -568,7 +656,7 @@ def print_rich(
     from rich.console import Console
 
     width = width or (shutil.get_terminal_size().columns if file.isatty() else 240)
-    tables = _terminal_tables(report, by_condition, None if wide else width, pairs)
+    tables = _terminal_tables(report, by_condition, None if wide else width, pairs, ts)
     if wide:
         width = max([width] + [_table_width(t.columns(len(t.blocks)), False) for t in tables])
     console = Console(file=file, width=width)
@@ -585,8 +673,13 @@ def print_rich(
             f"Not shown at {width} columns: {', '.join(hidden)}. `--wide` shows every column, "
             "`--by condition` the conditions; all figures are in scores.md, scores.csv and scores.json."
         )
-    for n in report.notes:
+    for n in report.notes + (ts.notes if ts is not None else []):
         console.print(f"note: {n}")
+
+
+BREAKDOWNS = ("condition", "training-seed")
+"""What ``goinav score --by`` breaks the scores down by: the suite's conditions, or recipes over
+training seeds (eval/recipes.py)."""
 
 
 def score_command(
@@ -606,8 +699,8 @@ def score_command(
     nothing written), 1 a score file that could not be written (one line, no temporary left)."""
     stdout = stdout or sys.stdout
     stderr = stderr or sys.stderr
-    if by is not None and by != "condition":
-        print(f"--by: unknown breakdown {by!r} (the only one is 'condition')", file=stderr)
+    if by is not None and by not in BREAKDOWNS:
+        print(f"--by: unknown breakdown {by!r} (one of {', '.join(map(repr, BREAKDOWNS))})", file=stderr)
         return 2
     try:
         report = score_directory(directory, suite=suite, partial=partial)
@@ -616,12 +709,13 @@ def score_command(
             print(line, file=stderr)
         return 2
     by_condition = by == "condition"
+    ts = training_seed_report(report) if by == "training-seed" else None
     pairs = None
     if paired:  # runs of two suites are not compared: say so wherever the notes go
         pairs, unpaired = paired_scores(report)
         report.notes += unpaired
     try:
-        written = write_outputs(report, Path(directory), by_condition, pairs)
+        written = write_outputs(report, Path(directory), by_condition, pairs, ts)
         if plots:
             from eval.plots import write_plots
 
@@ -637,10 +731,10 @@ def score_command(
         return 1
     if as_json:
         stdout.write(json.dumps(contract_json(report), indent=2, allow_nan=False) + "\n")
-        for n in report.notes:
+        for n in report.notes + (ts.notes if ts is not None else []):
             print(f"note: {n}", file=stderr)
     else:
-        print_rich(report, by_condition, stdout, width=width, wide=wide, pairs=pairs)
+        print_rich(report, by_condition, stdout, width=width, wide=wide, pairs=pairs, ts=ts)
         stdout.write(
             f"wrote {', '.join(str(p) for p in written[:4])}"
             + (f" and {len(written) - 4} more" if len(written) > 4 else "")

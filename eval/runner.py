@@ -255,10 +255,12 @@ def run_parallel(
 # ---------------------------------------------------------------------------------------------- resume
 
 RESUME_IDENTITY = (
-    "suite_sha256", "seeds", "policy", "planner", "model", "checkpoint", "planner_name", "scene_version",
+    "suite_sha256", "seeds", "policy", "planner", "model", "checkpoint", "checkpoint_file", "planner_name",
+    "scene_version",
 )  # fmt: skip
 """run.json fields a resumed run must share with the run it continues (its selection may widen)."""
-_LATER_IDENTITY = ("planner_name",)  # compared only when the earlier run.json has them (older runs lack them)
+# compared only when the earlier run.json has them (older runs lack them)
+_LATER_IDENTITY = ("planner_name", "checkpoint_file")
 # Runs made before scene versions all rendered scene 1; a run whose environments come from a caller's
 # factory (tests, tools) records no scene and is not compared on it.
 _ABSENT_MEANS = {"scene_version": 1}

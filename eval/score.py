@@ -1163,11 +1163,19 @@ def _identity(meta: dict) -> dict:
     return {k: v for k, v in meta.items() if k not in PART_KEYS | {"seeds"}}
 
 
+LATER_KEYS = ("checkpoint_file",)
+"""run.json keys older builds did not write: compared between two parts only when both have them."""
+
+
 def _comparable(a: dict, b: dict) -> tuple[dict, dict]:
     """Two parts' identities, their ``model_config`` read as this build reads it where the two
     differ as written: a part recorded before a config field existed (so with that field's default,
     the behaviour its build had) then equals one that records the default. geomamba.config is
-    torch-free, and is read only in that case, so plain scoring never loads the model package."""
+    torch-free, and is read only in that case, so plain scoring never loads the model package.
+    :data:`LATER_KEYS` one of them lacks are not compared."""
+    for k in LATER_KEYS:
+        if (k in a) != (k in b):
+            a, b = {x: v for x, v in a.items() if x != k}, {x: v for x, v in b.items() if x != k}
     ca, cb = a.get("model_config"), b.get("model_config")
     if ca == cb or not (isinstance(ca, dict) and isinstance(cb, dict)):
         return a, b

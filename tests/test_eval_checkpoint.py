@@ -49,6 +49,9 @@ def test_checkpoint_plans_with_its_training_encoder(trained_run, tiny_dataset, t
     assert len(rows[0]["positions"]) >= 2  # the start and at least one executed block
     run = json.loads((out / "run.json").read_text())
     assert run["seeds"] == [42]
+    # the run folder as given, and the checkpoint file it resolved to (a recipe's stage, eval/recipes.py)
+    assert run["checkpoint"] == str(trained_run) and run["checkpoint_file"] == str(ckpt)
+    assert run["model_config"]["train"]["seed"] == 0
 
 
 def test_changed_encoder_weights_are_refused(trained_run, tmp_path):

@@ -838,3 +838,23 @@ def test_a_resume_with_other_seeds_says_how_to_add_them(tmp_path):
     with pytest.raises(ValueError, match=r"seeds differs \(\[42\] vs \[42, 43\]\); to add seeds, play them into "
                        r"another --out under the same --name \(goinav score merges the parts\)"):  # fmt: skip
         run([42, 43], resume=True)
+
+
+def test_parts_merge_when_only_one_records_its_checkpoint_file(tree):
+    """checkpoint_file is newer than run.json's other fields: a part written before it existed merges
+    with one that records it; two parts that record different files are two runs' and refused."""
+    ids = [j["job_id"] for j in _jobs()]
+    _split_run(tree, {"aligned": ids[:2], "inconsistent": ids[2:]})
+    path = tree.results / "parts" / "aligned" / "run.json"
+    ckpt = "runs/x/checkpoints/variational_last.safetensors"
+    path.write_text(json.dumps({**json.loads(path.read_text()), "checkpoint_file": ckpt}))
+    res = invoke(tree.results / "parts")
+    assert res.exit_code == 0, res.stderr
+    other = tree.results / "parts" / "inconsistent" / "run.json"
+    other.write_text(
+        json.dumps(
+            {**json.loads(other.read_text()), "checkpoint_file": ckpt.replace("variational", "aligned")}
+        )
+    )
+    res = invoke(tree.results / "parts")
+    assert res.exit_code == 2 and "differ in checkpoint_file" in res.stderr
