@@ -321,8 +321,8 @@ TRAINING_SEED_NOTE = (
     "each training seed's SR (its mean over the evaluation seeds), then the mean ± sample sd over "
     "training seeds. Every two recipes on one suite and evaluation seeds: the difference of mean SR "
     "and the two-sided exact Mann-Whitney p over their training seeds' SRs (a large p: these seeds "
-    "cannot order the recipes; smallest p: the least these numbers of seeds can give, so three seeds "
-    'a recipe can never reach 0.05; docs/evaluation.md, "By training seed").'
+    "cannot order the recipes; smallest p: the least these numbers of seeds can give, so with three "
+    'seeds per recipe p never reaches 0.05; docs/evaluation.md, "By training seed").'
 )
 TRAINING_SEED_GROUPS = ("aligned", "inconsistent")
 """The groups the terminal's training-seed tables show (scores.md and the CSVs hold all six)."""
