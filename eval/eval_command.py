@@ -335,8 +335,7 @@ def eval_command(
         else:
             dev = _device(device)
             wm, checkpoint_file = load_world_model(checkpoint, dev)
-            # the file a run folder resolved to (its newest *_last): a later checkpoint is another run
-            common["meta"]["checkpoint_file"] = str(checkpoint_file)
+            common["meta"]["checkpoint_file"] = str(checkpoint_file)  # a run folder's newest *_last
             overrides = planning_overrides(sets or [])
             if overrides:
                 from geomamba.config import apply_overrides
