@@ -127,7 +127,7 @@ def recipe_runs(tmp_path):
 
 
 def _csv(path):
-    return list(csv.DictReader(path.open()))
+    return list(csv.DictReader(path.read_text().splitlines()))
 
 
 def test_by_training_seed_groups_recipes_and_scores_them(recipe_runs):
