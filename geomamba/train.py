@@ -23,11 +23,11 @@ from pathlib import Path
 
 import torch
 from safetensors import safe_open
-from safetensors.torch import save_file
 
 from geomamba import precision
 from geomamba.config import RUN_CONFIG, GeoMambaConfig, TrainConfig, recorded_config_differences
 from geomamba.pointenc import LATENT_USE_FLOOR, PointAutoencoder, latent_probe
+from geomamba.tensor_files import write_safetensors
 from geomamba.world_model import build_model
 from goinav_sim.files import atomic_path, remove_stale_temporaries, temporary_name, write_atomic, write_error
 
@@ -100,8 +100,7 @@ def _batch_size(batch: dict) -> int:
 
 
 def _atomic_save(tensors: dict[str, torch.Tensor], path: Path, meta: dict[str, str]) -> None:
-    with atomic_path(path) as tmp:
-        save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(tmp), metadata=meta)
+    write_safetensors(path, tensors, meta)  # reproducible bytes: the same run, the same sha256
 
 
 def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:

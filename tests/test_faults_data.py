@@ -489,18 +489,10 @@ def test_train_failed_write_is_one_line_and_leaves_no_temporaries(
             _fail_open(mp, F, code, lambda p: "config.json" in p)
         elif site == "metrics":
             _fail_open(mp, T, code, lambda p: p.endswith("metrics.jsonl"))
-        else:
-            real = T.save_file
+        else:  # the checkpoint's bytes hit the disk in geomamba.tensor_files, the one safetensors writer
+            import geomamba.tensor_files as TF
 
-            def save_file(tensors, path, metadata=None):
-                if "checkpoints" in str(path):
-                    Path(path).write_bytes(b"partial")
-                    raise RuntimeError(
-                        f"Error while serializing: I/O error: {os.strerror(code)} (os error {code})"
-                    )
-                return real(tensors, path, metadata=metadata)
-
-            mp.setattr(T, "save_file", save_file)
+            _fail_open(mp, TF, code, lambda p: "checkpoints" in p)
         res = _train(cached_root, out)
     _cli_one_line(res, f"{reason} writing ")
     assert res.stderr.startswith("goinav train: ")
