@@ -7,6 +7,7 @@ see the same tokens at planning time; a run whose recorded encoder hash no longe
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
@@ -123,3 +124,21 @@ def test_malformed_checkpoint_metadata_is_refused(trained_run, tmp_path):
     )
     with pytest.raises(CheckpointError, match="position is not a JSON object"):
         load_world_model(run, "cpu")
+
+
+def test_a_resume_over_another_newest_checkpoint_is_refused(trained_run, tiny_dataset, tmp_path):  # noqa: F811
+    """run.json records the file a run folder resolved to: when the folder's newest *_last is another
+    file by the time of --resume (training went on), the resumed rollouts would mix two models."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(trained_run, run)
+    out = tmp_path / "results" / "r"
+    args = ["eval", "--checkpoint", run, "--dataset", tiny_dataset, "--limit", "1", "--seeds", "42",
+            "--planner-preset", "tiny", "--threads", "1", "--no-progress", "--out", out]  # fmt: skip
+    assert CliRunner().invoke(app, [str(a) for a in args], catch_exceptions=False).exit_code == 0
+    first = json.loads((out / "run.json").read_text())["checkpoint_file"]
+    Path(first).unlink()  # the newest *_last is now the other phase's
+    res = CliRunner().invoke(app, [str(a) for a in [*args, "--resume"]])
+    assert res.exit_code == 2, res.output
+    assert "checkpoint_file differs" in res.output and len(res.output.strip().splitlines()) == 1
