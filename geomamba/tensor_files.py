@@ -16,11 +16,10 @@ from __future__ import annotations
 import json
 import os
 import struct
-from pathlib import Path
 
 import torch
 
-from goinav_sim.files import atomic_path
+from goinav_sim.files import write_atomic
 
 HEADER_ALIGN = 8
 """Bytes the header's length is padded to (safetensors pads with spaces to 8)."""
@@ -45,8 +44,4 @@ def write_safetensors(
     path: str | os.PathLike, tensors: dict[str, torch.Tensor], metadata: dict[str, str] | None = None
 ) -> None:
     """Write :func:`safetensors_bytes` to ``path`` atomically (a killed writer leaves no half file)."""
-    data = safetensors_bytes(tensors, metadata)
-    with atomic_path(Path(path)) as tmp, open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
+    write_atomic(path, safetensors_bytes(tensors, metadata))

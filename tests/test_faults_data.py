@@ -489,10 +489,8 @@ def test_train_failed_write_is_one_line_and_leaves_no_temporaries(
             _fail_open(mp, F, code, lambda p: "config.json" in p)
         elif site == "metrics":
             _fail_open(mp, T, code, lambda p: p.endswith("metrics.jsonl"))
-        else:  # the checkpoint's bytes hit the disk in geomamba.tensor_files, the one safetensors writer
-            import geomamba.tensor_files as TF
-
-            _fail_open(mp, TF, code, lambda p: "checkpoints" in p)
+        else:  # the checkpoint's bytes (geomamba.tensor_files) hit the disk in the one atomic writer
+            _fail_open(mp, F, code, lambda p: "checkpoints" in p)
         res = _train(cached_root, out)
     _cli_one_line(res, f"{reason} writing ")
     assert res.stderr.startswith("goinav train: ")
