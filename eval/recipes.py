@@ -15,7 +15,8 @@ Task card (docs/evaluation.md, "By training seed"):
   with ties: the permutation distribution of midrank sums), the test of whether one recipe's
   training seeds tend to plan better than the other's (docs/evaluation.md says why the unit is the
   training seed).
-- Pure polars and the standard library: ``goinav score`` loads no model package.
+- polars, numpy and torch-free helpers (``eval.diagnose.metrics.rankdata``,
+  ``geomamba.config.differing_keys``): ``goinav score`` loads no model package.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from pathlib import Path
 
 import polars as pl
 
+from eval.diagnose.metrics import rankdata
 from eval.score import GROUPS, PART_KEYS, RunScore, ScoreReport, mean_sd
 
 RECIPE_FREE = PART_KEYS | {"name", "checkpoint", "checkpoint_file"}
@@ -58,15 +60,6 @@ def recipe_key(meta: dict) -> dict:
         key["model_config"] = {**config, "train": {k: v for k, v in config["train"].items() if k != "seed"}}
     key["checkpoint_stage"] = checkpoint_stage(meta)
     return key
-
-
-def _flat(d: object, prefix: str = "") -> dict[str, object]:
-    if not isinstance(d, dict):
-        return {prefix.rstrip("."): d}
-    out: dict[str, object] = {}
-    for k, v in d.items():
-        out.update(_flat(v, f"{prefix}{k}."))
-    return out
 
 
 @dataclass(frozen=True)
@@ -143,6 +136,8 @@ def recipes(report: ScoreReport) -> tuple[list[Recipe], list[str]]:
     """The report's runs grouped into recipes (in the order of their first run), and notes: runs
     without a training seed, and recipes in which two runs share a training seed (left out: they are
     not training seeds of one recipe, say two evaluations of one checkpoint under two names)."""
+    from geomamba.config import differing_keys  # torch-free, as eval.score's use of geomamba.config
+
     groups: list[tuple[dict, list[RunScore]]] = []
     notes: list[str] = []
     untrained = [r.name for r in report.runs if training_seed(r.meta) is None]
@@ -151,7 +146,7 @@ def recipes(report: ScoreReport) -> tuple[list[Recipe], list[str]]:
     for run in report.runs:
         if training_seed(run.meta) is None:
             continue
-        key = {**recipe_key(run.meta), "suite_sha256": run.suite.sha256}
+        key = recipe_key(run.meta)  # its suite_sha256 is the scored suite's (score_directory checks it)
         for k, members in groups:
             if k == key:
                 members.append(run)
@@ -174,13 +169,8 @@ def recipes(report: ScoreReport) -> tuple[list[Recipe], list[str]]:
         taken = {r.label for r in out}
         if label in taken:  # two recipes whose runs share a name pattern: number the later ones
             label = next(f"{label} ({i})" for i in itertools.count(2) if f"{label} ({i})" not in taken)
-        out.append(Recipe(label, tuple(members), tuple(seeds), key))
-    if out:
-        base = _flat(out[0].key)
-        for i, r in enumerate(out[1:], 1):
-            mine = _flat(r.key)
-            differs = tuple(sorted(k for k in set(base) | set(mine) if base.get(k) != mine.get(k)))
-            out[i] = Recipe(r.label, r.runs, r.seeds, r.key, differs)
+        differs = tuple(differing_keys(out[0].key, key)) if out else ()
+        out.append(Recipe(label, tuple(members), tuple(seeds), key, differs))
     return out, notes
 
 
@@ -211,21 +201,6 @@ def recipe_scores(recipe: Recipe, groups: Sequence[str] = GROUPS) -> tuple[list[
     return rows, notes
 
 
-def _midranks_doubled(values: Sequence[float]) -> list[int]:
-    """Twice the midrank of each value (integers, ties sharing the mean of their ranks)."""
-    order = sorted(range(len(values)), key=lambda i: values[i])
-    ranks = [0] * len(values)
-    i = 0
-    while i < len(order):
-        j = i
-        while j + 1 < len(order) and values[order[j + 1]] == values[order[i]]:
-            j += 1
-        for k in range(i, j + 1):
-            ranks[order[k]] = i + j + 2  # (i + 1 + j + 1) / 2, doubled
-        i = j + 1
-    return ranks
-
-
 def mann_whitney_exact(x: Sequence[float], y: Sequence[float]) -> float:
     """Two-sided exact Mann-Whitney (Wilcoxon rank-sum) p of samples ``x`` and ``y``: twice the
     smaller tail of the rank sum of ``x`` under every equally likely split of the pooled midranks
@@ -234,7 +209,8 @@ def mann_whitney_exact(x: Sequence[float], y: Sequence[float]) -> float:
     counts up to the last division."""
     if not x or not y:
         raise ValueError("both samples need at least one value")
-    ranks = _midranks_doubled([*x, *y])
+    # twice the midranks: integers (a midrank is a whole or half number), so the sums below are exact
+    ranks = [int(2 * r) for r in rankdata([*x, *y])]
     n1 = len(x)
     observed = sum(ranks[:n1])
     # ways[k][s]: subsets of k of the ranks seen so far whose doubled ranks sum to s
