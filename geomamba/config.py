@@ -261,6 +261,7 @@ class TrainConfig:
         "lambda_e",
         "lambda_p",
         "lambda_h",
+        "average_epochs",
     )
     """The fields only stage 2 reads: a run may start a new stage 2 from another run's stage 1
     (``goinav train --stage 2 --from RUN``) when every other field of the two configs agrees."""
@@ -310,6 +311,11 @@ class TrainConfig:
     """Teacher-loss weight on the predicted latent zhat (5.1)."""
     lambda_h: float = 0.1
     """Teacher-loss weight on the SSM hidden state H (5.1)."""
+    average_epochs: int = 0
+    """Weight averaging (SWA, Izmailov et al. 2018): each phase also writes
+    ``<phase>_average.safetensors``, the uniform mean of its weights at its last N epoch ends (kept as
+    ``<phase>_epoch<k>``), and the next phase starts from, and is taught by, that average instead of the
+    best-validation checkpoint (A.2.5). 0 = off, the paper's. docs/training.md, "Weight averaging"."""
     grad_clip: float = 0.0
     """Max gradient norm (0 = off, as in the paper)."""
     precision: str = "fp32"
@@ -430,6 +436,8 @@ class GeoMambaConfig:
                              "reads the hidden state out of the final latent)")  # fmt: skip
         if self.predictor.window < 1 or self.train.clip_frames < 2:
             raise ValueError("predictor.window must be >= 1 and train.clip_frames >= 2")
+        if self.train.average_epochs < 0:
+            raise ValueError(f"train.average_epochs={self.train.average_epochs} must be >= 0")
         if not 0.0 <= self.train.reverse_fraction <= 1.0:
             raise ValueError(f"train.reverse_fraction={self.train.reverse_fraction} must be in [0, 1]")
         if self.predictor.rollout_weight < 0:

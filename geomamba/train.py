@@ -6,7 +6,8 @@ cycle from it with a frozen teacher copy). Batch sources are callables
 ``train_batches(phase, epoch)``, ``val_batches(phase, epoch)`` and ``point_batches(epoch)``,
 deterministic in their arguments (``geomamba.data`` builds them); the trainer knows no files.
 A run directory holds ``config.json`` (with ``run_info``), ``metrics.jsonl``,
-``geometry_encoder.safetensors``, ``checkpoints/<phase>_{last,best}.safetensors`` and
+``geometry_encoder.safetensors``, ``checkpoints/<phase>_{last,best}.safetensors`` (with
+``train.average_epochs``, also the kept epoch ends and their mean ``<phase>_average``) and
 ``loss_curve.png``; ``resume=True`` continues exactly from the newest checkpoint.
 
 Curricula, the run directory and what exact resume guarantees: docs/training.md, section
@@ -439,6 +440,13 @@ def seed_stage2_run(source: str | Path, out: str | Path, cfg: GeoMambaConfig) ->
         p.name == f"{first}_last.safetensors" for p in ckpts
     ):
         raise ValueError(f"{source} has no finished stage 1 ({first}_best and {first}_last checkpoints)")
+    n, epochs = min(cfg.train.average_epochs, phases[0]["epochs"]), phases[0]["epochs"]
+    lacking = sorted(
+        {f"{first}_epoch{k}.safetensors" for k in range(epochs - n, epochs)} - {p.name for p in ckpts}
+    )
+    if lacking:  # weight averaging reads stage 1's last epoch ends (docs/training.md, "Weight averaging")
+        raise ValueError(f"{source} has no {lacking[0]}: train.average_epochs={cfg.train.average_epochs} averages "
+                         f"its stage 1's last {n} epoch ends (train it with --keep-epochs)")  # fmt: skip
     if out.exists():
         raise ValueError(f"{out} already exists: a new stage 2 needs a new --out")
     files = [p for p in (source / "geometry_encoder.safetensors", source / DECODER_FILE,
@@ -528,17 +536,18 @@ class _Curriculum:
         # A checkpoint taken at a phase boundary (epoch 0, batch 0) resumes as a fresh phase.
         resumed_inside = self.position["epoch"] > 0 or self.position["batch"] > 0
         fresh_phase = not (start_tensors is not None and pi == self.position["phase"] and resumed_inside)
+        averaged = pi > 0 and self.cfg.train.average_epochs > 0
+        if averaged and fresh_phase:
+            self.write_average(phases[pi - 1])  # a stage 1 copied by --from may have none yet
         if fresh_phase and pi > 0:
-            src = (
-                self.ckpt_dir
-                / f"{phases[pi - 1]['name']}_{'best' if phase['teacher'] else 'last'}.safetensors"
-            )
-            tensors, _ = read_checkpoint(src)
+            kind = "average" if averaged else "best" if phase["teacher"] else "last"
+            tensors, _ = read_checkpoint(self.ckpt_dir / f"{phases[pi - 1]['name']}_{kind}.safetensors")
             self.model.load_checkpoint_state_dict(_model_state(tensors))
         teacher = None
         if phase["teacher"]:
+            kind = "average" if averaged else "best"
             teacher = load_model(
-                self.ckpt_dir / f"{phases[pi - 1]['name']}_best.safetensors", vision, self.dev
+                self.ckpt_dir / f"{phases[pi - 1]['name']}_{kind}.safetensors", vision, self.dev
             )
         self.opt = torch.optim.AdamW(
             self.model.trainable_parameters(), lr=phase["lr"], weight_decay=self.cfg.train.weight_decay
@@ -577,12 +586,45 @@ class _Curriculum:
             self.save(f"{phase['name']}_last")
             if improved:
                 self.save(f"{phase['name']}_best")
-            if self.keep_epochs:  # the epoch's end, whatever its validation loss (docs/training.md)
+            # the epoch's end, whatever its validation loss (docs/training.md): kept on request, or
+            # because weight averaging will read it
+            if self.keep_epochs or epoch >= phase["epochs"] - self.cfg.train.average_epochs:
                 self.save(f"{phase['name']}_epoch{epoch}")
             self.log(f"{phase['name']} epoch {epoch}: val wm {val} ({time.perf_counter() - t0:.1f} s)")
         self.position.update(phase=pi + 1, epoch=0, batch=0, best_val=None)
         self.save(f"{phase['name']}_last")
+        if self.cfg.train.average_epochs > 0:
+            self.write_average(phase)
         return {"name": phase["name"], "best_val": best, "steps": self.position["step"]}
+
+    def write_average(self, phase: dict) -> Path:
+        """``<phase>_average``: the uniform mean of the weights at the phase's last
+        ``train.average_epochs`` epoch ends (geomamba.averaging), described by the last of them (its
+        config and position), so that writing it again gives the same bytes."""
+        from geomamba.averaging import write_average
+
+        n = min(self.cfg.train.average_epochs, phase["epochs"])
+        name = phase["name"]
+        epochs = [
+            self.ckpt_dir / f"{name}_epoch{k}.safetensors"
+            for k in range(phase["epochs"] - n, phase["epochs"])
+        ]
+        missing = [p.name for p in epochs if not p.is_file()]
+        if missing:
+            raise ValueError(f"train.average_epochs={self.cfg.train.average_epochs} averages {name}'s last {n} "
+                             f"epoch ends, but {self.ckpt_dir} has no {missing[0]} (train that stage with "
+                             "train.average_epochs set, or with --keep-epochs)")  # fmt: skip
+        out = self.ckpt_dir / f"{name}_average.safetensors"
+        if self.dist.main:
+            with safe_open(str(epochs[-1]), framework="pt") as f:
+                meta = {
+                    k: v
+                    for k, v in (f.metadata() or {}).items()
+                    if k in ("format_version", "config", "position")
+                }
+            write_average(out, epochs, meta)
+        self.dist.barrier()
+        return out
 
     def _updates(self, pi: int, phase: dict, epoch: int, skip: int, best, teacher, train_batches) -> bool:
         """One epoch of updates; False when ``stop_after_steps`` stopped it (after a checkpoint)."""

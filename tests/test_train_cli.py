@@ -40,10 +40,10 @@ def lines(path):
     return [json.loads(ln) for ln in path.read_text().splitlines() if ln]
 
 
-def model_tensors(out):
+def model_tensors(out, name="variational_last"):
     from geomamba.train import read_checkpoint
 
-    tensors, meta = read_checkpoint(out / "checkpoints" / "variational_last.safetensors")
+    tensors, meta = read_checkpoint(out / "checkpoints" / f"{name}.safetensors")
     return {k: v for k, v in tensors.items() if k.startswith("model.")}, meta["position"]
 
 
@@ -184,6 +184,34 @@ def test_a_new_stage_2_from_another_runs_stage_1(tiny_dataset, tiny_feature_cach
     _one_line_exit_2(run(*base_args(tiny_dataset, tiny_feature_cache, bad, *sets), "--stage", "2", "--from", linked),
                      "symbolic link")  # fmt: skip
     assert not bad.exists() and not list(tmp_path.glob(".*.tmp"))
+
+
+def test_a_new_stage_2_from_the_average_of_stage_1(tiny_dataset, tiny_feature_cache, tmp_path):  # noqa: F811
+    """--stage 2 --from RUN --set train.average_epochs=2 averages RUN's kept epoch ends into
+    aligned_average and starts there; a RUN that kept none is one line, exit 2, no folder."""
+    sets = ("train.stage1_epochs=2", "train.stage2_epochs=1")
+    kept, plain = tmp_path / "kept", tmp_path / "plain"
+    assert run(*base_args(tiny_dataset, tiny_feature_cache, kept, *sets), "--keep-epochs").exit_code == 0
+    assert run(*base_args(tiny_dataset, tiny_feature_cache, plain, *sets)).exit_code == 0
+    new = tmp_path / "new"
+    res = run(
+        *base_args(tiny_dataset, tiny_feature_cache, new, *sets, "train.average_epochs=2"),
+        "--stage",
+        "2",
+        "--from",
+        kept,
+    )
+    assert res.exit_code == 0, res.output
+    from geomamba.averaging import average_checkpoints
+
+    ck = new / "checkpoints"
+    mean = average_checkpoints([ck / "aligned_epoch0.safetensors", ck / "aligned_epoch1.safetensors"])
+    got = model_tensors(new, "aligned_average")[0]
+    assert mean.keys() == got.keys() and all(torch.equal(mean[k], got[k]) for k in mean)
+    bad = tmp_path / "bad"
+    _one_line_exit_2(run(*base_args(tiny_dataset, tiny_feature_cache, bad, *sets, "train.average_epochs=2"),
+                         "--stage", "2", "--from", plain), "--keep-epochs")  # fmt: skip
+    assert not bad.exists()
 
 
 def _one_line_exit_2(res, needle: str) -> None:
