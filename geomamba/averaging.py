@@ -23,10 +23,9 @@ from geomamba.tensor_files import write_safetensors
 MODEL_PREFIX = "model."
 
 
-def _model_tensors(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+def _model_tensors(path: Path) -> dict[str, torch.Tensor]:
     with safe_open(str(path), framework="pt") as f:
-        meta = dict(f.metadata() or {})
-        return {k: f.get_tensor(k) for k in f.keys() if k.startswith(MODEL_PREFIX)}, meta
+        return {k: f.get_tensor(k) for k in f.keys() if k.startswith(MODEL_PREFIX)}
 
 
 def average_checkpoints(paths: list[str | Path]) -> dict[str, torch.Tensor]:
@@ -38,7 +37,7 @@ def average_checkpoints(paths: list[str | Path]) -> dict[str, torch.Tensor]:
     dtypes: dict[str, torch.dtype] = {}
     first = Path(paths[0])
     for path in map(Path, paths):
-        tensors, _ = _model_tensors(path)
+        tensors = _model_tensors(path)
         if not tensors:
             raise ValueError(f"{path}: no model tensors to average")
         if total and tensors.keys() != total.keys():
