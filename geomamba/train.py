@@ -413,6 +413,13 @@ def _start_run_dir(cfg: GeoMambaConfig, out: Path, resume: bool, run_info: dict 
         write_atomic(config_path, body.encode())
 
 
+def averaged_epochs(cfg: GeoMambaConfig, phase: dict) -> list[str]:
+    """The checkpoint names ``train.average_epochs`` averages for ``phase``: its last N epoch ends
+    (all of them when it has fewer; none when averaging is off)."""
+    n = min(cfg.train.average_epochs, phase["epochs"])
+    return [f"{phase['name']}_epoch{k}.safetensors" for k in range(phase["epochs"] - n, phase["epochs"])]
+
+
 def seed_stage2_run(source: str | Path, out: str | Path, cfg: GeoMambaConfig) -> list[str]:
     """A new run folder ``out`` holding ``source``'s stage 1 (its stage-0 files, metrics and
     checkpoints of the first phase), so that ``train(cfg, out, resume=True)`` runs only a new stage 2
@@ -440,13 +447,12 @@ def seed_stage2_run(source: str | Path, out: str | Path, cfg: GeoMambaConfig) ->
         p.name == f"{first}_last.safetensors" for p in ckpts
     ):
         raise ValueError(f"{source} has no finished stage 1 ({first}_best and {first}_last checkpoints)")
-    n, epochs = min(cfg.train.average_epochs, phases[0]["epochs"]), phases[0]["epochs"]
-    lacking = sorted(
-        {f"{first}_epoch{k}.safetensors" for k in range(epochs - n, epochs)} - {p.name for p in ckpts}
-    )
+    lacking = [
+        name for name in averaged_epochs(cfg, phases[0]) if not (source / "checkpoints" / name).is_file()
+    ]
     if lacking:  # weight averaging reads stage 1's last epoch ends (docs/training.md, "Weight averaging")
         raise ValueError(f"{source} has no {lacking[0]}: train.average_epochs={cfg.train.average_epochs} averages "
-                         f"its stage 1's last {n} epoch ends (train it with --keep-epochs)")  # fmt: skip
+                         "its stage 1's last epoch ends (train it with --keep-epochs)")  # fmt: skip
     if out.exists():
         raise ValueError(f"{out} already exists: a new stage 2 needs a new --out")
     files = [p for p in (source / "geometry_encoder.safetensors", source / DECODER_FILE,
@@ -599,29 +605,20 @@ class _Curriculum:
 
     def write_average(self, phase: dict) -> Path:
         """``<phase>_average``: the uniform mean of the weights at the phase's last
-        ``train.average_epochs`` epoch ends (geomamba.averaging), described by the last of them (its
-        config and position), so that writing it again gives the same bytes."""
+        ``train.average_epochs`` epoch ends (geomamba.averaging), with this run's config and the last
+        averaged epoch's position, so that writing it again gives the same bytes."""
         from geomamba.averaging import write_average
 
-        n = min(self.cfg.train.average_epochs, phase["epochs"])
-        name = phase["name"]
-        epochs = [
-            self.ckpt_dir / f"{name}_epoch{k}.safetensors"
-            for k in range(phase["epochs"] - n, phase["epochs"])
-        ]
+        epochs = [self.ckpt_dir / name for name in averaged_epochs(self.cfg, phase)]
         missing = [p.name for p in epochs if not p.is_file()]
         if missing:
-            raise ValueError(f"train.average_epochs={self.cfg.train.average_epochs} averages {name}'s last {n} "
-                             f"epoch ends, but {self.ckpt_dir} has no {missing[0]} (train that stage with "
+            raise ValueError(f"train.average_epochs={self.cfg.train.average_epochs} averages {phase['name']}'s "
+                             f"last epoch ends, but {self.ckpt_dir} has no {missing[0]} (train that stage with "
                              "train.average_epochs set, or with --keep-epochs)")  # fmt: skip
-        out = self.ckpt_dir / f"{name}_average.safetensors"
+        out = self.ckpt_dir / f"{phase['name']}_average.safetensors"
         if self.dist.main:
-            with safe_open(str(epochs[-1]), framework="pt") as f:
-                meta = {
-                    k: v
-                    for k, v in (f.metadata() or {}).items()
-                    if k in ("format_version", "config", "position")
-                }
+            meta = {"format_version": FORMAT_VERSION, "config": self.cfg.to_json(),
+                    "position": json.dumps(checkpoint_position(epochs[-1]))}  # fmt: skip
             write_average(out, epochs, meta)
         self.dist.barrier()
         return out

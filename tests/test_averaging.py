@@ -81,13 +81,18 @@ def _model(path):
     return {k: v for k, v in read_checkpoint(path)[0].items() if k.startswith("model.")}
 
 
-def test_stage_2_starts_from_and_is_taught_by_the_average(tmp_path):
+def test_stage_2_starts_from_and_is_taught_by_the_average(tmp_path, monkeypatch):
     """train.average_epochs=2: aligned_epoch0/1 are kept and averaged into aligned_average; with a zero
     stage-2 learning rate the online weights stay where stage 2 started, so they are the average's
     (the EMA shadows still move towards them); without averaging they are aligned_best's."""
+    import geomamba.train as trainer
+
+    teachers, load = [], trainer.load_model
+    monkeypatch.setattr(trainer, "load_model", lambda path, *a: teachers.append(path.name) or load(path, *a))
     cfg = cfg_small("train.stage1_epochs=3", "train.average_epochs=2", "train.stage2_lr=0.0")
     src = source(cfg)
     train(cfg, tmp_path / "avg", src, val_batches=src, log=lambda s: None)
+    assert teachers == ["aligned_average.safetensors"]
     ck = tmp_path / "avg" / "checkpoints"
     assert {p.name for p in ck.glob("aligned_epoch*")} == {
         "aligned_epoch1.safetensors",
@@ -97,7 +102,8 @@ def test_stage_2_starts_from_and_is_taught_by_the_average(tmp_path):
     e1, e2 = _model(ck / "aligned_epoch1.safetensors"), _model(ck / "aligned_epoch2.safetensors")
     for k in mean:
         assert torch.equal(mean[k], ((e1[k].double() + e2[k].double()) / 2).to(e1[k].dtype)), k
-    assert read_checkpoint(ck / "aligned_average.safetensors")[1]["position"]["epoch"] == 3
+    _, meta = read_checkpoint(ck / "aligned_average.safetensors")
+    assert meta["position"]["epoch"] == 3 and meta["config"]["train"]["average_epochs"] == 2
     online = [k for k in mean if ".shadow." not in k]
     assert online and any(not torch.equal(e1[k], e2[k]) for k in online)
     final = _model(ck / "variational_last.safetensors")
@@ -105,6 +111,7 @@ def test_stage_2_starts_from_and_is_taught_by_the_average(tmp_path):
     plain = tmp_path / "plain"
     cfg0 = cfg_small("train.stage1_epochs=3", "train.stage2_lr=0.0")
     train(cfg0, plain, src, val_batches=src, log=lambda s: None)
+    assert teachers[1:] == ["aligned_best.safetensors"]
     assert not any((plain / "checkpoints").glob("aligned_epoch*"))
     assert not any((plain / "checkpoints").glob("*_average*"))
     best, final0 = (
