@@ -7,7 +7,8 @@ dtypes, and agree exactly on any tensor that is not floating point (a count is n
 ``write_average`` stores the mean as a checkpoint (no optimizer, no RNG: nothing resumes from it)
 whose metadata names the files averaged. The trainer uses it when ``train.average_epochs`` > 0: the
 next phase starts from, and is taught by, the average instead of the best-validation checkpoint.
-Why and what it measured: docs/training.md, "Weight averaging".
+How it is used: docs/training.md, "Weight averaging"; what it measured: docs/model.md,
+"Weight averaging of stage 1, seed by seed".
 """
 
 from __future__ import annotations
