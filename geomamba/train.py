@@ -420,6 +420,18 @@ def averaged_epochs(cfg: GeoMambaConfig, phase: dict) -> list[str]:
     return [f"{phase['name']}_epoch{k}.safetensors" for k in range(phase["epochs"] - n, phase["epochs"])]
 
 
+def averaged_epoch_files(cfg: GeoMambaConfig, phase: dict, ckpt_dir: Path) -> list[Path]:
+    """:func:`averaged_epochs` in ``ckpt_dir``; ValueError naming the first that is not there
+    (docs/training.md, "Weight averaging")."""
+    files = [ckpt_dir / name for name in averaged_epochs(cfg, phase)]
+    missing = next((p for p in files if not p.is_file()), None)
+    if missing is not None:
+        raise ValueError(f"{ckpt_dir} has no {missing.name}: train.average_epochs={cfg.train.average_epochs} "
+                         f"averages {phase['name']}'s last epoch ends (train that stage with --keep-epochs "
+                         "or with train.average_epochs set)")  # fmt: skip
+    return files
+
+
 def seed_stage2_run(source: str | Path, out: str | Path, cfg: GeoMambaConfig) -> list[str]:
     """A new run folder ``out`` holding ``source``'s stage 1 (its stage-0 files, metrics and
     checkpoints of the first phase), so that ``train(cfg, out, resume=True)`` runs only a new stage 2
@@ -442,17 +454,14 @@ def seed_stage2_run(source: str | Path, out: str | Path, cfg: GeoMambaConfig) ->
         raise ValueError(f"{source} was trained with other values of {', '.join(differ[:4])}: only "
                          f"{', '.join(sorted(stage2))} may differ from its stage 1")  # fmt: skip
     first = phases[0]["name"]
-    ckpts = sorted((source / "checkpoints").glob(f"{first}_*.safetensors"))
+    # not its average: the new run writes its own from the copied epoch ends (its average_epochs may differ)
+    ckpts = [p for p in sorted((source / "checkpoints").glob(f"{first}_*.safetensors"))
+             if p.name != f"{first}_average.safetensors"]  # fmt: skip
     if not any(p.name == f"{first}_best.safetensors" for p in ckpts) or not any(
         p.name == f"{first}_last.safetensors" for p in ckpts
     ):
         raise ValueError(f"{source} has no finished stage 1 ({first}_best and {first}_last checkpoints)")
-    lacking = [
-        name for name in averaged_epochs(cfg, phases[0]) if not (source / "checkpoints" / name).is_file()
-    ]
-    if lacking:  # weight averaging reads stage 1's last epoch ends (docs/training.md, "Weight averaging")
-        raise ValueError(f"{source} has no {lacking[0]}: train.average_epochs={cfg.train.average_epochs} averages "
-                         "its stage 1's last epoch ends (train it with --keep-epochs)")  # fmt: skip
+    averaged_epoch_files(cfg, phases[0], source / "checkpoints")  # what the new stage 2 will average
     if out.exists():
         raise ValueError(f"{out} already exists: a new stage 2 needs a new --out")
     files = [p for p in (source / "geometry_encoder.safetensors", source / DECODER_FILE,
@@ -543,8 +552,9 @@ class _Curriculum:
         resumed_inside = self.position["epoch"] > 0 or self.position["batch"] > 0
         fresh_phase = not (start_tensors is not None and pi == self.position["phase"] and resumed_inside)
         averaged = pi > 0 and self.cfg.train.average_epochs > 0
-        if averaged and fresh_phase:
-            self.write_average(phases[pi - 1])  # a stage 1 copied by --from may have none yet
+        average = self.ckpt_dir / f"{phases[pi - 1]['name']}_average.safetensors"
+        if averaged and fresh_phase and not average.is_file():
+            self.write_average(phases[pi - 1])  # a stage 1 copied by --from has none yet
         if fresh_phase and pi > 0:
             kind = "average" if averaged else "best" if phase["teacher"] else "last"
             tensors, _ = read_checkpoint(self.ckpt_dir / f"{phases[pi - 1]['name']}_{kind}.safetensors")
@@ -594,8 +604,9 @@ class _Curriculum:
                 self.save(f"{phase['name']}_best")
             # the epoch's end, whatever its validation loss (docs/training.md): kept on request, or
             # because weight averaging will read it
-            if self.keep_epochs or epoch >= phase["epochs"] - self.cfg.train.average_epochs:
-                self.save(f"{phase['name']}_epoch{epoch}")
+            kept = f"{phase['name']}_epoch{epoch}"
+            if self.keep_epochs or f"{kept}.safetensors" in averaged_epochs(self.cfg, phase):
+                self.save(kept)
             self.log(f"{phase['name']} epoch {epoch}: val wm {val} ({time.perf_counter() - t0:.1f} s)")
         self.position.update(phase=pi + 1, epoch=0, batch=0, best_val=None)
         self.save(f"{phase['name']}_last")
@@ -609,12 +620,7 @@ class _Curriculum:
         averaged epoch's position, so that writing it again gives the same bytes."""
         from geomamba.averaging import write_average
 
-        epochs = [self.ckpt_dir / name for name in averaged_epochs(self.cfg, phase)]
-        missing = [p.name for p in epochs if not p.is_file()]
-        if missing:
-            raise ValueError(f"train.average_epochs={self.cfg.train.average_epochs} averages {phase['name']}'s "
-                             f"last epoch ends, but {self.ckpt_dir} has no {missing[0]} (train that stage with "
-                             "train.average_epochs set, or with --keep-epochs)")  # fmt: skip
+        epochs = averaged_epoch_files(self.cfg, phase, self.ckpt_dir)
         out = self.ckpt_dir / f"{phase['name']}_average.safetensors"
         if self.dist.main:
             meta = {"format_version": FORMAT_VERSION, "config": self.cfg.to_json(),
