@@ -28,7 +28,7 @@ from typing import Any
 
 from eval.planners import DEFAULT_PLANNER
 from eval.policies import EpisodeKey, PlannerPolicy, Policy
-from eval.rollouts import FORMAT, SIDE_CAR, naming, write_rollouts
+from eval.rollouts import FORMAT, JOB_FILES, SIDE_CAR, naming, write_rollouts
 from eval.runner import check_selection, load_finished, run_episodes, run_parallel
 from goinav_sim.files import sha256_file, write_atomic  # the suite hash the scorer checks, by the same code
 
@@ -103,25 +103,21 @@ def dataset_suite_path(dataset: str | Path) -> Path:
     return Path(dataset) / "suite.parquet"
 
 
-JOB_SOURCES = ("suite", "val")
-"""Where ``goinav eval`` takes its jobs: the dataset's suite (the test set) or its validation jobs."""
-VAL_JOBS = "val_jobs.parquet"
-"""The validation jobs a ``--jobs val`` run plays, written into its run folder (the run's suite file)."""
-
-
-def validation_suite_file(dataset: str | Path, out_dir: str | Path) -> Path:
-    """``OUT/val_jobs.parquet``: the dataset's validation jobs as a suite file
-    (``goinav_data.suite.validation_suite``), which run.json names as the run's suite so that
-    ``goinav score`` and ``--resume`` check it like any suite (docs/evaluation.md, "Validation jobs").
-    Written atomically; an existing file is kept when it holds the same jobs, and a ValueError names
-    one that differs (the run folder was played on another dataset), so nothing is overwritten."""
+def validation_suite_file(dataset: str | Path, out_dir: str | Path, jobs: str = "val") -> Path:
+    """``OUT/val_jobs.parquet`` (``jobs="val"``: the dataset's validation jobs,
+    ``goinav_data.tables.validation_suite``) or ``OUT/val_suite_jobs.parquet`` (``"val-suite"``: the
+    suite's composition on the validation layouts, ``validation_layout_suite``) as a suite file, which
+    run.json names as the run's suite so that ``goinav score`` and ``--resume`` check it like any
+    suite (docs/evaluation.md, "Validation jobs"). Written atomically; an existing file is kept when it
+    holds the same jobs, and a ValueError names one that differs (the run folder was played on another
+    dataset), so nothing is overwritten."""
     import io
 
     from goinav_data.suite import write_parquet_atomic
-    from goinav_data.tables import validation_suite
+    from goinav_data.tables import validation_layout_suite, validation_suite
 
-    path = Path(out_dir) / VAL_JOBS
-    df = validation_suite(dataset)
+    path = Path(out_dir) / JOB_FILES[jobs]
+    df = (validation_suite if jobs == "val" else validation_layout_suite)(dataset)
     if df.height == 0:
         raise ValueError(f"{dataset}: the dataset has no validation episodes (split 'val')")
     if path.is_file():

@@ -164,14 +164,23 @@ def _shard(text: str | None) -> tuple[int, int] | None:
     fail(f"--shard {text!r}: expected K/N with 1 <= K <= N, e.g. --shard 1/2")
 
 
+def _check_jobs(jobs: str) -> None:
+    """``--jobs``: one of ``eval.rollouts.JOB_SOURCES``, or a one-line failure."""
+    from eval.rollouts import JOB_SOURCES
+
+    if jobs not in JOB_SOURCES:
+        fail(f"unknown --jobs {jobs!r} (choose from {', '.join(JOB_SOURCES)})")
+
+
 def _jobs_file(jobs: str, dataset: Path, out: Path, suite_file: Path) -> Path:
-    """The suite file a run plays: the dataset's, or with ``--jobs val`` OUT/val_jobs.parquet
-    (written once the model has loaded, so a failed start leaves no run folder behind)."""
-    if jobs != "val":
+    """The suite file a run plays: the dataset's, or with ``--jobs val`` / ``val-suite``
+    OUT/val_jobs.parquet / OUT/val_suite_jobs.parquet (written once the model has loaded, so a failed
+    start leaves no run folder behind)."""
+    if jobs == "suite":
         return suite_file
     from eval.closed_loop import validation_suite_file
 
-    return validation_suite_file(dataset, out)
+    return validation_suite_file(dataset, out, jobs)
 
 
 def _device(name: str) -> str:
@@ -212,8 +221,8 @@ def eval_command(
     jobs: str = typer.Option(
         "suite",
         "--jobs",
-        help="suite (the test set, A.1.6) or val: the validation layouts' jobs, for choosing a checkpoint, "
-        "seed or setting without the test set (kept in the run folder).",
+        help="suite (the test set, A.1.6); for choices without it, val (the validation episodes' jobs) or "
+        "val-suite (the suite's conditions on the validation layouts), kept in the run folder.",
     ),
     group: str = typer.Option("all", "--group", help="Which jobs: aligned, inconsistent or all (A.1.6)."),
     old_group: str | None = typer.Option(None, "--suite", hidden=True, help="Deprecated: --group."),
@@ -283,7 +292,7 @@ def eval_command(
     ),
 ) -> None:
     """Play every (job, seed) of a suite in the simulator and write the rollouts (docs/contracts.md)."""
-    from eval.closed_loop import JOB_SOURCES, SUITES, dataset_suite_path, evaluate, evaluate_model
+    from eval.closed_loop import SUITES, dataset_suite_path, evaluate, evaluate_model
     from eval.planners import PlannerError, get_planner
     from eval.policies import POLICY_NAMES, ReferencePolicyFactory
 
@@ -302,8 +311,7 @@ def eval_command(
         fail(f"unknown --policy {policy!r} (choose from {', '.join(POLICY_NAMES)})")
     if suite not in SUITES:
         fail(f"unknown --group {suite!r} (choose from {', '.join(SUITES)})")
-    if jobs not in JOB_SOURCES:
-        fail(f"unknown --jobs {jobs!r} (choose from {', '.join(JOB_SOURCES)})")
+    _check_jobs(jobs)
     try:
         spec = get_planner(planner)
     except PlannerError as exc:
@@ -320,7 +328,7 @@ def eval_command(
     common = dict(
         dataset=dataset, suite=suite, limit=limit, per_condition=per_condition, shard=_shard(shard), resume=resume,
         record=record, batch_envs=batch_envs,
-        name=name, progress=progress, meta={"jobs": "val"} if jobs == "val" else {},
+        name=name, progress=progress, meta={"jobs": jobs} if jobs != "suite" else {},
     )  # fmt: skip
     if threads:
         import torch

@@ -35,6 +35,17 @@ FORMAT = f"{FORMAT_NAME}/{FORMAT_MAJOR}"
 SIDE_CAR = "rollouts.partial.jsonl"
 """Finished rollouts of an unfinished run, one JSON row a line (appended and flushed each)."""
 
+JOB_SOURCES = {
+    "suite": "the dataset's suite",
+    "val": "the dataset's validation jobs",
+    "val-suite": "the suite's conditions on the validation layouts",
+}
+"""Where ``goinav eval --jobs`` takes a run's jobs (run.json ``jobs``, absent for the suite, the test
+set): the validation sources choose a checkpoint, seed or setting without it (docs/evaluation.md,
+"Validation jobs")."""
+JOB_FILES = {"val": "val_jobs.parquet", "val-suite": "val_suite_jobs.parquet"}
+"""The run-folder file a validation source's jobs are written to (run.json names it as the run's suite)."""
+
 
 @dataclass(frozen=True)
 class RolloutColumn:

@@ -31,7 +31,7 @@ import pyarrow.parquet as pq
 
 from eval.crossing import rollout_crosses
 from eval.geodesic import ROOM_HALF, GeodesicOracle
-from eval.rollouts import SCORED_COLUMNS, SIDE_CAR, format_problem
+from eval.rollouts import JOB_FILES, JOB_SOURCES, SCORED_COLUMNS, SIDE_CAR, format_problem
 
 # The condition vocabulary is the simulator's registry, read at call time; importing it loads numpy
 # only (no SAPIEN, torch or open3d: tests/test_score.py checks in a fresh process).
@@ -1280,9 +1280,10 @@ def score_directory(root: str | Path, suite: str | Path | None = None, partial: 
                     for g, s in by_seeds.items()
                 )
             )
-        if meta.get("jobs") == "val":  # goinav eval --jobs val: for model choice, never a test result
+        if meta.get("jobs") in JOB_FILES:  # goinav eval --jobs val...: for model choice, never a test result
             report.notes.append(
-                f"{meta['name']}: plays the dataset's validation jobs (goinav eval --jobs val), not its suite"
+                f"{meta['name']}: plays {JOB_SOURCES[meta['jobs']]} (goinav eval --jobs {meta['jobs']}), "
+                "not its suite"
             )
         mismatch = int((per["success"] != per["reported_success"]).sum())
         if mismatch:

@@ -184,7 +184,7 @@ class Recipe:
         return json.loads(json.dumps(d))
 
     def sha256(self) -> str:
-        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
+        return recipe_dict_sha256(self.to_dict())
 
     def source(self, family: str) -> SourceSpec:
         for s in self.sources:
@@ -426,6 +426,29 @@ def parse_recipe(data: dict[str, Any], origin: str = "<recipe>") -> Recipe:
         scene_version=scene_version,
         raw=data,
     )
+
+
+def recipe_dict_sha256(data: Any) -> str:
+    """The recipe hash a manifest records (``recipe_sha256``) of a recipe's canonical form
+    (:meth:`Recipe.to_dict`, what the manifest's ``recipe`` holds)."""
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
+
+
+def manifest_suite(data: Any, origin: str) -> tuple[SuiteSpec, dict[str, SplitSpec]]:
+    """The suite table and the splits of a manifest's ``recipe`` (the :meth:`Recipe.to_dict` form),
+    checked as a recipe file's are (RecipeError naming ``origin`` and the key): what a dataset root
+    says about its suite without the recipe file (``goinav_data.tables.validation_layout_suite``)."""
+    if not isinstance(data, dict) or not isinstance(data.get("splits"), dict):
+        raise RecipeError(f"{origin}: splits: missing")
+    splits = {
+        k: {kk: vv for kk, vv in v.items() if kk != "name"} if isinstance(v, dict) else v
+        for k, v in data["splits"].items()
+    }  # to_dict repeats each split's name inside it; the recipe file does not
+    r = _Reader(origin, {"splits": splits, "suite": data.get("suite", {})})
+    parsed = _parse_splits(r)
+    suite = _parse_suite(r, parsed)
+    r.done()
+    return suite, parsed
 
 
 def load_recipe(path: str | Path) -> Recipe:

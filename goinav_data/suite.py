@@ -17,12 +17,13 @@ of the written file depend on nothing but the recipe and the simulator version.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import polars as pl
 
-from goinav_data.recipe import Recipe
+from goinav_data.recipe import Recipe, SuiteSpec
 from goinav_sim.condition import Condition, aligned_variants
 from goinav_sim.files import atomic_path
 
@@ -61,8 +62,13 @@ SUITE_SCHEMA: dict[str, pl.DataType] = {
 
 def suite_assignment(recipe: Recipe) -> list[tuple[int, Condition]]:
     """The (layout_id, condition) pairs of the suite, in file order (see the module docstring)."""
-    spec = recipe.suite
-    layouts = list(recipe.splits[spec.split].layouts)
+    return assignment_on_layouts(recipe.suite, recipe.splits[recipe.suite.split].layouts)
+
+
+def assignment_on_layouts(spec: SuiteSpec, layouts: Sequence[int]) -> list[tuple[int, Condition]]:
+    """The suite's (layout_id, condition) pairs on ``layouts``: the rule of the module docstring with
+    n = len(layouts) (a variant asked on more layouts than there are takes each once)."""
+    layouts = list(layouts)
     n = len(layouts)
     pairs: list[tuple[int, Condition]] = []
     variants = aligned_variants()
@@ -120,11 +126,17 @@ def job_row(
 
 def build_suite(recipe: Recipe) -> pl.DataFrame:
     """The recipe's evaluation jobs as a DataFrame with :data:`SUITE_SCHEMA` (no simulation)."""
+    return jobs_on_layouts(recipe.suite, recipe.splits[recipe.suite.split].layouts)
+
+
+def jobs_on_layouts(spec: SuiteSpec, layouts: Sequence[int]) -> pl.DataFrame:
+    """The jobs of :func:`assignment_on_layouts` as a DataFrame with :data:`SUITE_SCHEMA`: the suite
+    itself on the suite split's layouts, its mirror on the validation layouts (``goinav eval --jobs
+    val-suite``; docs/evaluation.md, "Validation jobs")."""
     from goinav_sim.jobs import make_job, validate_job
 
-    spec = recipe.suite
     rows = []
-    for layout_id, cond in suite_assignment(recipe):
+    for layout_id, cond in assignment_on_layouts(spec, layouts):
         job = make_job(layout_id, cond)
         row = job_row(job, cond, job["job_id"], spec.max_blocks, spec.success_radius)
         validate_job({**job, **row})

@@ -327,3 +327,29 @@ def validation_suite(root: str | Path):
         validate_job({**job, **row})
         rows.append(row)
     return pl.DataFrame(rows, schema=SUITE_SCHEMA, orient="row")
+
+
+def validation_layout_suite(root: str | Path):
+    """The suite's composition on the validation layouts (``goinav eval --jobs val-suite``): the
+    recipe's ``[suite]`` rule (A.1.6: every aligned variant and every inconsistent condition, each on
+    ``layouts_per_condition`` layouts; ``goinav_data.suite.jobs_on_layouts``) applied to the
+    validation split instead of the test split, so a choice is judged on the suite's mix of
+    conditions without its layouts. The validation episodes' jobs (:func:`validation_suite`) hold only
+    the five physical inconsistent conditions, four of them with a curtain (docs/evaluation.md,
+    "Validation jobs"). The suite table and the splits come from the manifest's recipe, checked
+    against its ``recipe_sha256`` and as a recipe file is; a bad one raises ``DatasetError``."""
+    from goinav_data.recipe import RecipeError, manifest_suite, recipe_dict_sha256
+    from goinav_data.suite import jobs_on_layouts
+
+    root = Path(root)
+    if not (root / MANIFEST).is_file():
+        raise DatasetError(f"{root}: not a dataset root (no {MANIFEST})")
+    m = read_manifest(root)
+    recipe = m.get("recipe")
+    if recipe_dict_sha256(recipe) != m.get("recipe_sha256"):
+        raise DatasetError(f"{root / MANIFEST}: its recipe does not match its recipe_sha256")
+    try:
+        spec, splits = manifest_suite(recipe, origin=f"{root / MANIFEST} recipe")
+    except RecipeError as e:
+        raise DatasetError(str(e)) from None
+    return jobs_on_layouts(spec, splits["val"].layouts)
