@@ -67,7 +67,9 @@ def suite_assignment(recipe: Recipe) -> list[tuple[int, Condition]]:
 
 def assignment_on_layouts(spec: SuiteSpec, layouts: Sequence[int]) -> list[tuple[int, Condition]]:
     """The suite's (layout_id, condition) pairs on ``layouts``: the rule of the module docstring with
-    n = len(layouts) (a variant asked on more layouts than there are takes each once)."""
+    n = len(layouts). A position the rule reaches twice modulo n is taken once, so a split with fewer
+    layouts than asked gives fewer jobs (the ten validation layouts: every aligned variant on all ten,
+    as 3 and 10 are coprime)."""
     layouts = list(layouts)
     n = len(layouts)
     pairs: list[tuple[int, Condition]] = []
