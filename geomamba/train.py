@@ -515,6 +515,10 @@ class _Curriculum:
         self.precision = prec  # what this device runs (precision.resolve of train.precision)
         self.keep_epochs = False  # also keep <phase>_epoch<k> at every epoch's end
 
+    def checkpoint(self, phase: dict, kind: str) -> Path:
+        """``<phase>_<kind>.safetensors`` in the run's checkpoint folder (best, last, average, epochK)."""
+        return self.ckpt_dir / f"{phase['name']}_{kind}.safetensors"
+
     def save(self, name: str) -> None:
         if self.dist.main:
             save_checkpoint(
@@ -552,19 +556,16 @@ class _Curriculum:
         resumed_inside = self.position["epoch"] > 0 or self.position["batch"] > 0
         fresh_phase = not (start_tensors is not None and pi == self.position["phase"] and resumed_inside)
         averaged = pi > 0 and self.cfg.train.average_epochs > 0
-        average = self.ckpt_dir / f"{phases[pi - 1]['name']}_average.safetensors"
-        if averaged and fresh_phase and not average.is_file():
+        if averaged and fresh_phase and not self.checkpoint(phases[pi - 1], "average").is_file():
             self.write_average(phases[pi - 1])  # a stage 1 copied by --from has none yet
         if fresh_phase and pi > 0:
             kind = "average" if averaged else "best" if phase["teacher"] else "last"
-            tensors, _ = read_checkpoint(self.ckpt_dir / f"{phases[pi - 1]['name']}_{kind}.safetensors")
+            tensors, _ = read_checkpoint(self.checkpoint(phases[pi - 1], kind))
             self.model.load_checkpoint_state_dict(_model_state(tensors))
         teacher = None
         if phase["teacher"]:
             kind = "average" if averaged else "best"
-            teacher = load_model(
-                self.ckpt_dir / f"{phases[pi - 1]['name']}_{kind}.safetensors", vision, self.dev
-            )
+            teacher = load_model(self.checkpoint(phases[pi - 1], kind), vision, self.dev)
         self.opt = torch.optim.AdamW(
             self.model.trainable_parameters(), lr=phase["lr"], weight_decay=self.cfg.train.weight_decay
         )
@@ -621,7 +622,7 @@ class _Curriculum:
         from geomamba.averaging import write_average
 
         epochs = averaged_epoch_files(self.cfg, phase, self.ckpt_dir)
-        out = self.ckpt_dir / f"{phase['name']}_average.safetensors"
+        out = self.checkpoint(phase, "average")
         if self.dist.main:
             meta = {"format_version": FORMAT_VERSION, "config": self.cfg.to_json(),
                     "position": json.dumps(checkpoint_position(epochs[-1]))}  # fmt: skip
