@@ -272,6 +272,14 @@ def corruption_of(noise: str | None, corruption_seed: int, layout_id: int):
     return sample_corruption(noise, int(corruption_seed), int(layout_id))
 
 
+def _root_manifest(root: Path) -> dict:
+    """The manifest of a dataset root, for the validation-job readers (DatasetError, one line, when
+    ``root`` is not one)."""
+    if not (root / MANIFEST).is_file():
+        raise DatasetError(f"{root}: not a dataset root (no {MANIFEST})")
+    return read_manifest(root)
+
+
 def validation_jobs(root: str | Path) -> list[dict]:
     """The jobs a dataset's validation episodes were generated from (``episodes.parquet`` ``job_json``,
     one per job id, sorted by it), each checked by ``goinav_sim.jobs.validate_job``: start states and
@@ -286,9 +294,7 @@ def validation_jobs(root: str | Path) -> list[dict]:
     from goinav_sim.jobs import validate_job
 
     root = Path(root)
-    if not (root / MANIFEST).is_file():
-        raise DatasetError(f"{root}: not a dataset root (no {MANIFEST})")
-    FileChecker(root, read_manifest(root)).check(INDEX_FILES["episodes"])
+    FileChecker(root, _root_manifest(root)).check(INDEX_FILES["episodes"])
     try:
         eps = pl.read_parquet(root / INDEX_FILES["episodes"], columns=["episode_id", "split", "job_json"])
     except (OSError, pl.exceptions.PolarsError) as e:
@@ -342,9 +348,7 @@ def validation_layout_suite(root: str | Path):
     from goinav_data.suite import jobs_on_layouts
 
     root = Path(root)
-    if not (root / MANIFEST).is_file():
-        raise DatasetError(f"{root}: not a dataset root (no {MANIFEST})")
-    m = read_manifest(root)
+    m = _root_manifest(root)
     recipe = m.get("recipe")
     if recipe_dict_sha256(recipe) != m.get("recipe_sha256"):
         raise DatasetError(f"{root / MANIFEST}: its recipe does not match its recipe_sha256")
