@@ -172,6 +172,22 @@ def _check_jobs(jobs: str) -> None:
         fail(f"unknown --jobs {jobs!r} (choose from {', '.join(JOB_SOURCES)})")
 
 
+def _suite_file(dataset: Path) -> Path:
+    """The dataset's suite.parquet, or a one-line failure where ``dataset`` is not a dataset root
+    (``goinav_data.integrity.check_root``) or holds no suite."""
+    from eval.closed_loop import dataset_suite_path
+    from goinav_data.integrity import check_root
+
+    try:
+        check_root(dataset)
+    except DatasetError as exc:
+        fail(str(exc))
+    suite_file = dataset_suite_path(dataset)
+    if not suite_file.is_file():
+        fail(f"{dataset}: no suite.parquet in this dataset root; run `goinav generate` first")
+    return suite_file
+
+
 def _jobs_file(jobs: str, dataset: Path, out: Path, suite_file: Path) -> Path:
     """The suite file a run plays: the dataset's, or with ``--jobs val`` / ``val-suite``
     OUT/val_jobs.parquet / OUT/val_suite_jobs.parquet (written once the model has loaded, so a failed
@@ -292,7 +308,7 @@ def eval_command(
     ),
 ) -> None:
     """Play every (job, seed) of a suite in the simulator and write the rollouts (docs/contracts.md)."""
-    from eval.closed_loop import SUITES, dataset_suite_path, evaluate, evaluate_model
+    from eval.closed_loop import SUITES, evaluate, evaluate_model
     from eval.planners import PlannerError, get_planner
     from eval.policies import POLICY_NAMES, ReferencePolicyFactory
 
@@ -320,9 +336,7 @@ def eval_command(
         planner_cfg = spec.config(planner_preset)
     except PlannerError as exc:
         fail(f"--planner-preset: {exc}")
-    suite_file = dataset_suite_path(dataset)
-    if not suite_file.is_file():
-        fail(f"{dataset} is not a dataset root (no suite.parquet); run `goinav generate` first")
+    suite_file = _suite_file(dataset)
     if workers > 1 and checkpoint is not None:
         fail("--workers > 1 is for reference policies; plan many jobs at once with --batch-envs")
     common = dict(

@@ -294,6 +294,7 @@ def _config(dataset: Path, preset_name: str, overrides: list[str], ablation: str
             stage: str, device_name: str, stop_after_steps: int | None, epoch_clips: int | None):  # fmt: skip
     """The run's config from the options, after checking each option (one line and exit 2 if not)."""
     from geomamba.config import ABLATIONS, apply_overrides, preset
+    from goinav_data.integrity import DatasetError, check_root
 
     if stage not in STAGES:
         fail(f"--stage {stage!r}: expected one of {', '.join(STAGES)}")
@@ -313,8 +314,10 @@ def _config(dataset: Path, preset_name: str, overrides: list[str], ablation: str
         cfg = apply_overrides(cfg, list(overrides) + (["train.precision=bf16"] if bf16 else []))
     except ValueError as e:
         fail(f"--set {e}")
-    if not (dataset / "dataset.json").is_file():
-        fail(f"{dataset}: not a dataset root (no dataset.json)")
+    try:
+        check_root(dataset)
+    except DatasetError as e:
+        fail(str(e))
     return cfg
 
 

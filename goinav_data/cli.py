@@ -122,9 +122,14 @@ def info_cmd(
     """Counts by split, family and condition, sizes and hashes of a dataset root."""
     import json
 
+    from goinav_data.integrity import DatasetError, check_root
     from goinav_data.validate import info
 
     root = dataset_root(dataset, old_dataset)
+    try:
+        check_root(root)
+    except DatasetError as e:
+        fail(str(e))
     try:
         d = info(root)
     except (OSError, ValueError, KeyError, TypeError) as e:

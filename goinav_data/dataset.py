@@ -21,7 +21,7 @@ import numpy as np
 
 from goinav_data.cache import open_feature_cache
 from goinav_data.index import INDEX_FILES
-from goinav_data.integrity import FileChecker, IntegrityError
+from goinav_data.integrity import FileChecker, IntegrityError, check_root
 from goinav_data.manifest import MANIFEST
 from goinav_data.tables import DatasetError, DatasetTables, corruption_of, read_dataset_sha256
 
@@ -83,10 +83,8 @@ class ClipDataset:
 
         if isinstance(clip_len, bool) or not isinstance(clip_len, int) or clip_len < 1:
             raise DatasetError(f"clip_len must be a positive int, got {clip_len!r}")
-        self.root = Path(root)
+        self.root = check_root(root)
         self.split, self.clip_len, self.mix = split, clip_len, mix
-        if not (self.root / MANIFEST).is_file():
-            raise DatasetError(f"{self.root}: not a dataset root (no {MANIFEST})")
         if views is not None:
             wanted = sorted(set(views))
         elif mix is not None:

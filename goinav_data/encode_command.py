@@ -47,12 +47,15 @@ def encode_command(
         return
     from goinav_data.cache import build_feature_cache
     from goinav_data.dataset import DatasetError, IntegrityError
+    from goinav_data.integrity import check_root
 
     dataset = dataset_root(dataset, old_dataset)
     if encoder is None:
         fail("missing option --encoder/-e NAME (`goinav encode --list` shows them)")
-    if not (dataset / "dataset.json").is_file():
-        fail(f"{dataset}: not a dataset root (no dataset.json)")
+    try:
+        check_root(dataset)
+    except DatasetError as e:
+        fail(str(e))
     bar = None
     try:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn

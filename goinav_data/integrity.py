@@ -57,6 +57,15 @@ def forget() -> None:
     _VERIFIED.clear()
 
 
+def check_root(root: str | Path) -> Path:
+    """``root`` as a Path if it is a dataset root (it holds the manifest), else DatasetError, one line.
+    The one wording of the check, for the readers and every verb that takes ``--dataset``."""
+    root = Path(root)
+    if not (root / MANIFEST).is_file():
+        raise DatasetError(f"{root}: not a dataset root (no {MANIFEST})")
+    return root
+
+
 def read_manifest(root: str | Path) -> dict[str, Any]:
     """The parsed manifest of a root (DatasetError, one line, if it cannot be read)."""
     path = Path(root) / MANIFEST

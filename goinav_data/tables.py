@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from goinav_data.index import INDEX_FILES
-from goinav_data.integrity import DatasetError, FileChecker, read_manifest, trust, verified_keys
+from goinav_data.integrity import DatasetError, FileChecker, check_root, read_manifest, trust, verified_keys
 from goinav_data.manifest import MANIFEST
 from goinav_data.mcap_io import FORMAT_VERSION, POINT_FIELDS, decode_image
 from goinav_sim import constants as C
@@ -82,9 +82,7 @@ class DatasetTables:
     def __init__(self, root: str | Path, view_filter: Any = None, verify: bool = True) -> None:
         import polars as pl
 
-        self.root = Path(root)
-        if not (self.root / MANIFEST).is_file():
-            raise DatasetError(f"{self.root}: not a dataset root (no {MANIFEST})")
+        self.root = check_root(root)
         manifest = read_manifest(self.root)
         self.dataset_sha256 = _manifest_sha256(self.root, manifest)
         self.checker = FileChecker(self.root, manifest) if verify else None
@@ -272,14 +270,6 @@ def corruption_of(noise: str | None, corruption_seed: int, layout_id: int):
     return sample_corruption(noise, int(corruption_seed), int(layout_id))
 
 
-def _root_manifest(root: Path) -> dict:
-    """The manifest of a dataset root, for the validation-job readers (DatasetError, one line, when
-    ``root`` is not one)."""
-    if not (root / MANIFEST).is_file():
-        raise DatasetError(f"{root}: not a dataset root (no {MANIFEST})")
-    return read_manifest(root)
-
-
 def validation_jobs(root: str | Path) -> list[dict]:
     """The jobs a dataset's validation episodes were generated from (``episodes.parquet`` ``job_json``,
     one per job id, sorted by it), each checked by ``goinav_sim.jobs.validate_job``: start states and
@@ -294,7 +284,7 @@ def validation_jobs(root: str | Path) -> list[dict]:
     from goinav_sim.jobs import validate_job
 
     root = Path(root)
-    FileChecker(root, _root_manifest(root)).check(INDEX_FILES["episodes"])
+    FileChecker(root, read_manifest(check_root(root))).check(INDEX_FILES["episodes"])
     try:
         eps = pl.read_parquet(root / INDEX_FILES["episodes"], columns=["episode_id", "split", "job_json"])
     except (OSError, pl.exceptions.PolarsError) as e:
@@ -348,7 +338,7 @@ def validation_layout_suite(root: str | Path):
     from goinav_data.suite import jobs_on_layouts
 
     root = Path(root)
-    m = _root_manifest(root)
+    m = read_manifest(check_root(root))
     recipe = m.get("recipe")
     if recipe_dict_sha256(recipe) != m.get("recipe_sha256"):
         raise DatasetError(f"{root / MANIFEST}: its recipe does not match its recipe_sha256")

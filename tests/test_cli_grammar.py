@@ -104,7 +104,7 @@ BAD_VALUE = {
     ("encode",): (["-d", "{tmp}", "--encoder", "pixelpool", "--batch-size", "many"], "'--batch-size'"),
     ("eval",): (["-d", "{tmp}", "-o", "{tmp}/o", "--policy", "oracle", "--group", "odd"], "unknown --group"),
     ("generate",): (["-r", "{tmp}/none.toml", "-o", "{tmp}/o", "--workers", "two"], "'--workers'"),
-    ("info",): (["-d", "{tmp}/none"], "not a readable dataset root"),
+    ("info",): (["-d", "{tmp}/none"], "not a dataset root"),
     ("score",): (["{tmp}", "--by", "layout"], "unknown breakdown 'layout'"),
     ("sim", "identify"): (["--spacing", "0.1"], "--spacing must be at least 0.35"),
     ("sim", "show"): (["-o", "{tmp}/s.png", "--layout", "-3"], "--layout must be >= 0"),
@@ -127,6 +127,26 @@ def test_bad_option_value_is_one_line_exit_2(path, tmp_path):
     args, needle = BAD_VALUE[path]
     res = invoke(*path, *(a.format(tmp=tmp_path) for a in args))
     one_error_line(res, path, needle)
+
+
+# Every verb that reads a dataset root through --dataset, with what else it needs to get that far.
+NOT_A_ROOT = {
+    ("diagnose",): ["--checkpoint", "{tmp}/c.safetensors"],
+    ("encode",): ["--encoder", "pixelpool"],
+    ("eval",): ["-o", "{tmp}/o", "--policy", "oracle"],
+    ("info",): [],
+    ("train",): ["-o", "{tmp}/o"],
+}
+
+
+@pytest.mark.parametrize("path", sorted(NOT_A_ROOT), ids=" ".join)
+def test_not_a_dataset_root_is_one_wording(path, tmp_path):
+    """goinav_data.integrity.check_root is the one check: every verb words it the same and leaves
+    nothing behind."""
+    args = [a.format(tmp=tmp_path) for a in NOT_A_ROOT[path]]
+    line = one_error_line(invoke(*path, "-d", tmp_path, *args), path, "not a dataset root")
+    assert line.endswith(f"{tmp_path}: not a dataset root (no dataset.json)"), line
+    assert not (tmp_path / "o").exists()
 
 
 @pytest.mark.parametrize("path", COMMANDS, ids=" ".join)

@@ -449,6 +449,11 @@ def test_eval_command_user_errors_exit_2(tmp_path):
     r = runner.invoke(
         app, ["eval", "--dataset", str(tmp_path), "--out", str(tmp_path / "o"), "--policy", "oracle"]
     )
+    assert r.exit_code == 2 and "not a dataset root (no dataset.json)" in r.output
+    (tmp_path / "dataset.json").write_text("{}")
+    r = runner.invoke(
+        app, ["eval", "--dataset", str(tmp_path), "--out", str(tmp_path / "o"), "--policy", "oracle"]
+    )
     assert r.exit_code == 2 and "no suite.parquet" in r.output
     (tmp_path / "suite.parquet").write_bytes(b"")
     r = runner.invoke(app, ["eval", "--dataset", str(tmp_path), "--out", str(tmp_path / "o")])

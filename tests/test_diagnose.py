@@ -201,7 +201,31 @@ def test_ranking_on_validation_layouts(runs, tmp_path):
     assert isinstance(doc["ranking"]["fused"]["spearman"], float)
     res = CliRunner().invoke(app, ["diagnose", "--checkpoint", str(paths["geomamba"]), "--dataset", str(ds),
                                    "--clips", "4", "--ranking-jobs", "test"])  # fmt: skip
-    assert res.exit_code == 2 and "--ranking-jobs 'test': choose suite or val" in res.stderr
+    assert res.exit_code == 2 and "--ranking-jobs 'test': choose one of suite, val, val-suite" in res.stderr
+
+
+def test_ranking_on_the_suites_conditions_on_validation_layouts(runs, tmp_path, monkeypatch):
+    """--ranking-jobs val-suite ranks at the jobs `goinav eval --jobs val-suite` plays: the suite's rule
+    on the validation layouts (goinav_data.tables.validation_layout_suite), never a suite layout."""
+    import polars as pl
+
+    import eval.diagnose.ranking as ranking
+    from goinav_data.tables import validation_layout_suite
+
+    ds, paths = runs
+    seen, study = [], ranking.ranking_study
+    monkeypatch.setattr(
+        ranking, "ranking_study", lambda wm, jobs, *a, **k: seen.append(jobs) or study(wm, jobs, *a, **k)
+    )
+    res = _diagnose("--checkpoint", paths["geomamba"], "--dataset", ds, "--clips", 4, "--starts", 2, "--json",
+                    "--ranking-jobs", "val-suite", "--out", tmp_path / "v", "--cache-root", ds.parent / "features")  # fmt: skip
+    assert res.exit_code == 0, res.output
+    doc = json.loads((tmp_path / "v" / "diagnostics.json").read_text())
+    assert doc["ranking"]["jobs"] == "val-suite" and doc["ranking"]["fused"]["starts"] == 2
+    (jobs,) = seen
+    assert jobs == validation_layout_suite(ds).to_dicts()
+    suite_layouts = set(pl.read_parquet(ds / "suite.parquet")["layout_id"])
+    assert jobs and not {j["layout_id"] for j in jobs} & suite_layouts
 
 
 def _val_doc(ds, paths, out, *extra) -> dict:

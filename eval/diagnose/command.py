@@ -32,7 +32,8 @@ def diagnose_command(
     ranking_jobs: str = typer.Option(
         "suite",
         "--ranking-jobs",
-        help="Start states of the ranking study: suite (A.7) or val (validation layouts, for model choice).",
+        help="Start states of the ranking study: suite (A.7), or val or val-suite (validation layouts, "
+        "for model choice; as goinav eval --jobs).",
     ),
     encoded_finals: int = typer.Option(
         0,

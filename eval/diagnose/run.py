@@ -36,9 +36,11 @@ class DiagnoseConfig:
     starts: int = 150
     """Start states of the CEM ranking study (A.7: 150); 0 skips it."""
     ranking_jobs: str = "suite"
-    """Whose start states the ranking study uses: "suite" (the suite's jobs, A.7) or "val" (the jobs of
-    the dataset's validation episodes, on layouts the suite never uses: for choosing models and
-    planners without touching the test set, ``goinav_data.tables.validation_jobs``)."""
+    """Whose start states the ranking study uses, one of ``eval.rollouts.JOB_SOURCES`` as with
+    ``goinav eval --jobs``: "suite" (the suite's jobs, A.7), "val" (the jobs of the dataset's validation
+    episodes, ``goinav_data.tables.validation_jobs``) or "val-suite" (the suite's conditions on the
+    validation layouts, ``validation_layout_suite``); the last two choose models and planners without
+    touching the test set."""
     encoded_finals: int = 0
     """Candidates per start state (the first of the 256) whose final position is rendered and encoded:
     ``ranking.encoded``, the planning cost a perfect predictor would give, so a weak ranking is put on
@@ -245,8 +247,10 @@ def _check_options(cfg: DiagnoseConfig) -> None:
         raise DiagnoseError("--clips must be at least 2")
     if cfg.starts < 0:
         raise DiagnoseError("--starts must be >= 0")
-    if cfg.ranking_jobs not in ("suite", "val"):
-        raise DiagnoseError(f"--ranking-jobs {cfg.ranking_jobs!r}: choose suite or val")
+    from eval.rollouts import JOB_SOURCES
+
+    if cfg.ranking_jobs not in JOB_SOURCES:
+        raise DiagnoseError(f"--ranking-jobs {cfg.ranking_jobs!r}: choose one of {', '.join(JOB_SOURCES)}")
     if cfg.plans < 0 or cfg.plan_preset not in PRESETS:
         raise DiagnoseError(f"--plans {cfg.plans} --plan-preset {cfg.plan_preset!r}: --plans must be >= 0 "
                             f"and the preset one of {', '.join(PRESETS)}")  # fmt: skip
@@ -265,12 +269,15 @@ def diagnose(checkpoint: Path, dataset: Path, cfg: DiagnoseConfig | None = None,
     """The diagnostics document (docs/diagnostics.md) of ``checkpoint`` on ``dataset``."""
     from eval.eval_command import CheckpointError, load_world_model
     from goinav_data.dataset import CLIP_LEN
+    from goinav_data.integrity import DatasetError, check_root
 
     cfg = cfg or DiagnoseConfig()
     _check_options(cfg)
     checkpoint, dataset = Path(checkpoint), Path(dataset)
-    if not (dataset / "dataset.json").is_file():
-        raise DiagnoseError(f"{dataset}: not a dataset root (no dataset.json)")
+    try:
+        check_root(dataset)
+    except DatasetError as exc:
+        raise DiagnoseError(str(exc)) from None
     from safetensors import SafetensorError
 
     try:
@@ -355,6 +362,10 @@ def _ranking(wm, dataset: Path, cfg: DiagnoseConfig, env_factory, log) -> dict:
             from goinav_data.tables import validation_jobs
 
             jobs = validation_jobs(dataset)
+        elif cfg.ranking_jobs == "val-suite":  # the rows `goinav eval --jobs val-suite` plays
+            from goinav_data.tables import validation_layout_suite
+
+            jobs = validation_layout_suite(dataset).to_dicts()
         else:
             jobs = load_suite(suite, "all")
     except (FileNotFoundError, ValueError) as exc:
