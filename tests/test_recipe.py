@@ -127,3 +127,17 @@ def test_views_reuse_only_identical_physical_scenes():
             src = jobs.make_job(layout_id, base[physical_kind(c)])
             for key in ("physical_boxes", "start_x", "start_z", "goal_x", "goal_z"):
                 assert mine[key] == src[key], (layout_id, c.name, key)
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in (ROOT / "datasets").glob("*.toml")))
+def test_manifest_suite_reads_back_what_to_dict_wrote(name):
+    """A root's manifest keeps its recipe as ``Recipe.to_dict`` (JSON), and ``manifest_suite`` reads the
+    suite and splits back from that form (``goinav eval --jobs val-suite``): for every shipped recipe it
+    gives what the file gave, so a change of ``to_dict``'s shape fails here, not in a user's run."""
+    import json
+
+    from goinav_data.recipe import manifest_suite
+
+    recipe = load_recipe(ROOT / "datasets" / name)
+    suite, splits = manifest_suite(json.loads(json.dumps(recipe.to_dict())), origin=name)
+    assert suite == recipe.suite and splits == recipe.splits
