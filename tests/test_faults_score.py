@@ -658,6 +658,7 @@ def test_eval_cli_write_failure_is_one_line(tmp_path, monkeypatch):
     import eval.closed_loop as cl
 
     (tmp_path / "ds").mkdir()
+    (tmp_path / "ds" / "dataset.json").write_text("{}")
     (tmp_path / "ds" / "suite.parquet").write_bytes(b"")
     out = tmp_path / "r"
 
