@@ -283,8 +283,8 @@ def validation_jobs(root: str | Path) -> list[dict]:
     from goinav_sim.condition import Condition
     from goinav_sim.jobs import validate_job
 
-    root = Path(root)
-    FileChecker(root, read_manifest(check_root(root))).check(INDEX_FILES["episodes"])
+    root = check_root(root)
+    FileChecker(root, read_manifest(root)).check(INDEX_FILES["episodes"])
     try:
         eps = pl.read_parquet(root / INDEX_FILES["episodes"], columns=["episode_id", "split", "job_json"])
     except (OSError, pl.exceptions.PolarsError) as e:
@@ -337,8 +337,8 @@ def validation_layout_suite(root: str | Path):
     from goinav_data.recipe import RecipeError, manifest_suite, recipe_dict_sha256
     from goinav_data.suite import jobs_on_layouts
 
-    root = Path(root)
-    m = read_manifest(check_root(root))
+    root = check_root(root)
+    m = read_manifest(root)
     recipe = m.get("recipe")
     if recipe_dict_sha256(recipe) != m.get("recipe_sha256"):
         raise DatasetError(f"{root / MANIFEST}: its recipe does not match its recipe_sha256")
