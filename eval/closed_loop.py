@@ -2,6 +2,7 @@
 (paper 3.6, 4, A.1.6, A.1.7, A.2.7), written as ``OUT/run.json`` and ``OUT/rollouts.parquet``.
 
 - :func:`load_suite`: the jobs of a ``suite.parquet`` (a group, a stratified sample, a limit, a shard);
+- :func:`source_jobs`: the jobs of a job source (the suite or a validation source) as a run plays them;
 - :func:`evaluate`: any policy (:mod:`eval.policies`) through the runner (:mod:`eval.runner`), the
   rows in :mod:`eval.rollouts`' columns; run.json records what was played and by what (policy,
   model, checkpoint, ``planner`` settings and ``planner_name``), the costs and a summary;
@@ -28,7 +29,7 @@ from typing import Any
 
 from eval.planners import DEFAULT_PLANNER
 from eval.policies import EpisodeKey, PlannerPolicy, Policy
-from eval.rollouts import FORMAT, JOB_FILES, SIDE_CAR, naming, write_rollouts
+from eval.rollouts import FORMAT, JOB_FILES, SIDE_CAR, check_job_source, naming, write_rollouts
 from eval.runner import check_selection, load_finished, run_episodes, run_parallel
 from goinav_sim.files import sha256_file, write_atomic  # the suite hash the scorer checks, by the same code
 
@@ -103,6 +104,26 @@ def dataset_suite_path(dataset: str | Path) -> Path:
     return Path(dataset) / "suite.parquet"
 
 
+def _validation_table(dataset: str | Path, jobs: str):
+    """The jobs of the validation source ``jobs`` ("val" or "val-suite") as a suite table."""
+    from goinav_data.tables import validation_layout_suite, validation_suite
+
+    if check_job_source(jobs) == "suite":
+        raise ValueError("the suite is not a validation job source")
+    return (validation_suite if jobs == "val" else validation_layout_suite)(dataset)
+
+
+def source_jobs(dataset: str | Path, source: str) -> list[dict]:
+    """Every job of the job source ``source`` (``eval.rollouts.JOB_SOURCES``), as the rows
+    ``goinav eval --jobs SOURCE`` plays: the dataset's suite.parquet (:func:`load_suite`, ``all``) or a
+    validation source's table (the one :func:`validation_suite_file` writes), so that ``goinav
+    diagnose --ranking-jobs SOURCE`` ranks at the same start states (docs/diagnostics.md). A bad
+    source or dataset raises ValueError (``DatasetError`` is one); a missing suite FileNotFoundError."""
+    if check_job_source(source) == "suite":
+        return load_suite(dataset_suite_path(dataset), "all")
+    return _validation_table(dataset, source).to_dicts()
+
+
 def validation_suite_file(dataset: str | Path, out_dir: str | Path, jobs: str = "val") -> Path:
     """``OUT/val_jobs.parquet`` (``jobs="val"``: the dataset's validation jobs,
     ``goinav_data.tables.validation_suite``) or ``OUT/val_suite_jobs.parquet`` (``"val-suite"``: the
@@ -114,10 +135,9 @@ def validation_suite_file(dataset: str | Path, out_dir: str | Path, jobs: str = 
     import io
 
     from goinav_data.suite import write_parquet_atomic
-    from goinav_data.tables import validation_layout_suite, validation_suite
 
+    df = _validation_table(dataset, jobs)
     path = Path(out_dir) / JOB_FILES[jobs]
-    df = (validation_suite if jobs == "val" else validation_layout_suite)(dataset)
     if df.height == 0:
         raise ValueError(f"{dataset}: the dataset has no validation episodes (split 'val')")
     if path.is_file():

@@ -166,10 +166,12 @@ def _shard(text: str | None) -> tuple[int, int] | None:
 
 def _check_jobs(jobs: str) -> None:
     """``--jobs``: one of ``eval.rollouts.JOB_SOURCES``, or a one-line failure."""
-    from eval.rollouts import JOB_SOURCES
+    from eval.rollouts import check_job_source
 
-    if jobs not in JOB_SOURCES:
-        fail(f"unknown --jobs {jobs!r} (choose from {', '.join(JOB_SOURCES)})")
+    try:
+        check_job_source(jobs)
+    except ValueError as exc:
+        fail(str(exc))
 
 
 def _suite_file(dataset: Path) -> Path:

@@ -47,6 +47,15 @@ JOB_FILES = {"val": "val_jobs.parquet", "val-suite": "val_suite_jobs.parquet"}
 """The run-folder file a validation source's jobs are written to (run.json names it as the run's suite)."""
 
 
+def check_job_source(source: str, option: str = "--jobs") -> str:
+    """``source`` if it is one of :data:`JOB_SOURCES`, else a ValueError in the CLI grammar's wording
+    ("unknown OPTION 'x' (choose from ...)"), the one check behind ``goinav eval --jobs`` and
+    ``goinav diagnose --ranking-jobs``."""
+    if source not in JOB_SOURCES:
+        raise ValueError(f"unknown {option} {source!r} (choose from {', '.join(JOB_SOURCES)})")
+    return source
+
+
 @dataclass(frozen=True)
 class RolloutColumn:
     """One column of ``rollouts.parquet``."""

@@ -201,7 +201,10 @@ def test_ranking_on_validation_layouts(runs, tmp_path):
     assert isinstance(doc["ranking"]["fused"]["spearman"], float)
     res = CliRunner().invoke(app, ["diagnose", "--checkpoint", str(paths["geomamba"]), "--dataset", str(ds),
                                    "--clips", "4", "--ranking-jobs", "test"])  # fmt: skip
-    assert res.exit_code == 2 and "--ranking-jobs 'test': choose one of suite, val, val-suite" in res.stderr
+    assert (
+        res.exit_code == 2
+        and "unknown --ranking-jobs 'test' (choose from suite, val, val-suite)" in res.stderr
+    )
 
 
 def test_ranking_on_the_suites_conditions_on_validation_layouts(runs, tmp_path, monkeypatch):

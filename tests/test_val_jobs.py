@@ -148,3 +148,21 @@ def test_eval_plays_the_val_suite_and_refuses_a_recipe_that_does_not_match(val_d
     res = _eval(bad, tmp_path / "c", jobs="val-suite")
     assert res.exit_code == 2 and "suite.layouts_per_condition: expected int" in res.stderr
     assert "Traceback" not in res.output and not (tmp_path / "c").exists()
+
+
+def test_source_jobs_are_the_rows_an_eval_run_plays(val_ds, tmp_path):
+    """eval.closed_loop.source_jobs (what `goinav diagnose --ranking-jobs SOURCE` ranks at) gives, for
+    every job source, exactly the rows of the suite file a `goinav eval --jobs SOURCE` run plays,
+    read back as the run reads it (load_suite); an unknown source is one ValueError."""
+    from eval.closed_loop import load_suite, source_jobs, validation_suite_file
+    from eval.rollouts import JOB_SOURCES
+
+    for source in JOB_SOURCES:
+        if source == "suite":
+            played = val_ds / "suite.parquet"
+        else:
+            played = validation_suite_file(val_ds, tmp_path / source, source)
+        rows = load_suite(played, "all")
+        assert rows and source_jobs(val_ds, source) == rows, source
+    with pytest.raises(ValueError, match=r"unknown --jobs 'test' \(choose from suite, val, val-suite\)"):
+        source_jobs(val_ds, "test")

@@ -38,9 +38,9 @@ class DiagnoseConfig:
     ranking_jobs: str = "suite"
     """Whose start states the ranking study uses, one of ``eval.rollouts.JOB_SOURCES`` as with
     ``goinav eval --jobs``: "suite" (the suite's jobs, A.7), "val" (the jobs of the dataset's validation
-    episodes, ``goinav_data.tables.validation_jobs``) or "val-suite" (the suite's conditions on the
-    validation layouts, ``validation_layout_suite``); the last two choose models and planners without
-    touching the test set."""
+    episodes, ``goinav_data.tables.validation_suite``) or "val-suite" (the suite's conditions on the
+    validation layouts, ``validation_layout_suite``), read by ``eval.closed_loop.source_jobs`` as the
+    eval run plays them; the last two choose models and planners without touching the test set."""
     encoded_finals: int = 0
     """Candidates per start state (the first of the 256) whose final position is rendered and encoded:
     ``ranking.encoded``, the planning cost a perfect predictor would give, so a weak ranking is put on
@@ -247,10 +247,12 @@ def _check_options(cfg: DiagnoseConfig) -> None:
         raise DiagnoseError("--clips must be at least 2")
     if cfg.starts < 0:
         raise DiagnoseError("--starts must be >= 0")
-    from eval.rollouts import JOB_SOURCES
+    from eval.rollouts import check_job_source
 
-    if cfg.ranking_jobs not in JOB_SOURCES:
-        raise DiagnoseError(f"--ranking-jobs {cfg.ranking_jobs!r}: choose one of {', '.join(JOB_SOURCES)}")
+    try:
+        check_job_source(cfg.ranking_jobs, "--ranking-jobs")
+    except ValueError as exc:
+        raise DiagnoseError(str(exc)) from None
     if cfg.plans < 0 or cfg.plan_preset not in PRESETS:
         raise DiagnoseError(f"--plans {cfg.plans} --plan-preset {cfg.plan_preset!r}: --plans must be >= 0 "
                             f"and the preset one of {', '.join(PRESETS)}")  # fmt: skip
@@ -354,20 +356,11 @@ def _ranking(wm, dataset: Path, cfg: DiagnoseConfig, env_factory, log) -> dict:
             for t in TARGETS
         }
     from eval.cem import get_preset
-    from eval.closed_loop import dataset_suite_path, load_suite
+    from eval.closed_loop import dataset_suite_path, source_jobs
 
     suite = dataset_suite_path(dataset)
     try:
-        if cfg.ranking_jobs == "val":
-            from goinav_data.tables import validation_jobs
-
-            jobs = validation_jobs(dataset)
-        elif cfg.ranking_jobs == "val-suite":  # the rows `goinav eval --jobs val-suite` plays
-            from goinav_data.tables import validation_layout_suite
-
-            jobs = validation_layout_suite(dataset).to_dicts()
-        else:
-            jobs = load_suite(suite, "all")
+        jobs = source_jobs(dataset, cfg.ranking_jobs)  # the rows `goinav eval --jobs SOURCE` plays
     except (FileNotFoundError, ValueError) as exc:
         from goinav_data.integrity import IntegrityError
 
