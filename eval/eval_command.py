@@ -16,7 +16,7 @@ from pathlib import Path
 import typer
 
 from goinav_data.integrity import DatasetError
-from goinav_sim.cli_grammar import dataset_option, fail, renamed
+from goinav_sim.cli_grammar import dataset_option, fail, renamed, user_errors
 
 EVAL_CONTEXT_SETTINGS = {"allow_extra_args": True, "ignore_unknown_options": False}
 """Lets ``--seeds 42 43 44`` take several values (the extra ones arrive as ``ctx.args``)."""
@@ -168,10 +168,8 @@ def _check_jobs(jobs: str) -> None:
     """``--jobs``: one of ``eval.rollouts.JOB_SOURCES``, or a one-line failure."""
     from eval.rollouts import check_job_source
 
-    try:
+    with user_errors(ValueError):
         check_job_source(jobs)
-    except ValueError as exc:
-        fail(str(exc))
 
 
 def _suite_file(dataset: Path) -> Path:
@@ -180,10 +178,8 @@ def _suite_file(dataset: Path) -> Path:
     from eval.closed_loop import dataset_suite_path
     from goinav_data.integrity import check_root
 
-    try:
+    with user_errors(DatasetError):
         check_root(dataset)
-    except DatasetError as exc:
-        fail(str(exc))
     suite_file = dataset_suite_path(dataset)
     if not suite_file.is_file():
         fail(f"{dataset}: no suite.parquet in this dataset root; run `goinav generate` first")

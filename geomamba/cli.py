@@ -18,7 +18,7 @@ from pathlib import Path
 
 import typer
 
-from goinav_sim.cli_grammar import dataset_option, fail, failed, make_app
+from goinav_sim.cli_grammar import dataset_option, fail, failed, make_app, user_errors
 
 app = make_app()
 
@@ -306,18 +306,14 @@ def _config(dataset: Path, preset_name: str, overrides: list[str], ablation: str
         fail("--stop-after-steps must be >= 1")
     if epoch_clips is not None and epoch_clips < 1:
         fail("--epoch-clips must be >= 1")
-    try:
+    with user_errors(ValueError):
         cfg = preset(preset_name, ablation=ablation)
-    except ValueError as e:
-        fail(str(e))
     try:  # the same config as preset(name, overrides, ablation), with errors that say they are --set's
         cfg = apply_overrides(cfg, list(overrides) + (["train.precision=bf16"] if bf16 else []))
     except ValueError as e:
         fail(f"--set {e}")
-    try:
+    with user_errors(DatasetError):
         check_root(dataset)
-    except DatasetError as e:
-        fail(str(e))
     return cfg
 
 
@@ -344,10 +340,8 @@ def _check_out_dir(out: Path, cfg, phases: list[dict], stage: str, resume: bool)
         fail(f"curriculum {cfg.train.curriculum} has one phase: there is no stage 2")
     ckpt_dir = out / "checkpoints"
     has_ckpt = ckpt_dir.is_dir() and any(ckpt_dir.glob("*.safetensors"))
-    try:
+    with user_errors(OSError, ValueError):
         differ = recorded_config_differences(out, cfg)
-    except (OSError, ValueError) as e:
-        fail(str(e))
     if differ:
         fail(
             f"{out} holds a run with a different config ({', '.join(differ[:4])}); use the same "

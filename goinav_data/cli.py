@@ -21,6 +21,7 @@ from goinav_sim.cli_grammar import (
     make_app,
     old_positional,
     renamed,
+    user_errors,
 )
 
 app = make_app()
@@ -29,10 +30,8 @@ app = make_app()
 def _recipe(path: Path):
     from goinav_data.recipe import RecipeError, load_recipe
 
-    try:
+    with user_errors(RecipeError):
         return load_recipe(path)
-    except RecipeError as e:
-        fail(str(e))
 
 
 @app.command("suite")
@@ -126,10 +125,8 @@ def info_cmd(
     from goinav_data.validate import info
 
     root = dataset_root(dataset, old_dataset)
-    try:
+    with user_errors(DatasetError):
         check_root(root)
-    except DatasetError as e:
-        fail(str(e))
     try:
         d = info(root)
     except (OSError, ValueError, KeyError, TypeError) as e:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import typer
 
-from goinav_sim.cli_grammar import dataset_option, dataset_root, fail, failed, old_positional
+from goinav_sim.cli_grammar import dataset_option, dataset_root, fail, failed, old_positional, user_errors
 
 
 def encode_command(
@@ -52,10 +52,8 @@ def encode_command(
     dataset = dataset_root(dataset, old_dataset)
     if encoder is None:
         fail("missing option --encoder/-e NAME (`goinav encode --list` shows them)")
-    try:
+    with user_errors(DatasetError):
         check_root(dataset)
-    except DatasetError as e:
-        fail(str(e))
     bar = None
     try:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn

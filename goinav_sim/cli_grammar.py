@@ -1,7 +1,8 @@
 """One grammar for every `goinav` verb (docs/architecture.md, "The CLI grammar").
 
 - An error is one line on stderr, ``goinav <verb>: message`` (:func:`fail`), with exit code
-  :data:`USAGE` (2) for a user's mistake and :data:`FAILED` (1) for a failed check or a failing disk.
+  :data:`USAGE` (2) for a user's mistake and :data:`FAILED` (1) for a failed check or a failing disk;
+  ``with user_errors(SomeError): ...`` makes a library's error of bad input that line.
 - :class:`GoinavGroup`, the class of the root app and of every package's sub-app, gives click's own
   usage errors (unknown option, bad value, missing option) that same line instead of typer's panel,
   and an ``OSError`` escaping a command (a full disk, a permission) one line instead of a traceback.
@@ -14,6 +15,8 @@ from __future__ import annotations
 
 import errno
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any, NoReturn
 
 import typer
@@ -59,6 +62,17 @@ def fail(message: str, code: int = USAGE) -> NoReturn:
     """Stop the command with one line ``goinav <verb>: message`` on stderr and exit ``code``."""
     say(message)
     raise typer.Exit(code)
+
+
+@contextmanager
+def user_errors(*errors: type[Exception]) -> Iterator[None]:
+    """Inside it, a library error of the given types (the user's mistake or bad input: not a dataset
+    root, an unknown name, a bad recipe) stops the command with its message as :func:`fail`'s one
+    line and exit :data:`USAGE`."""
+    try:
+        yield
+    except errors as exc:
+        fail(str(exc))
 
 
 def failed(exc: BaseException) -> NoReturn:

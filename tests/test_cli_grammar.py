@@ -240,6 +240,28 @@ def test_a_disk_error_is_one_line(monkeypatch, tmp_path):
     one_error_line(res, ("suite",), "no such file or directory", code=2)
 
 
+def test_user_errors_turns_only_its_types_into_one_line():
+    """`with user_errors(T)`: a T raised inside is its message as one line `goinav <verb>: ...`, exit 2;
+    another error passes through untouched (it is not the user's mistake)."""
+    from goinav_sim.cli_grammar import make_app, user_errors
+
+    demo = make_app()
+
+    @demo.command("go")
+    def go(kind: str) -> None:
+        with user_errors(KeyError, ValueError):
+            raise {"value": ValueError("bad input here"), "type": TypeError("a bug")}[kind]
+
+    @demo.command("other")
+    def other() -> None:  # a second command keeps typer from collapsing the group into `go`
+        pass
+
+    res = CliRunner().invoke(demo, ["go", "value"])
+    assert res.exit_code == 2 and res.stderr.strip().splitlines() == ["goinav go: bad input here"]
+    res = CliRunner().invoke(demo, ["go", "type"])
+    assert res.exit_code == 1 and isinstance(res.exception, TypeError)
+
+
 # --- failed checks exit 1 -----------------------------------------------------------------------
 
 
