@@ -105,12 +105,11 @@ def dataset_suite_path(dataset: str | Path) -> Path:
 
 
 def _validation_table(dataset: str | Path, jobs: str):
-    """The jobs of the validation source ``jobs`` ("val" or "val-suite") as a suite table."""
+    """The jobs of the validation source ``jobs`` ("val" or "val-suite", a key of ``JOB_FILES``) as a
+    suite table; the callers have checked the source."""
     from goinav_data.tables import validation_layout_suite, validation_suite
 
-    if check_job_source(jobs) == "suite":
-        raise ValueError("the suite is not a validation job source")
-    return (validation_suite if jobs == "val" else validation_layout_suite)(dataset)
+    return {"val": validation_suite, "val-suite": validation_layout_suite}[jobs](dataset)
 
 
 def source_jobs(dataset: str | Path, source: str) -> list[dict]:
