@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -114,8 +114,9 @@ class RecipeComparison:
         return min(1.0, 2.0 / math.comb(self.first_seeds + self.second_seeds, self.first_seeds))
 
 
-def _label(names: Sequence[str], index: int) -> str:
-    """The runs' common name prefix and suffix around a ``*`` (``geomamba-s*-h4``), or ``recipe N``."""
+def name_pattern(names: Sequence[str], index: int, unit: str = "recipe") -> str:
+    """The runs' common name prefix and suffix around a ``*`` (``geomamba-s*-h4``), or ``<unit> N``
+    (N = index + 1) when they share neither."""
     if len(names) == 1:
         return names[0]
     prefix = ""
@@ -129,7 +130,40 @@ def _label(names: Sequence[str], index: int) -> str:
         if len(set(chars)) > 1:
             break
         suffix = chars[0] + suffix
-    return f"{prefix}*{suffix}" if prefix or suffix else f"recipe {index + 1}"
+    return f"{prefix}*{suffix}" if prefix or suffix else f"{unit} {index + 1}"
+
+
+def unique_label(label: str, taken: set[str]) -> str:
+    """``label``, or ``label (N)`` with the least N >= 2 not in ``taken`` (two groups whose runs share
+    a name pattern: the later ones are numbered)."""
+    return (
+        label
+        if label not in taken
+        else next(f"{label} ({i})" for i in itertools.count(2) if f"{label} ({i})" not in taken)
+    )
+
+
+def group_trained_runs(
+    report: ScoreReport, key_of: Callable[[dict], dict], breakdown: str, unit: str
+) -> tuple[list[tuple[dict, list[RunScore]]], list[str]]:
+    """The report's runs with a training seed grouped by ``key_of(run.json)``, in the order of each
+    group's first run, and a note naming the runs without one (``<breakdown>: ... (no <unit>)``)."""
+    groups: list[tuple[dict, list[RunScore]]] = []
+    notes: list[str] = []
+    untrained = [r.name for r in report.runs if training_seed(r.meta) is None]
+    if untrained:
+        notes.append(f"{breakdown}: {', '.join(untrained)} record no training seed (no {unit})")
+    for run in report.runs:
+        if training_seed(run.meta) is None:
+            continue
+        key = key_of(run.meta)
+        for k, members in groups:
+            if k == key:
+                members.append(run)
+                break
+        else:
+            groups.append((key, [run]))
+    return groups, notes
 
 
 def recipes(report: ScoreReport) -> tuple[list[Recipe], list[str]]:
@@ -138,21 +172,8 @@ def recipes(report: ScoreReport) -> tuple[list[Recipe], list[str]]:
     not training seeds of one recipe, say two evaluations of one checkpoint under two names)."""
     from geomamba.config import differing_keys  # torch-free, as eval.score's use of geomamba.config
 
-    groups: list[tuple[dict, list[RunScore]]] = []
-    notes: list[str] = []
-    untrained = [r.name for r in report.runs if training_seed(r.meta) is None]
-    if untrained:
-        notes.append(f"--by training-seed: {', '.join(untrained)} record no training seed (no recipe)")
-    for run in report.runs:
-        if training_seed(run.meta) is None:
-            continue
-        key = recipe_key(run.meta)  # its suite_sha256 is the scored suite's (score_directory checks it)
-        for k, members in groups:
-            if k == key:
-                members.append(run)
-                break
-        else:
-            groups.append((key, [run]))
+    # a key's suite_sha256 is the scored suite's (score_directory checks it)
+    groups, notes = group_trained_runs(report, recipe_key, "--by training-seed", "recipe")
     out: list[Recipe] = []
     for key, members in groups:
         members.sort(key=lambda r: training_seed(r.meta))
@@ -165,10 +186,7 @@ def recipes(report: ScoreReport) -> tuple[list[Recipe], list[str]]:
                 f"{', '.join(map(str, repeated))}: left out (a recipe's runs are one per training seed)"
             )
             continue
-        label = _label(names, len(out))
-        taken = {r.label for r in out}
-        if label in taken:  # two recipes whose runs share a name pattern: number the later ones
-            label = next(f"{label} ({i})" for i in itertools.count(2) if f"{label} ({i})" not in taken)
+        label = unique_label(name_pattern(names, len(out)), {r.label for r in out})
         differs = tuple(differing_keys(out[0].key, key)) if out else ()
         out.append(Recipe(label, tuple(members), tuple(seeds), key, differs))
     return out, notes

@@ -12,10 +12,11 @@ deformable job); run.json ``costs`` become extra columns. Files written next to 
 the paired comparison of every two runs); with ``--by condition`` ``scores_by_condition.csv``, with
 ``--paired`` ``scores_paired.csv`` (eval/paired.py), with ``--by training-seed`` each recipe's mean ±
 sd over its training seeds in ``scores.md``, ``scores_by_training_seed.csv`` and
-``scores_recipes_compared.csv`` (eval/recipes.py). All or none is written; a failed write is one line
-(:func:`score_command`). The terminal table fits the terminal: Aligned and Inconsistent always, more
-columns while whole ones fit, the rest named with how to see them; the crossing rate, where the
-rollouts end (receded: farther from the goal than they started; near miss: failing within 1 m of
+``scores_recipes_compared.csv`` (eval/recipes.py), with ``--by checkpoint`` the checkpoint chosen per
+training run in ``scores.md`` and ``scores_by_checkpoint.csv`` (eval/checkpoint_choice.py). All or
+none is written; a failed write is one line (:func:`score_command`). The terminal table fits the
+terminal: Aligned and Inconsistent always, more columns while whole ones fit, the rest named with how
+to see them; the crossing rate, where the rollouts end (receded: farther from the goal than they started; near miss: failing within 1 m of
 it) and the costs are tables of their own (:func:`print_rich`).
 """
 
@@ -33,6 +34,7 @@ from typing import TextIO
 
 import polars as pl
 
+from eval.checkpoint_choice import CheckpointReport, checkpoint_report, choice_frame
 from eval.paired import PairedScore, paired_frame, paired_scores
 from eval.recipes import TrainingSeedReport, comparison_frame, recipe_frame, training_seed_report
 from eval.rollouts import write_failure
@@ -367,6 +369,33 @@ def training_seed_markdown(ts: TrainingSeedReport) -> list[str]:
     return out
 
 
+CHECKPOINT_NOTE = (
+    "Runs that differ only in the checkpoint they played are one training run (eval/checkpoint_choice.py): "
+    "its candidates in training order, each one's SR and SoftSPL over every episode it played, and the "
+    "chosen one (the highest SR, the earliest in training among equals). Choose on validation jobs "
+    '(`--jobs val-suite`), then play the chosen checkpoint on the suite (docs/evaluation.md, "By checkpoint").'
+)
+
+
+def checkpoint_rows(cr: CheckpointReport) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of the checkpoint table: one row per candidate, the chosen one marked."""
+    header = ["Training run", "Seed", "Checkpoint", "Episodes", "SR", "SoftSPL", "Chosen"]
+    rows = [
+        [t.label, str(t.seed), c.stage, str(c.episodes), f"{c.sr:.1f}", f"{c.softspl:.1f}", "yes" if i == t.chosen else ""]
+        for t in cr.runs
+        for i, c in enumerate(t.candidates)
+    ]  # fmt: skip
+    return header, rows
+
+
+def checkpoint_markdown(cr: CheckpointReport) -> list[str]:
+    """The "By checkpoint" section of ``scores.md``: every training run's candidates and its choice."""
+    out = ["", "## By checkpoint", "", CHECKPOINT_NOTE, ""]
+    out += [f"- `{t.label}` (training seed {t.seed}): chosen `{t.choice.checkpoint}`" for t in cr.runs]
+    out += [f"- note: {n}" for n in cr.notes]
+    return out + ["", _md_table(*checkpoint_rows(cr))]
+
+
 def seeds_text(report: ScoreReport) -> str:
     seeds = sorted({s for r in report.runs for s in r.per_rollout["seed"].to_list()})
     return ", ".join(str(s) for s in seeds)
@@ -377,10 +406,12 @@ def markdown(
     by_condition: bool = False,
     pairs: Sequence[PairedScore] | None = None,
     ts: TrainingSeedReport | None = None,
+    cr: CheckpointReport | None = None,
 ) -> str:
     """``scores.md``: the Table 1 layout, coverage and notes, and optionally the per-condition table,
-    the paired comparison (``pairs``, :func:`eval.paired.paired_scores`) and the recipes over
-    training seeds (``ts``, :func:`eval.recipes.training_seed_report`)."""
+    the paired comparison (``pairs``, :func:`eval.paired.paired_scores`), the recipes over
+    training seeds (``ts``, :func:`eval.recipes.training_seed_report`) and the checkpoint chosen per
+    training run (``cr``, :func:`eval.checkpoint_choice.checkpoint_report`)."""
     header, rows = table_rows(report)
     out = [
         "# GOI-NAV scores",
@@ -406,6 +437,8 @@ def markdown(
         out += ["", "## Paired", "", PAIRED_NOTE, "", _md_table(*paired_rows(pairs, GROUPS))]
     if ts is not None:
         out += training_seed_markdown(ts)
+    if cr is not None:
+        out += checkpoint_markdown(cr)
     return "\n".join(out) + "\n"
 
 
@@ -436,15 +469,16 @@ def write_outputs(
     by_condition: bool = False,
     pairs: Sequence[PairedScore] | None = None,
     ts: TrainingSeedReport | None = None,
+    cr: CheckpointReport | None = None,
 ) -> list[Path]:
     """Write scores.json, scores.csv, scores.md (and scores_by_condition.csv, scores_paired.csv,
-    scores_by_training_seed.csv, scores_recipes_compared.csv) into ``out_dir``, all or none
-    (:func:`_write_all`)."""
+    scores_by_training_seed.csv, scores_recipes_compared.csv, scores_by_checkpoint.csv) into
+    ``out_dir``, all or none (:func:`_write_all`)."""
     payload = json.dumps(contract_json(report), indent=2, allow_nan=False) + "\n"
     files = [
         (out_dir / "scores.json", payload.encode()),
         (out_dir / "scores.csv", scores_frame(report).write_csv().encode()),
-        (out_dir / "scores.md", markdown(report, by_condition, pairs, ts).encode()),
+        (out_dir / "scores.md", markdown(report, by_condition, pairs, ts, cr).encode()),
     ]
     if by_condition:
         files.append((out_dir / "scores_by_condition.csv", conditions_frame(report).write_csv().encode()))
@@ -453,6 +487,8 @@ def write_outputs(
     if ts is not None:
         files.append((out_dir / "scores_by_training_seed.csv", recipe_frame(ts).write_csv().encode()))
         files.append((out_dir / "scores_recipes_compared.csv", comparison_frame(ts).write_csv().encode()))
+    if cr is not None:
+        files.append((out_dir / "scores_by_checkpoint.csv", choice_frame(cr).write_csv().encode()))
     _write_all(files)
     return [p for p, _ in files]
 
@@ -609,15 +645,26 @@ def _training_seed_tables(ts: TrainingSeedReport) -> list[_TermTable]:
     return out
 
 
+def _checkpoint_table(cr: CheckpointReport) -> _TermTable | None:
+    """Every training run's candidates and the chosen one; None when there is no training run."""
+    header, rows = checkpoint_rows(cr)
+    if not rows:
+        return None
+    cols = _columns(header, rows, lambda h: h.replace(" ", "\n", 1))
+    return _TermTable("By checkpoint (SR %, the chosen one per training run)", cols[:1], [cols[1:]], 1)
+
+
 def _terminal_tables(
     report: ScoreReport,
     by_condition: bool,
     width: int | None,
     pairs: Sequence[PairedScore] | None = None,
     ts: TrainingSeedReport | None = None,
+    cr: CheckpointReport | None = None,
 ) -> list[_TermTable]:
     """The scores (Aligned and Inconsistent always), the crossing rate, the costs, the conditions
-    (every run), the paired comparison and the recipes over training seeds."""
+    (every run), the paired comparison, the recipes over training seeds and the checkpoint chosen per
+    training run."""
     header, rows = table_rows(report)
     n_groups = 1 + 2 * len(GROUPS)  # Method and the group pairs; the crossing rate follows them
     cut = len(header) - len(cost_keys_present(report))
@@ -638,6 +685,8 @@ def _terminal_tables(
         out.append(_paired_table(pairs))
     if ts is not None:
         out += _training_seed_tables(ts)
+    chosen = _checkpoint_table(cr) if cr is not None else None
+    out += [chosen] if chosen else []
     return out
 
 
@@ -649,6 +698,7 @@ def print_rich(
     wide: bool = False,
     pairs: Sequence[PairedScore] | None = None,
     ts: TrainingSeedReport | None = None,
+    cr: CheckpointReport | None = None,
 ) -> None:
     """The Table 1 layout, the crossing rate and the costs (own tables) and the conditions, fitted to
     ``width`` (default: the terminal's; 240 in a file or a pipe): columns that do not fit are left out
@@ -656,7 +706,7 @@ def print_rich(
     from rich.console import Console
 
     width = width or (shutil.get_terminal_size().columns if file.isatty() else 240)
-    tables = _terminal_tables(report, by_condition, None if wide else width, pairs, ts)
+    tables = _terminal_tables(report, by_condition, None if wide else width, pairs, ts, cr)
     if wide:
         width = max([width] + [_table_width(t.columns(len(t.blocks)), False) for t in tables])
     console = Console(file=file, width=width)
@@ -673,13 +723,13 @@ def print_rich(
             f"Not shown at {width} columns: {', '.join(hidden)}. `--wide` shows every column, "
             "`--by condition` the conditions; all figures are in scores.md, scores.csv and scores.json."
         )
-    for n in report.notes + (ts.notes if ts is not None else []):
+    for n in report.notes + (ts.notes if ts is not None else []) + (cr.notes if cr is not None else []):
         console.print(f"note: {n}")
 
 
-BREAKDOWNS = ("condition", "training-seed")
-"""What ``goinav score --by`` breaks the scores down by: the suite's conditions, or recipes over
-training seeds (eval/recipes.py)."""
+BREAKDOWNS = ("condition", "training-seed", "checkpoint")
+"""What ``goinav score --by`` breaks the scores down by: the suite's conditions, recipes over
+training seeds (eval/recipes.py), or the checkpoints of each training run (eval/checkpoint_choice.py)."""
 
 
 def score_command(
@@ -710,12 +760,13 @@ def score_command(
         return 2
     by_condition = by == "condition"
     ts = training_seed_report(report) if by == "training-seed" else None
+    cr = checkpoint_report(report) if by == "checkpoint" else None
     pairs = None
     if paired:  # runs of two suites are not compared: say so wherever the notes go
         pairs, unpaired = paired_scores(report)
         report.notes += unpaired
     try:
-        written = write_outputs(report, Path(directory), by_condition, pairs, ts)
+        written = write_outputs(report, Path(directory), by_condition, pairs, ts, cr)
         if plots:
             from eval.plots import write_plots
 
@@ -731,10 +782,10 @@ def score_command(
         return 1
     if as_json:
         stdout.write(json.dumps(contract_json(report), indent=2, allow_nan=False) + "\n")
-        for n in report.notes + (ts.notes if ts is not None else []):
+        for n in report.notes + (ts.notes if ts is not None else []) + (cr.notes if cr is not None else []):
             print(f"note: {n}", file=stderr)
     else:
-        print_rich(report, by_condition, stdout, width=width, wide=wide, pairs=pairs, ts=ts)
+        print_rich(report, by_condition, stdout, width=width, wide=wide, pairs=pairs, ts=ts, cr=cr)
         stdout.write(
             f"wrote {', '.join(str(p) for p in written[:4])}"
             + (f" and {len(written) - 4} more" if len(written) > 4 else "")

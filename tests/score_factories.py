@@ -300,3 +300,54 @@ def synthetic_rollout_rows(
             )
             rows.append((j["job_id"], s, p, ok))
     return rows
+
+
+TRAINED_SEEDS = (42, 43)
+"""The evaluation seeds of :func:`trained_run`."""
+
+
+def reach(job: dict) -> np.ndarray:
+    """A rollout straight from the start to the goal and staying there: a success."""
+    a, b = np.array([job["start_x"], job["start_z"]]), np.array([job["goal_x"], job["goal_z"]])
+    return np.vstack([a + (b - a) * t for t in np.linspace(0, 1, 11)] + [b] * 50)
+
+
+def stall(job: dict) -> np.ndarray:
+    """A rollout that stays at its start: a failure."""
+    return np.repeat([[job["start_x"], job["start_z"]]], 61, axis=0)
+
+
+def trained_run(
+    path,
+    name,
+    suite,
+    jobs,
+    reached,
+    train_seed,
+    corrector=True,
+    checkpoint_file=None,
+    plays=None,
+    seeds=TRAINED_SEEDS,
+):
+    """A run of a trained model (run.json's model_config with train.seed) that reaches the goal in
+    the jobs of ``reached`` at every evaluation seed of ``seeds`` and stalls elsewhere; ``plays``:
+    its jobs; ``checkpoint_file``: the checkpoint run.json records it played."""
+    played = [j for j in jobs if plays is None or j["job_id"] in plays]
+    rows = [(j["job_id"], s, reach(j) if j["job_id"] in reached else stall(j), j["job_id"] in reached)
+            for j in played for s in seeds]  # fmt: skip
+    run = make_run(path, name, suite, rows, seeds)
+    meta = json.loads((run / "run.json").read_text())
+    meta.update(
+        policy="planner",
+        checkpoint=f"runs/{name}",
+        planner={"horizon": 4, "num_candidates": 64},
+        model_config={
+            "model": "geomamba",
+            "corrector": {"enabled": corrector},
+            "train": {"seed": train_seed},
+        },
+    )
+    if checkpoint_file:
+        meta["checkpoint_file"] = checkpoint_file
+    (run / "run.json").write_text(json.dumps(meta))
+    return run

@@ -6,19 +6,18 @@ from __future__ import annotations
 
 import csv
 import itertools
-import json
 import math
 import statistics
 
 import numpy as np
 import pytest
-from score_factories import make_run, synthetic_job, write_suite
+from score_factories import TRAINED_SEEDS, make_run, stall, synthetic_job, trained_run, write_suite
 from typer.testing import CliRunner
 
 from eval.recipes import COMPARISON_COLUMNS, RECIPE_COLUMNS, mann_whitney_exact
 from goinav_cli import app
 
-SEEDS = (42, 43)
+SEEDS = TRAINED_SEEDS
 
 
 def test_mann_whitney_golden():
@@ -66,42 +65,6 @@ def test_mann_whitney_with_ties_equals_enumeration():
         assert mann_whitney_exact(x, y) == pytest.approx(_brute_force(x, y), abs=1e-12), (x, y)
 
 
-def _reach(job: dict) -> np.ndarray:
-    """A rollout straight from the start to the goal and staying there: a success."""
-    a, b = np.array([job["start_x"], job["start_z"]]), np.array([job["goal_x"], job["goal_z"]])
-    return np.vstack([a + (b - a) * t for t in np.linspace(0, 1, 11)] + [b] * 50)
-
-
-def _stall(job: dict) -> np.ndarray:
-    return np.repeat([[job["start_x"], job["start_z"]]], 61, axis=0)
-
-
-def _trained_run(
-    path, name, suite, jobs, reached, train_seed, corrector=True, checkpoint_file=None, plays=None
-):
-    """A run of a trained model (run.json's model_config with train.seed) that reaches the goal in
-    the jobs of ``reached`` at every evaluation seed and stalls elsewhere; ``plays``: its jobs."""
-    played = [j for j in jobs if plays is None or j["job_id"] in plays]
-    rows = [(j["job_id"], s, _reach(j) if j["job_id"] in reached else _stall(j), j["job_id"] in reached)
-            for j in played for s in SEEDS]  # fmt: skip
-    run = make_run(path, name, suite, rows, SEEDS)
-    meta = json.loads((run / "run.json").read_text())
-    meta.update(
-        policy="planner",
-        checkpoint=f"runs/{name}",
-        planner={"horizon": 4, "num_candidates": 64},
-        model_config={
-            "model": "geomamba",
-            "corrector": {"enabled": corrector},
-            "train": {"seed": train_seed},
-        },
-    )
-    if checkpoint_file:
-        meta["checkpoint_file"] = checkpoint_file
-    (run / "run.json").write_text(json.dumps(meta))
-    return run
-
-
 @pytest.fixture
 def recipe_runs(tmp_path):
     jobs = [synthetic_job(90 + i, aligned_variant="canonical") for i in range(4)]
@@ -113,16 +76,16 @@ def recipe_runs(tmp_path):
     res = tmp_path / "results"
     # recipe "full": seeds 0 1 2 reach 1, 2, 3 aligned jobs and 4, 3, 2 inconsistent ones
     for seed, (a, i) in enumerate([(1, 4), (2, 3), (3, 2)]):
-        _trained_run(res / f"full-s{seed}", f"full-s{seed}-h4", suite, jobs, {*al[:a], *inc[:i]}, seed)
+        trained_run(res / f"full-s{seed}", f"full-s{seed}-h4", suite, jobs, {*al[:a], *inc[:i]}, seed)
     # recipe "no-ssm": seeds 0 1 2 reach 0 aligned jobs and 1, 1, 0 inconsistent ones
     for seed, i in enumerate([1, 1, 0]):
-        _trained_run(
+        trained_run(
             res / f"nossm-s{seed}", f"nossm-s{seed}-h4", suite, jobs, set(inc[:i]), seed, corrector=False
         )
     # the aligned-only checkpoint of seed 0: another recipe (the checkpoint's file name differs)
-    _trained_run(res / "full-s0-al", "full-s0-al", suite, jobs, set(al), 0,
+    trained_run(res / "full-s0-al", "full-s0-al", suite, jobs, set(al), 0,
                  checkpoint_file="runs/full-s0/checkpoints/aligned_last.safetensors")  # fmt: skip
-    make_run(res / "straight", "straight", suite, [(j, s, _stall(x), False) for x in jobs for j in [x["job_id"]] for s in SEEDS], SEEDS)  # fmt: skip
+    make_run(res / "straight", "straight", suite, [(j, s, stall(x), False) for x in jobs for j in [x["job_id"]] for s in SEEDS], SEEDS)  # fmt: skip
     return res
 
 
@@ -170,7 +133,7 @@ def test_shared_training_seed_is_not_a_recipe(recipe_runs, tmp_path):
     import polars as pl
 
     jobs = pl.read_parquet(suite).to_dicts()
-    _trained_run(recipe_runs / "full-s1-again", "full-s1-again", suite, jobs, set(), 1)
+    trained_run(recipe_runs / "full-s1-again", "full-s1-again", suite, jobs, set(), 1)
     res = CliRunner().invoke(app, ["score", str(recipe_runs), "--by", "training-seed"])
     assert res.exit_code == 0, res.output
     assert "share training seed(s) 1: left out" in res.output
@@ -183,8 +146,8 @@ def test_seeds_that_played_different_jobs_are_not_averaged(tmp_path):
     suite = tmp_path / "data" / "suite.parquet"
     write_suite(suite, jobs)
     ids = {j["job_id"] for j in jobs}
-    _trained_run(tmp_path / "r" / "a", "a-s0", suite, jobs, ids, 0)
-    _trained_run(tmp_path / "r" / "b", "a-s1", suite, jobs, ids, 1, plays=sorted(ids)[:2])
+    trained_run(tmp_path / "r" / "a", "a-s0", suite, jobs, ids, 0)
+    trained_run(tmp_path / "r" / "b", "a-s1", suite, jobs, ids, 1, plays=sorted(ids)[:2])
     res = CliRunner().invoke(app, ["score", str(tmp_path / "r"), "--by", "training-seed", "--partial"])
     assert res.exit_code == 0, res.output
     assert "a-s*, aligned: its training seeds played 3, 2 jobs" in " ".join(res.output.split())
