@@ -170,3 +170,40 @@ def choice_frame(cr: CheckpointReport) -> pl.DataFrame:
         ],
         schema=CHOICE_COLUMNS,
     )
+
+
+def choice_png(cr: CheckpointReport, dpi: int = 100) -> bytes | None:
+    """``checkpoint_choice.png``: each training run's SR over its checkpoints in training order, one
+    line per training run, its chosen checkpoint starred; None without a training run. Bytes, so that
+    ``goinav score`` writes it with the other score files, all or none."""
+    if not cr.runs:
+        return None
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    stages = sorted({c.stage for t in cr.runs for c in t.candidates}, key=training_order)
+    x_of = {s: i for i, s in enumerate(stages)}
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.3 * len(stages) + 3.0), 4.0), dpi=dpi)
+    colours = plt.get_cmap("tab20" if len(cr.runs) > 10 else "tab10")
+    for k, t in enumerate(cr.runs):
+        xs = [x_of[c.stage] for c in t.candidates]
+        colour = colours(k % colours.N)
+        ax.plot(
+            xs, [c.sr for c in t.candidates], "o-", color=colour, label=f"{t.label} (seed {t.seed})", lw=1.2
+        )
+        ax.plot([x_of[t.choice.stage]], [t.choice.sr], "*", color=colour, ms=15, mec="black", mew=0.6)
+    ax.set_xticks(range(len(stages)), stages, rotation=20, ha="right")
+    ax.set_ylabel("SR over the episodes played (%)")
+    ax.set_title(
+        "Checkpoint chosen per training run (star: highest SR, the earliest among equals)", fontsize=9
+    )
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()

@@ -40,7 +40,7 @@ def score(
         "Mann-Whitney p between recipes (scores.md, scores_by_training_seed.csv, scores_recipes_compared.csv). "
         "'checkpoint': group runs that differ only in the checkpoint they played into training runs and "
         "choose one per training run, the highest SR, the earliest in training among equals (scores.md, "
-        "scores_by_checkpoint.csv).",
+        "scores_by_checkpoint.csv, checkpoint_choice.png).",
     ),
     partial: bool = typer.Option(
         False,
@@ -64,7 +64,7 @@ def score(
 ) -> None:
     """Score stored rollouts: SR, SoftSPL and the barrier crossing rate per group, mean ± sd over seeds (paper A.1.7, Table 3, docs/contracts.md).
 
-    Writes DIR/scores.md, DIR/scores.csv and DIR/scores.json (and scores_by_condition.csv, scores_paired.csv, scores_by_training_seed.csv, scores_recipes_compared.csv, scores_by_checkpoint.csv, plots/).
+    Writes DIR/scores.md, DIR/scores.csv and DIR/scores.json (and scores_by_condition.csv, scores_paired.csv, scores_by_training_seed.csv, scores_recipes_compared.csv, scores_by_checkpoint.csv, checkpoint_choice.png, plots/).
 
     Bad input (a missing or unknown format tag, mistyped columns, bad positions or seeds, a start off the job's, blocks against the positions, files outside DIR, a suite hash mismatch, missing suite jobs without --partial; docs/contracts.md, "Scoring") prints one line per problem on stderr, writes nothing and exits with code 2. A score file that cannot be written (full disk, no permission) is one line and exit 1, and leaves no temporary.
 

@@ -8,16 +8,17 @@ deformable job); run.json ``costs`` become extra columns. Files written next to 
 :func:`eval.score.contract_json`); ``scores.csv`` (per run ``<group>_sr``, ``_sr_std``, ``_softspl``,
 ``_softspl_std``, ``_jobs``, ``_crossing``, ``_crossing_std``, ``_crossing_jobs``, ``_receded``,
 ``_receded_std``, ``_near_miss``, ``_near_miss_std``, coverage, costs);
-``scores.md`` (the same in Markdown, with ``--by condition`` the per-condition tables, with ``--paired``
-the paired comparison of every two runs); with ``--by condition`` ``scores_by_condition.csv``, with
-``--paired`` ``scores_paired.csv`` (eval/paired.py), with ``--by training-seed`` each recipe's mean ±
-sd over its training seeds in ``scores.md``, ``scores_by_training_seed.csv`` and
-``scores_recipes_compared.csv`` (eval/recipes.py), with ``--by checkpoint`` the checkpoint chosen per
-training run in ``scores.md`` and ``scores_by_checkpoint.csv`` (eval/checkpoint_choice.py). All or
-none is written; a failed write is one line (:func:`score_command`). The terminal table fits the
-terminal: Aligned and Inconsistent always, more columns while whole ones fit, the rest named with how
-to see them; the crossing rate, where the rollouts end (receded: farther from the goal than they started; near miss: failing within 1 m of
-it) and the costs are tables of their own (:func:`print_rich`).
+``scores.md`` (the same in Markdown, with ``--by condition`` the per-condition tables, with
+``--paired`` the paired comparison of every two runs); with ``--by condition``
+``scores_by_condition.csv``, with ``--paired`` ``scores_paired.csv`` (eval/paired.py), with ``--by
+training-seed`` each recipe's mean ± sd over its training seeds in ``scores.md``,
+``scores_by_training_seed.csv`` and ``scores_recipes_compared.csv`` (eval/recipes.py), with ``--by
+checkpoint`` the checkpoint chosen per training run in ``scores.md``, ``scores_by_checkpoint.csv`` and
+``checkpoint_choice.png`` (eval/checkpoint_choice.py). All or none is written; a failed write is one
+line (:func:`score_command`). The terminal table fits the terminal: Aligned and Inconsistent always,
+more columns while whole ones fit, the rest named with how to see them; the crossing rate, where the
+rollouts end (receded: farther from the goal than they started; near miss: failing within 1 m of it)
+and the costs are tables of their own (:func:`print_rich`).
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from typing import TextIO
 
 import polars as pl
 
-from eval.checkpoint_choice import CheckpointReport, checkpoint_report, choice_frame
+from eval.checkpoint_choice import CheckpointReport, checkpoint_report, choice_frame, choice_png
 from eval.paired import PairedScore, paired_frame, paired_scores
 from eval.recipes import TrainingSeedReport, comparison_frame, recipe_frame, training_seed_report
 from eval.rollouts import write_failure
@@ -472,8 +473,8 @@ def write_outputs(
     cr: CheckpointReport | None = None,
 ) -> list[Path]:
     """Write scores.json, scores.csv, scores.md (and scores_by_condition.csv, scores_paired.csv,
-    scores_by_training_seed.csv, scores_recipes_compared.csv, scores_by_checkpoint.csv) into
-    ``out_dir``, all or none (:func:`_write_all`)."""
+    scores_by_training_seed.csv, scores_recipes_compared.csv, scores_by_checkpoint.csv,
+    checkpoint_choice.png) into ``out_dir``, all or none (:func:`_write_all`)."""
     payload = json.dumps(contract_json(report), indent=2, allow_nan=False) + "\n"
     files = [
         (out_dir / "scores.json", payload.encode()),
@@ -489,6 +490,8 @@ def write_outputs(
         files.append((out_dir / "scores_recipes_compared.csv", comparison_frame(ts).write_csv().encode()))
     if cr is not None:
         files.append((out_dir / "scores_by_checkpoint.csv", choice_frame(cr).write_csv().encode()))
+        png = choice_png(cr)
+        files += [(out_dir / "checkpoint_choice.png", png)] if png is not None else []
     _write_all(files)
     return [p for p, _ in files]
 

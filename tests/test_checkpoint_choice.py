@@ -1,6 +1,7 @@
 """`goinav score --by checkpoint` (eval/checkpoint_choice.py): the training order of checkpoint names,
 the choice (highest SR, the earliest among equals) on synthetic runs whose SRs are known, and what is
-left out: reference policies, candidates on other episodes, one checkpoint under two names."""
+left out: reference policies, candidates on other episodes, one checkpoint under two names; the
+picture."""
 
 from __future__ import annotations
 
@@ -88,6 +89,8 @@ def test_by_checkpoint_chooses_per_training_run(jobs_suite, tmp_path):
     assert "## By checkpoint" in md
     assert f"`wm-s0-*` (training seed 0): chosen `{_ckpt(0, 'aligned_epoch4')}`" in md
     assert "By checkpoint" in out.output
+    png = (res / "checkpoint_choice.png").read_bytes()
+    assert png.startswith(b"\x89PNG\r\n\x1a\n") and len(png) > 5000
 
 
 def test_by_checkpoint_leaves_out_what_it_cannot_compare(jobs_suite, tmp_path):
@@ -125,7 +128,22 @@ def test_by_checkpoint_leaves_out_what_it_cannot_compare(jobs_suite, tmp_path):
         "wm-s1-x, wm-s1-y agree but for their names and share checkpoint(s) aligned_epoch4: left out" in text
     )
     rows = _csv(res / "scores_by_checkpoint.csv")
+    assert (res / "checkpoint_choice.png").exists()
     assert [(r["training_run"], r["checkpoint_stage"], r["chosen"]) for r in rows] == [
         ("wm-s2-h4", "aligned_epoch4", "true"),
         ("wm-s2-h8", "aligned_epoch5", "true"),
     ]
+
+
+def test_no_training_run_no_picture(jobs_suite, tmp_path):
+    jobs, suite = jobs_suite
+    res = tmp_path / "results"
+    trained_run(res / "a", "ref", suite, jobs, set(), 0)
+    meta = json.loads((res / "a" / "run.json").read_text())
+    del meta["model_config"]["train"]
+    (res / "a" / "run.json").write_text(json.dumps(meta))
+    out = CliRunner().invoke(app, ["score", str(res), "--by", "checkpoint"])
+    assert out.exit_code == 0, out.output
+    assert "ref record no training seed (no training run)" in " ".join(out.output.split())
+    assert not (res / "checkpoint_choice.png").exists()
+    assert _csv(res / "scores_by_checkpoint.csv") == []
