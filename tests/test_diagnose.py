@@ -76,7 +76,7 @@ def test_json_contract_for_the_three_models(runs, tmp_path):
     g, n, d = docs["geomamba"], docs["no_ssm"], docs["dino_wm"]
     # GeoMamba-WM: every part is there
     for p in ("stats.zg.erank", "stats.fused.erank", "stats.pred_h8.erank", "stats.hidden.erank",
-              "perturbation.delta_fused", "ranking.fused.spearman", "ranking.hidden.spearman",
+              "perturbation.delta_fused", "perturbation.correction_fused", "ranking.fused.spearman", "ranking.hidden.spearman",
               "probes.hidden.wall_x.r", "history.t3.cka", "probes.horizon.h8.mean_r2", "stats.geometry_latent_use"):  # fmt: skip
         assert isinstance(headline(g, p), float), p
     assert g["history"]["t0"]["cka"] == pytest.approx(1.0) and g["history"]["t0"]["mse"] == 0.0
@@ -94,6 +94,10 @@ def test_json_contract_for_the_three_models(runs, tmp_path):
     )
     assert n["stats"]["hidden"]["erank"] is None and "SSM" in n["stats"]["hidden"]["erank_reason"]
     assert n["history"]["t1"]["cka"] is None and n["ranking"]["hidden"]["spearman"] is None
+    assert (
+        n["perturbation"]["correction_fused"] is None
+        and "SSM" in n["perturbation"]["correction_fused_reason"]
+    )
     # DINO-WM: no geometry at all
     assert d["stats"]["zg"]["erank"] is None and d["perturbation"]["delta_fused"] is None
     assert d["stats"]["geometry_latent_use"] is None and d["probes"]["zg"]["nearest_obstacle"]["r2"] is None

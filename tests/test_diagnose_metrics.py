@@ -364,3 +364,27 @@ def test_collected_windows_roll_each_window_s_actions_out_from_another_start():
     # a rollout of the actions alone
     wm.predictor.rollout = lambda z, a, *rest: torch.cumsum(a, 1).repeat(1, 1, z.shape[-1] // 2)
     assert A._context_use(collect_windows(wm, _toy_batches(b=4, t=1 + HORIZON)), "")["h1"] == 0.0
+
+
+def test_corrector_effect_is_zero_for_the_identity_and_missing_without_an_ssm():
+    """``perturbation.correction_fused``: the fused latent's change when Zhat_g is replaced by Z_g.
+    The zero-initialised residual head makes the corrector the identity (A.2.1): exactly 0; a filled
+    one moves z_f, and by at most what the bound gamma lets through; no SSM: a reason, not a number."""
+    import torch
+
+    from eval.diagnose import analyze as A
+    from eval.diagnose.collect import collect_clips
+    from tests.data_factories import tiny_planning_model
+
+    wm = _toy_model(False)
+    filled = A.perturbation(collect_clips(wm, _toy_batches()))
+    assert 0.0 < filled["correction_fused"] < filled["delta_fused"]
+    assert filled["correction_pred"] > 0.0
+    with torch.no_grad():
+        wm.corrector.lin_r.weight.zero_()
+        wm.corrector.lin_r.bias.zero_()
+    identity = A.perturbation(collect_clips(wm, _toy_batches()))
+    assert identity["correction_fused"] == 0.0 and identity["correction_pred"] == 0.0
+    assert identity["delta_fused"] > 0.01  # the geometry itself still moves the fused latent
+    no_ssm = A.perturbation(collect_clips(tiny_planning_model(ablation="no_ssm"), _toy_batches()))
+    assert isinstance(no_ssm["correction_fused"], A.Missing) and isinstance(no_ssm["delta_fused"], float)

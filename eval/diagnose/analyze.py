@@ -169,13 +169,23 @@ def _horizon_probes(w: WindowLatents | None, reason: str) -> dict:
     return out
 
 
+NO_CORRECTION = "the model has no SSM corrector on a geometry latent"
+
+
 def perturbation(c: ClipLatents) -> dict:
-    """Table 13's Delta_fused and Delta_pred, means over (clip, frame)."""
+    """Table 13's Delta_fused and Delta_pred, means over (clip, frame); and the SSM corrector's own
+    effect, ``correction_fused`` and ``correction_pred``: the same relative changes when the
+    corrected tokens are replaced by the raw Z_g (:func:`eval.diagnose.collect._uncorrected`)."""
+    if c.correction_fused is None:
+        out = _missing_block(("correction_fused", "correction_pred"), NO_CORRECTION)
+    else:
+        out = {"correction_fused": float(c.correction_fused.mean()),
+               "correction_pred": float(c.correction_pred.mean())}  # fmt: skip
     if c.delta_fused is None:
         why = NO_GEOMETRY if c.zg_hat is None else "fewer than 2 clips in a batch to permute across"
-        return _missing_block(("delta_fused", "delta_pred"), why)
+        return {**_missing_block(("delta_fused", "delta_pred"), why), **out}
     return {"delta_fused": float(c.delta_fused.mean()), "delta_pred": float(c.delta_pred.mean()),
-            "n": int(c.delta_fused.size)}  # fmt: skip
+            "n": int(c.delta_fused.size), **out}  # fmt: skip
 
 
 def cka(c: ClipLatents, w: WindowLatents | None, w_reason: str) -> dict:

@@ -147,6 +147,11 @@ class ClipLatents:
     conditions: list[str]
     prior0: np.ndarray | None = None
     """(n, P, 5) float32: each clip's first local prior query (the stage-0 latent-use probe's input)."""
+    correction_fused: np.ndarray | None = None
+    """(n, T): the relative change of the fused latent when the SSM's corrected tokens Zhat_g are
+    replaced by the raw Z_g (the corrector's whole effect on z_f); None without an SSM on Z_g."""
+    correction_pred: np.ndarray | None = None
+    """(n, T - 1): the same for the one-step prediction."""
 
 
 @torch.no_grad()
@@ -212,6 +217,9 @@ def collect_clips(wm, batches: Iterable[ClipBatch], device="cpu") -> ClipLatents
         df, dp = _perturb(wm, s, actions, preds)
         add("delta_fused", df)
         add("delta_pred", dp)
+        cf, cp = _uncorrected(wm, s, actions, preds)
+        add("correction_fused", cf)
+        add("correction_pred", cp)
         for k, v in frame_targets(b).items():
             targets.setdefault(k, []).append(v)
         layouts.append(np.repeat(np.asarray(b.layout)[:, None], t, 1))
@@ -228,7 +236,8 @@ def collect_clips(wm, batches: Iterable[ClipBatch], device="cpu") -> ClipLatents
         zg_hat=cat("zg_hat"), zg_hat_tokens=cat("zg_hat_tokens"), hidden=cat("hidden"),
         hidden_reset=cat("hidden_reset"), delta_fused=cat("delta_fused"), delta_pred=cat("delta_pred"),
         targets={k: np.concatenate(v) for k, v in targets.items()}, layout=np.concatenate(layouts),
-        conditions=conds, prior0=cat("prior0"),
+        conditions=conds, prior0=cat("prior0"), correction_fused=cat("correction_fused"),
+        correction_pred=cat("correction_pred"),
     )  # fmt: skip
 
 
@@ -248,6 +257,26 @@ def _perturb(wm, s: dict, actions: torch.Tensor, preds: list) -> tuple[np.ndarra
             a = actions[:, k : k + 1]
             dp.append(_rel(wm.rollout(z_tilde, a)[:, 0], preds[k]))
     return np.stack(df, 1), np.stack(dp, 1)
+
+
+def _uncorrected(
+    wm, s: dict, actions: torch.Tensor, preds: list
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The SSM corrector's effect (3.3, A.2.1): each frame fused with its raw geometry tokens Z_g in
+    place of the corrected Zhat_g = Z_g + gamma C_t, visual tokens and actions fixed; the relative
+    change of the fused latent and of its one-step prediction, per (clip, frame). None for a model
+    without an SSM on a geometry latent (no hidden state, or the observation-only SSM's no Z_g)."""
+    if s["h"][0] is None or s["z_g"][0] is None:
+        return None, None
+    cf, cp = [], []
+    for k, (z_o, z_g, z_f) in enumerate(zip(s["z_o"], s["z_g"], s["z_f"], strict=True)):
+        z_raw = wm.fuse(z_o, z_g)
+        if z_raw is None:
+            return None, None
+        cf.append(_rel(z_raw, z_f))
+        if k < actions.shape[1]:
+            cp.append(_rel(wm.rollout(z_raw, actions[:, k : k + 1])[:, 0], preds[k]))
+    return np.stack(cf, 1), np.stack(cp, 1)
 
 
 def _rel(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
