@@ -6,7 +6,8 @@ Task card (docs/evaluation.md, "By checkpoint"):
   checkpoint stage dropped. Its runs are the candidates, one per checkpoint stage (``aligned_epoch4``,
   ``variational_last``); runs without a training seed (reference policies) are no training run's.
 - Candidates must have played the same (job, seed) episodes, or the training run is left out with a
-  note; so must two candidates of one stage (one checkpoint under two names): left out too.
+  note; a training run with two candidates of one stage (one checkpoint under two names) is left
+  out with a note too.
 - The chosen candidate has the highest SR over every episode it played; a tie goes to the one
   earlier in training (:func:`training_order`), the rule of docs/model.md, "Choosing the checkpoint
   per training seed on the val-suite sample". Play the chosen checkpoint on the suite afterwards:
