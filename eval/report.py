@@ -693,6 +693,13 @@ def _terminal_tables(
     return out
 
 
+def all_notes(
+    report: ScoreReport, ts: TrainingSeedReport | None = None, cr: CheckpointReport | None = None
+) -> list[str]:
+    """The scoring notes, then the notes of the training-seed and checkpoint breakdowns that ran."""
+    return report.notes + (ts.notes if ts is not None else []) + (cr.notes if cr is not None else [])
+
+
 def print_rich(
     report: ScoreReport,
     by_condition: bool,
@@ -726,7 +733,7 @@ def print_rich(
             f"Not shown at {width} columns: {', '.join(hidden)}. `--wide` shows every column, "
             "`--by condition` the conditions; all figures are in scores.md, scores.csv and scores.json."
         )
-    for n in report.notes + (ts.notes if ts is not None else []) + (cr.notes if cr is not None else []):
+    for n in all_notes(report, ts, cr):
         console.print(f"note: {n}")
 
 
@@ -785,7 +792,7 @@ def score_command(
         return 1
     if as_json:
         stdout.write(json.dumps(contract_json(report), indent=2, allow_nan=False) + "\n")
-        for n in report.notes + (ts.notes if ts is not None else []) + (cr.notes if cr is not None else []):
+        for n in all_notes(report, ts, cr):
             print(f"note: {n}", file=stderr)
     else:
         print_rich(report, by_condition, stdout, width=width, wide=wide, pairs=pairs, ts=ts, cr=cr)

@@ -247,16 +247,7 @@ def _perturb(wm, s: dict, actions: torch.Tensor, preds: list) -> tuple[np.ndarra
     relative change of the fused latent and of its one-step prediction, per (clip, frame)."""
     if s["z_g_hat"][0] is None or s["z_g_hat"][0].shape[0] < 2:
         return None, None
-    df, dp = [], []
-    for k, (z_o, z_hat, z_f) in enumerate(zip(s["z_o"], s["z_g_hat"], s["z_f"], strict=True)):
-        z_tilde = wm.fuse(z_o, z_hat.roll(1, 0))
-        if z_tilde is None:
-            return None, None
-        df.append(_rel(z_tilde, z_f))
-        if k < actions.shape[1]:
-            a = actions[:, k : k + 1]
-            dp.append(_rel(wm.rollout(z_tilde, a)[:, 0], preds[k]))
-    return np.stack(df, 1), np.stack(dp, 1)
+    return _fusion_change(wm, s, [z_hat.roll(1, 0) for z_hat in s["z_g_hat"]], actions, preds)
 
 
 def _uncorrected(
@@ -268,15 +259,24 @@ def _uncorrected(
     without an SSM on a geometry latent (no hidden state, or the observation-only SSM's no Z_g)."""
     if s["h"][0] is None or s["z_g"][0] is None:
         return None, None
-    cf, cp = [], []
-    for k, (z_o, z_g, z_f) in enumerate(zip(s["z_o"], s["z_g"], s["z_f"], strict=True)):
-        z_raw = wm.fuse(z_o, z_g)
-        if z_raw is None:
+    return _fusion_change(wm, s, s["z_g"], actions, preds)
+
+
+def _fusion_change(
+    wm, s: dict, geometry: list, actions: torch.Tensor, preds: list
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Each frame's visual tokens fused with ``geometry`` (per frame) in place of the tokens the
+    model fused: the relative change of the fused latent (n, T) and of its one-step prediction
+    (n, T - 1); None, None for a model whose ``fuse`` has no geometry branch."""
+    df, dp = [], []
+    for k, (z_o, z_geo, z_f) in enumerate(zip(s["z_o"], geometry, s["z_f"], strict=True)):
+        z_tilde = wm.fuse(z_o, z_geo)
+        if z_tilde is None:
             return None, None
-        cf.append(_rel(z_raw, z_f))
+        df.append(_rel(z_tilde, z_f))
         if k < actions.shape[1]:
-            cp.append(_rel(wm.rollout(z_raw, actions[:, k : k + 1])[:, 0], preds[k]))
-    return np.stack(cf, 1), np.stack(cp, 1)
+            dp.append(_rel(wm.rollout(z_tilde, actions[:, k : k + 1])[:, 0], preds[k]))
+    return np.stack(df, 1), np.stack(dp, 1)
 
 
 def _rel(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
