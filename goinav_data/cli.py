@@ -97,8 +97,9 @@ def validate_cmd(
     dataset: Path | None = dataset_option(),
     old_dataset: Path | None = old_positional("DATASET"),
 ) -> None:
-    """Check manifest hashes, every MCAP's structure and CRCs, index/file agreement and paths. Prints one
-    line per problem and exits 1 when there are any."""
+    """Check manifest hashes, every MCAP's structure and CRCs, index/file agreement and paths.
+
+    Prints one line per problem and exits 1 when there are any."""
     from goinav_data.validate import validate
 
     root = dataset_root(dataset, old_dataset)
