@@ -88,6 +88,11 @@ def test_json_contract_for_the_three_models(runs, tmp_path):
     )
     assert g["clips"]["n"] == 12 and g["ranking"]["fused"]["starts"] == 2 and g["ranking"]["jobs"] == "suite"
     assert g["clips"]["tokens"] == "cache"  # the run's feature cache holds every mix view, val included
+    # the corrector's effect per scorer group: aligned and inconsistent split the clips
+    by = g["perturbation"]["correction_fused_by_group"]
+    assert by["aligned_clips"] + by["inconsistent_clips"] == g["clips"]["n"]
+    assert {k for k in by if not k.endswith(("_clips", "_reason"))} == {
+        "aligned", "inconsistent", "geometry", "deformation", "noise", "multi_factor"}  # fmt: skip
     # DINO-WM + Geometry: geometry, no SSM, no aux head
     assert isinstance(n["stats"]["zg"]["erank"], float) and isinstance(
         n["perturbation"]["delta_fused"], float
@@ -97,6 +102,7 @@ def test_json_contract_for_the_three_models(runs, tmp_path):
     assert (
         n["perturbation"]["correction_fused"] is None
         and "SSM" in n["perturbation"]["correction_fused_reason"]
+        and n["perturbation"]["correction_fused_by_group"] is None
     )
     # DINO-WM: no geometry at all
     assert d["stats"]["zg"]["erank"] is None and d["perturbation"]["delta_fused"] is None

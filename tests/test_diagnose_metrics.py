@@ -388,3 +388,46 @@ def test_corrector_effect_is_zero_for_the_identity_and_missing_without_an_ssm():
     assert identity["delta_fused"] > 0.01  # the geometry itself still moves the fused latent
     no_ssm = A.perturbation(collect_clips(tiny_planning_model(ablation="no_ssm"), _toy_batches()))
     assert isinstance(no_ssm["correction_fused"], A.Missing) and isinstance(no_ssm["delta_fused"], float)
+
+
+def test_corrector_effect_by_group_is_the_mean_over_that_group_s_clips():
+    """``perturbation.correction_fused_by_group``: correction_fused over each group's clips, with
+    the clip count; a group with no clip has a reason; without groups, a reason."""
+    from eval.diagnose import analyze as A
+    from eval.diagnose.collect import collect_clips
+
+    c = collect_clips(_toy_model(False), _toy_batches())
+    n = c.correction_fused.shape[0]
+    first = np.arange(n) < n // 2
+    by = A.perturbation(c, {"aligned": first, "inconsistent": ~first, "noise": np.zeros(n, bool)})
+    by = by["correction_fused_by_group"]
+    assert by["aligned"] == float(c.correction_fused[: n // 2].mean()) and by["aligned_clips"] == n // 2
+    assert by["inconsistent"] == float(c.correction_fused[n // 2 :].mean())
+    assert isinstance(by["noise"], A.Missing) and by["noise_clips"] == 0
+    assert isinstance(A.perturbation(c)["correction_fused_by_group"], A.Missing)
+
+
+def test_clip_groups_follow_the_scorer_s_groups_of_each_condition():
+    """:func:`eval.diagnose.collect.clip_groups` reads each condition's factors from the views and
+    applies ``eval.score.group_masks``; a condition the views do not name is in no group."""
+    from types import SimpleNamespace
+
+    import polars as pl
+
+    from eval.diagnose.collect import clip_groups
+
+    views = pl.DataFrame({
+        "condition": ["aligned-canonical", "surprise_static_obstacle+deformable", "gaussian", "gaussian"],
+        "group": ["aligned", "inconsistent", "inconsistent", "inconsistent"],
+        "geometry": [None, "surprise_static_obstacle", None, None],
+        "deformable": [False, True, False, False],
+        "noise": [None, None, "gaussian", "gaussian"],
+    })  # fmt: skip
+    ds = SimpleNamespace(tables=SimpleNamespace(views=views))
+    g = clip_groups(ds, ["gaussian", "aligned-canonical", "surprise_static_obstacle+deformable", "unknown"])
+    assert g["aligned"].tolist() == [False, True, False, False]
+    assert g["inconsistent"].tolist() == [True, False, True, False]
+    assert g["geometry"].tolist() == [False, False, True, False]
+    assert g["deformation"].tolist() == [False, False, True, False]
+    assert g["noise"].tolist() == [True, False, False, False]
+    assert g["multi_factor"].tolist() == [False, False, True, False]

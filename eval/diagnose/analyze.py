@@ -172,20 +172,37 @@ def _horizon_probes(w: WindowLatents | None, reason: str) -> dict:
 NO_CORRECTION = "the model has no SSM corrector on a geometry latent"
 
 
-def perturbation(c: ClipLatents) -> dict:
+def perturbation(c: ClipLatents, groups: dict[str, np.ndarray] | None = None) -> dict:
     """Table 13's Delta_fused and Delta_pred, means over (clip, frame); and the SSM corrector's own
     effect, ``correction_fused`` and ``correction_pred``: the same relative changes when the
-    corrected tokens are replaced by the raw Z_g (:func:`eval.diagnose.collect._uncorrected`)."""
+    corrected tokens are replaced by the raw Z_g (:func:`eval.diagnose.collect._uncorrected`).
+    ``correction_fused_by_group``: correction_fused over the clips of each of ``groups`` (per-clip
+    masks, :func:`eval.diagnose.collect.clip_groups`), to see whether the corrector moves more
+    where the map and the scene disagree (3.3)."""
     if c.correction_fused is None:
-        out = _missing_block(("correction_fused", "correction_pred"), NO_CORRECTION)
+        out = _missing_block(
+            ("correction_fused", "correction_pred", "correction_fused_by_group"), NO_CORRECTION
+        )
     else:
         out = {"correction_fused": float(c.correction_fused.mean()),
-               "correction_pred": float(c.correction_pred.mean())}  # fmt: skip
+               "correction_pred": float(c.correction_pred.mean()),
+               "correction_fused_by_group": _by_group(c.correction_fused, groups or {})}  # fmt: skip
     if c.delta_fused is None:
         why = NO_GEOMETRY if c.zg_hat is None else "fewer than 2 clips in a batch to permute across"
         return {**_missing_block(("delta_fused", "delta_pred"), why), **out}
     return {"delta_fused": float(c.delta_fused.mean()), "delta_pred": float(c.delta_pred.mean()),
             "n": int(c.delta_fused.size), **out}  # fmt: skip
+
+
+def _by_group(per_clip: np.ndarray, groups: dict[str, np.ndarray]) -> dict | Missing:
+    """Mean of ``per_clip`` (n, T) over the clips of each group, with the group's clip count."""
+    if not groups:
+        return Missing("no condition groups given")
+    out: dict = {}
+    for g, mask in groups.items():
+        out[g] = float(per_clip[mask].mean()) if mask.any() else Missing("no clip of this group")
+        out[f"{g}_clips"] = int(mask.sum())
+    return out
 
 
 def cka(c: ClipLatents, w: WindowLatents | None, w_reason: str) -> dict:

@@ -375,6 +375,23 @@ def clip_conditions(ds) -> list[str]:
     return [c for vi, r in enumerate(ds.view_rows) for c in [r["condition"]] * int(ds.view_clips[vi])]
 
 
+def clip_groups(ds, conditions: list[str]) -> dict[str, np.ndarray]:
+    """Per group of the scorer (``eval.score.group_masks``: aligned, inconsistent and A.1.6's
+    marginals), which of the clips with these ``conditions`` belong to it, as (n,) booleans. A
+    condition the dataset's views do not name belongs to none."""
+    import polars as pl
+
+    from eval.score import group_masks
+
+    views = ds.tables.views.select(
+        pl.col("condition").alias("job_id"), "group", "geometry", "deformable", "noise"
+    )
+    masks = group_masks(views.unique("job_id", keep="first", maintain_order=True))
+    member = {r.pop("job_id"): r for r in masks.iter_rows(named=True)}
+    names = [c for c in masks.columns if c != "job_id"]
+    return {g: np.array([bool(member.get(c, {}).get(g, False)) for c in conditions]) for g in names}
+
+
 def episode_meta(root: str | Path) -> dict[str, dict[str, Any]]:
     """Per episode: goal and primary physical barrier, from ``episodes.parquet``."""
     import polars as pl
