@@ -186,7 +186,7 @@ def perturbation(c: ClipLatents, groups: dict[str, np.ndarray] | None = None) ->
     else:
         out = {"correction_fused": float(c.correction_fused.mean()),
                "correction_pred": float(c.correction_pred.mean()),
-               "correction_fused_by_group": _by_group(c.correction_fused, groups or {})}  # fmt: skip
+               "correction_fused_by_group": _by_group(c.correction_fused, groups)}  # fmt: skip
     if c.delta_fused is None:
         why = NO_GEOMETRY if c.zg_hat is None else "fewer than 2 clips in a batch to permute across"
         return {**_missing_block(("delta_fused", "delta_pred"), why), **out}
@@ -194,7 +194,7 @@ def perturbation(c: ClipLatents, groups: dict[str, np.ndarray] | None = None) ->
             "n": int(c.delta_fused.size), **out}  # fmt: skip
 
 
-def _by_group(per_clip: np.ndarray, groups: dict[str, np.ndarray]) -> dict | Missing:
+def _by_group(per_clip: np.ndarray, groups: dict[str, np.ndarray] | None) -> dict | Missing:
     """Mean of ``per_clip`` (n, T) over the clips of each group, with the group's clip count."""
     if not groups:
         return Missing("no condition groups given")
